@@ -1,0 +1,1 @@
+"""Service layer of lidartouch: the ``lidartouch`` command line and the HTTP API."""

@@ -1,0 +1,77 @@
+"""``lidartouch demo``: the end-to-end job on an embedded default (a synthetic drive), no downloads."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from api.cli.common import print_table, progress_bar
+from api.cli.info import drive_info
+from geoservice.depth_compare import compare_with_dense
+from geoservice.drive import open_drive
+from geoservice.sparsify import SparsifyParams, frame_sparse_depth, run_sparsify
+from geoservice.synth.writer import drive_path, write_synthetic_drive
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "demo", help="run the whole pipeline on a synthetic drive it renders itself",
+        description="Render a synthetic drive with lead vehicles, describe it, sparsify its LiDAR to 4 beams and "
+                    "check the sparse depth against the exact ground truth. Needs no data and no network.")
+    p.add_argument("--out", default="lidartouch-demo", help="working folder (default ./lidartouch-demo)")
+    p.add_argument("--frames", type=int, default=30, help="frames of the synthetic drive (default 30)")
+    p.add_argument("--seed", type=int, default=7, help="scene seed (default 7)")
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def _step(title: str) -> float:
+    print(f"\n== {title}")
+    return time.perf_counter()
+
+
+def run(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    t0 = _step(f"1. synthetic drive: {args.frames} frames, seed {args.seed}, 2 lead vehicles")
+    path = drive_path(out / "data")
+    if not (path / "synth.json").exists():
+        with progress_bar(args.frames, "rendering", args.quiet) as advance:
+            write_synthetic_drive(out / "data", args.frames, args.seed, lead_vehicles=2, overwrite=True,
+                                  progress=advance)
+    drive = open_drive(path)
+    info = drive_info(drive)
+    print(f"{drive.path}  ({time.perf_counter() - t0:.1f} s)")
+    print(f"frames {info['frames']}, rings per scan {sorted(set(info['rings_per_scan'].values()))}, "
+          f"K fx={info['calibration']['fx']:.1f} cx={info['calibration']['cx']:.1f}")
+
+    t0 = _step("2. sparsify to 4 beams (1 ring in 16)")
+    params = SparsifyParams(beams=4)
+    with progress_bar(len(drive.scan_frames), "sparsify", args.quiet) as advance:
+        report = run_sparsify(drive, out / "sparse_4beams", params, workers=2, progress=advance)
+    entries = report.done or [{"beams_in_image": "-", "points_in_image": 0}]
+    print(f"{len(report.done)} frames written, {report.skipped} already there, {len(report.failed)} failed "
+          f"({time.perf_counter() - t0:.1f} s); beams in image: "
+          f"{sorted({e['beams_in_image'] for e in entries})}")
+
+    t0 = _step("3. LiDAR depth against the exact ground truth (64 beams, sub-pixel)")
+    totals = {"points": 0, "within_tol": 0, "edge": 0, "occluded": 0, "nearer": 0}
+    errs = []
+    for f in drive.scan_frames:
+        sd, _ = frame_sparse_depth(drive, f, SparsifyParams(beams=None))
+        c = compare_with_dense(sd, drive.depth_gt(f))
+        for k in totals:
+            totals[k] += c[k]
+        errs.append(np.abs(c["errors"][c["smooth"]]))
+    e = np.concatenate(errs)
+    n = totals["points"]
+    print_table([["points compared", n],
+                 ["within 1 cm", f"{100 * totals['within_tol'] / n:.2f}%"],
+                 ["at depth edges", f"{100 * totals['edge'] / n:.2f}%"],
+                 ["hidden from the camera", f"{100 * totals['occluded'] / n:.2f}%"],
+                 ["nearer than ground truth", totals["nearer"]],
+                 ["median |error| (smooth)", f"{1000 * np.median(e):.2f} mm"]], ["check", "value"])
+    print(f"({time.perf_counter() - t0:.1f} s)")
+    return 0 if totals["nearer"] == 0 else 1

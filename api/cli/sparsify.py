@@ -1,0 +1,58 @@
+"""``lidartouch sparsify``: N-beam sparse depth PNGs for a drive."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from api.cli.common import CommandError, parse_int_list, print_table, progress_bar
+from geoservice.drive import open_drive
+from geoservice.sparsify import SparsifyParams, run_sparsify
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "sparsify", help="write N-beam sparse depth PNGs (KITTI format) for every scan of a drive",
+        description="Recover the rings of every scan from the azimuth wrap, keep N beams (4 = 1 in 16, the "
+                    "official ring choice) or explicit rings, project them into the rectified colour image with a "
+                    "z-buffer and write DIR/<frame:010d>.png (uint16, metres x 256) and DIR/summary.json. "
+                    "Frames already done are skipped when run again; a broken scan fails its frame only.")
+    p.add_argument("--drive", required=True, help="drive folder")
+    p.add_argument("--beams", type=int, default=4, help="beams to keep by the official choice (default 4)")
+    p.add_argument("--rings", help="explicit comma-separated ring ids to keep instead of --beams (0 = first in file)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--workers", type=int, default=max(1, min(4, os.cpu_count() or 1)),
+                   help="worker processes (default: up to 4 CPUs)")
+    p.add_argument("--motion-compensation", action="store_true",
+                   help="undo the ego motion within each sweep from OXTS (yaw and translation)")
+    p.add_argument("--overwrite", action="store_true", help="redo every frame, even with other settings")
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.beams <= 0:
+        raise CommandError("--beams must be positive")
+    rings = tuple(parse_int_list(args.rings)) if args.rings else None
+    params = SparsifyParams(beams=None if rings else args.beams, rings=rings,
+                            motion_compensation=args.motion_compensation)
+    drive = open_drive(args.drive)
+    with progress_bar(len(drive.scan_frames), "sparsify", args.quiet) as advance:
+        report = run_sparsify(drive, args.out, params, workers=args.workers, overwrite=args.overwrite,
+                              progress=advance)
+    done = report.done
+    rows = [["frames written", len(done)], ["frames skipped (already done)", report.skipped],
+            ["frames failed", len(report.failed)]]
+    if done:
+        rows += [["rings per scan", "/".join(sorted({str(e["rings"]) for e in done}))],
+                 ["beams in image", "/".join(sorted({str(e["beams_in_image"]) for e in done}))],
+                 ["points in image (mean)", f"{sum(e['points_in_image'] for e in done) / len(done):.0f}"]]
+    print_table(rows, ["sparsify", str(args.out)])
+    for e in report.done:
+        if e["dropped_nonfinite"]:
+            print(f"lidartouch sparsify: warning: {drive.scan_path(e['frame'])}: {e['dropped_nonfinite']} "
+                  "non-finite points dropped", file=sys.stderr)
+    for e in report.failed:
+        print(f"lidartouch sparsify: frame {e['frame']} failed: {e['error']}", file=sys.stderr)
+    return 1 if report.failed else 0

@@ -1,0 +1,68 @@
+"""KITTI depth PNGs: uint16, depth in metres x 256, 0 = no depth."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from geoservice.errors import DataError
+from geoservice.fileio import atomic_write_bytes
+
+DEPTH_SCALE = 256.0
+MAX_DEPTH_M = 65535 / DEPTH_SCALE
+
+
+def depth_to_uint16(depth: np.ndarray) -> np.ndarray:
+    """(H, W) float metres (0 or non-finite = none) -> (H, W) uint16 KITTI values.
+
+    Valid depths round to the nearest 1/256 m, at least 1 (so a tiny depth never becomes "none")
+    and at most 65535 (255.996 m).
+    """
+    depth = np.asarray(depth, dtype=np.float64)
+    if depth.ndim != 2:
+        raise ValueError(f"depth map must be (H, W), got shape {depth.shape}")
+    valid = np.isfinite(depth) & (depth > 0)
+    out = np.zeros(depth.shape, dtype=np.uint16)
+    out[valid] = np.clip(np.rint(depth[valid] * DEPTH_SCALE), 1, 65535).astype(np.uint16)
+    return out
+
+
+def uint16_to_depth(values: np.ndarray) -> np.ndarray:
+    """(H, W) uint16 KITTI values -> (H, W) float32 metres, 0 = none."""
+    return values.astype(np.float32) / np.float32(DEPTH_SCALE)
+
+
+def encode_depth_png(depth: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", depth_to_uint16(depth))
+    if not ok:
+        raise ValueError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def decode_depth_png(data: bytes, name: str = "<upload>") -> np.ndarray:
+    """(H, W) float32 metres from the bytes of a KITTI depth PNG."""
+    arr = np.frombuffer(data, dtype=np.uint8)
+    img = cv2.imdecode(arr, cv2.IMREAD_UNCHANGED) if arr.size else None
+    if img is None:
+        raise DataError(name, "not a decodable PNG")
+    if img.dtype != np.uint16 or img.ndim != 2:
+        raise DataError(name, f"not a KITTI depth PNG (expected 16-bit single channel, got {img.dtype} "
+                              f"with {1 if img.ndim == 2 else img.shape[2]} channels)")
+    return uint16_to_depth(img)
+
+
+def read_depth_png(path: str | Path) -> np.ndarray:
+    """(H, W) float32 metres from a KITTI depth PNG file, 0 = no depth."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise DataError(path, "depth PNG not found") from None
+    return decode_depth_png(data, str(path))
+
+
+def write_depth_png(path: str | Path, depth: np.ndarray) -> None:
+    """Atomically write (H, W) metres as a KITTI depth PNG."""
+    atomic_write_bytes(path, encode_depth_png(depth))

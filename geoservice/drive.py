@@ -1,0 +1,329 @@
+"""One ``Drive`` abstraction over KITTI raw drives and KITTI odometry sequences.
+
+KITTI raw:  ``<root>/<date>/<date>_drive_NNNN_sync/`` with ``image_02/data/*.png``,
+            ``velodyne_points/data/*.bin``, ``oxts/data/*.txt`` and ``timestamps.txt`` files; the
+            calibration files are in ``<root>/<date>/``.
+KITTI odometry: ``<root>/sequences/NN/`` with ``calib.txt``, ``times.txt``, ``image_2/*.png``,
+            ``velodyne/*.bin``; ground-truth poses in ``<root>/poses/NN.txt`` when present.
+
+Everything is read lazily: a command that needs only scans and calibration works on a drive without
+images, timestamps or OXTS. Frames are those present on disk, which may be fewer than the
+timestamps list (an excerpt). Ground truth written by ``lidartouch synth`` (dense depth, instance
+masks, poses) is found in the same places for both layouts:
+``proj_depth/groundtruth/<image folder>/``, ``instances/<image folder>/`` and the poses file.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import functools
+import math
+import struct
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from geoservice.calibration import (
+    ODOMETRY_CALIB,
+    RAW_CAM_TO_CAM,
+    load_odometry_calibration,
+    load_raw_calibration,
+)
+from geoservice.depth_png import read_depth_png
+from geoservice.errors import DataError
+from geoservice.fileio import read_image
+from geoservice.lidar import load_scan
+from geoservice.oxts import OxtsSequence, read_oxts_folder
+from geoservice.se3 import invert
+from geoservice.types import Calibration, Scan
+
+
+def _frames_in(folder: Path, suffix: str) -> list[int]:
+    if not folder.is_dir():
+        return []
+    return sorted(int(p.stem) for p in folder.iterdir() if p.suffix == suffix and p.stem.isdigit())
+
+
+def parse_kitti_timestamp(text: str) -> float:
+    """Seconds since the epoch (UTC) of ``YYYY-MM-DD HH:MM:SS.fffffffff``, nanoseconds kept to ~0.1 us."""
+    date_part, _, frac = text.strip().partition(".")
+    base = dt.datetime.strptime(date_part, "%Y-%m-%d %H:%M:%S").replace(tzinfo=dt.timezone.utc)
+    return base.timestamp() + (float("0." + frac) if frac else 0.0)
+
+
+def format_kitti_timestamp(seconds: float) -> str:
+    whole = math.floor(seconds)
+    nanos = round((seconds - whole) * 1e9)
+    if nanos == 1_000_000_000:
+        whole, nanos = whole + 1, 0
+    base = dt.datetime.fromtimestamp(whole, tz=dt.timezone.utc)
+    return base.strftime("%Y-%m-%d %H:%M:%S") + f".{nanos:09d}"
+
+
+def read_poses_file(path: str | Path) -> np.ndarray:
+    """(N, 4, 4) float64 poses from a KITTI poses file (12 numbers per line, row-major 3x4)."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise DataError(path, "poses file not found") from None
+    rows = []
+    for lineno, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            v = np.array([float(x) for x in line.split()], dtype=np.float64)
+        except ValueError:
+            raise DataError(path, f"line {lineno} holds a value that is not a number") from None
+        if v.size != 12 or not np.all(np.isfinite(v)):
+            raise DataError(path, f"line {lineno} has {v.size} values, expected 12 finite numbers")
+        T = np.eye(4)
+        T[:3, :] = v.reshape(3, 4)
+        rows.append(T)
+    if not rows:
+        raise DataError(path, "poses file is empty")
+    return np.stack(rows)
+
+
+def format_poses(poses: np.ndarray) -> str:
+    """KITTI poses text of (N, 4, 4) poses."""
+    return "".join(" ".join(f"{v:.9e}" for v in T[:3, :].ravel()) + "\n" for T in poses)
+
+
+def _png_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) from a PNG header without decoding the image."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(24)
+    except OSError:
+        return None
+    if len(head) == 24 and head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
+        w, h = struct.unpack(">II", head[16:24])
+        return int(w), int(h)
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    return None if img is None else (img.shape[1], img.shape[0])
+
+
+class Drive:
+    """A sequence of camera frames and LiDAR sweeps on disk, with calibration and optional OXTS."""
+
+    layout: str = ""
+    digits: int = 10
+    image_folder: str = ""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+
+    # --- identity -------------------------------------------------------------------------------
+    @property
+    def name(self) -> str:
+        """A stable identifier, e.g. ``2011_09_26/2011_09_26_drive_0009_sync`` or ``sequences/00``."""
+        return f"{self.path.parent.name}/{self.path.name}"
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({str(self.path)!r})"
+
+    # --- files ----------------------------------------------------------------------------------
+    def image_path(self, frame: int) -> Path:
+        raise NotImplementedError
+
+    def scan_path(self, frame: int) -> Path:
+        raise NotImplementedError
+
+    @functools.cached_property
+    def image_frames(self) -> list[int]:
+        return _frames_in(self.image_path(0).parent, ".png")
+
+    @functools.cached_property
+    def scan_frames(self) -> list[int]:
+        return _frames_in(self.scan_path(0).parent, ".bin")
+
+    @property
+    def frames(self) -> list[int]:
+        """Frames with an image or a scan on disk, increasing."""
+        return sorted(set(self.image_frames) | set(self.scan_frames))
+
+    def image(self, frame: int) -> np.ndarray:
+        """(H, W, 3) uint8 RGB rectified colour image."""
+        return read_image(self.image_path(frame))
+
+    def scan(self, frame: int) -> Scan:
+        return load_scan(self.scan_path(frame))
+
+    # --- calibration, time, poses ----------------------------------------------------------------
+    @functools.cached_property
+    def calibration(self) -> Calibration:
+        calib = self._load_calibration()
+        if calib.image_size is None and self.image_frames:
+            size = _png_size(self.image_path(self.image_frames[0]))
+            if size is not None:
+                calib = calib.with_image_size(size)
+        return calib
+
+    def _load_calibration(self) -> Calibration:
+        raise NotImplementedError
+
+    def timestamps(self) -> dict[int, float] | None:
+        """Seconds per frame (from the timestamps files), or None when absent."""
+        return None
+
+    def oxts(self) -> OxtsSequence | None:
+        return None
+
+    def _poses_path(self) -> Path:
+        raise NotImplementedError
+
+    def ground_truth_poses(self) -> dict[int, np.ndarray] | None:
+        """T_world_cam of the colour camera per frame from a KITTI poses file (cam0 poses), or None."""
+        p = self._poses_path()
+        if not p.exists():
+            return None
+        T_w_cam0 = read_poses_file(p)
+        T_cam0_cam = invert(self.calibration.T_cam_cam0)
+        return {i: T @ T_cam0_cam for i, T in enumerate(T_w_cam0)}
+
+    def reference_poses(self) -> tuple[dict[int, np.ndarray], str] | None:
+        """T_world_cam per frame from ground truth when present, else from OXTS; with its name."""
+        gt = self.ground_truth_poses()
+        if gt is not None:
+            return gt, "ground truth"
+        ox = self.oxts()
+        if ox is not None and self.calibration.T_cam_imu is not None:
+            return ox.camera_poses(self.calibration.T_cam_imu), "oxts"
+        return None
+
+    # --- ground truth images ---------------------------------------------------------------------
+    def depth_gt_path(self, frame: int) -> Path:
+        return self.path / "proj_depth" / "groundtruth" / self.image_folder / f"{frame:0{self.digits}d}.png"
+
+    def instance_path(self, frame: int) -> Path:
+        return self.path / "instances" / self.image_folder / f"{frame:0{self.digits}d}.png"
+
+    def depth_gt(self, frame: int) -> np.ndarray | None:
+        """(H, W) float32 metres of the dense ground truth, or None when the drive has none."""
+        p = self.depth_gt_path(frame)
+        return read_depth_png(p) if p.exists() else None
+
+    def instances(self, frame: int) -> np.ndarray | None:
+        """(H, W) int32 instance ids (0 = background), or None."""
+        p = self.instance_path(frame)
+        if not p.exists():
+            return None
+        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        if img is None or img.ndim != 2:
+            raise DataError(p, "not a single-channel instance mask PNG")
+        return img.astype(np.int32)
+
+
+class RawDrive(Drive):
+    layout = "raw"
+    digits = 10
+    image_folder = "image_02"
+
+    @property
+    def date(self) -> str:
+        return self.path.parent.name
+
+    def image_path(self, frame: int) -> Path:
+        return self.path / "image_02" / "data" / f"{frame:010d}.png"
+
+    def scan_path(self, frame: int) -> Path:
+        return self.path / "velodyne_points" / "data" / f"{frame:010d}.bin"
+
+    def oxts_path(self, frame: int) -> Path:
+        return self.path / "oxts" / "data" / f"{frame:010d}.txt"
+
+    def _load_calibration(self) -> Calibration:
+        return load_raw_calibration(self.path.parent)
+
+    def timestamps(self) -> dict[int, float] | None:
+        for sub in ("image_02", "velodyne_points", "oxts"):
+            p = self.path / sub / "timestamps.txt"
+            if p.exists():
+                return _read_timestamp_lines(p, parse_kitti_timestamp)
+        return None
+
+    @functools.cache  # noqa: B019 - a drive lives as long as the process and holds few records
+    def oxts(self) -> OxtsSequence | None:
+        folder = self.path / "oxts" / "data"
+        frames = _frames_in(folder, ".txt")
+        return read_oxts_folder(folder, frames) if frames else None
+
+    def _poses_path(self) -> Path:
+        return self.path / "poses.txt"
+
+
+class OdometryDrive(Drive):
+    layout = "odometry"
+    digits = 6
+    image_folder = "image_2"
+
+    def image_path(self, frame: int) -> Path:
+        return self.path / "image_2" / f"{frame:06d}.png"
+
+    def scan_path(self, frame: int) -> Path:
+        return self.path / "velodyne" / f"{frame:06d}.bin"
+
+    def _load_calibration(self) -> Calibration:
+        return load_odometry_calibration(self.path / ODOMETRY_CALIB)
+
+    def timestamps(self) -> dict[int, float] | None:
+        p = self.path / "times.txt"
+        return _read_timestamp_lines(p, float) if p.exists() else None
+
+    def _poses_path(self) -> Path:
+        return self.path.parent.parent / "poses" / f"{self.path.name}.txt"
+
+
+def _read_timestamp_lines(path: Path, parse) -> dict[int, float]:
+    out = {}
+    for i, line in enumerate(path.read_text().splitlines()):
+        if line.strip():
+            try:
+                out[i] = parse(line)
+            except ValueError:
+                raise DataError(path, f"line {i + 1} is not a timestamp") from None
+    return out
+
+
+def _is_raw(p: Path) -> bool:
+    return (p / "image_02").is_dir() or (p / "velodyne_points").is_dir()
+
+
+def _is_odometry(p: Path) -> bool:
+    return (p / ODOMETRY_CALIB).is_file() and ((p / "velodyne").is_dir() or (p / "image_2").is_dir())
+
+
+def find_drives(root: str | Path) -> list[Drive]:
+    """Every raw drive (``root/<date>/<drive>``) and odometry sequence (``root/sequences/NN``) under root."""
+    root = Path(root)
+    out: list[Drive] = []
+    for date_dir in sorted(p for p in root.iterdir() if p.is_dir()):
+        if (date_dir / RAW_CAM_TO_CAM).exists():
+            out += [RawDrive(d) for d in sorted(date_dir.iterdir()) if d.is_dir() and _is_raw(d)]
+    seq_root = root / "sequences"
+    if seq_root.is_dir():
+        out += [OdometryDrive(d) for d in sorted(seq_root.iterdir()) if d.is_dir() and _is_odometry(d)]
+    return out
+
+
+def open_drive(path: str | Path) -> Drive:
+    """Open a KITTI raw drive folder, an odometry sequence folder, or a root holding exactly one of them."""
+    p = Path(path)
+    if not p.exists():
+        raise DataError(p, "drive folder not found")
+    if not p.is_dir():
+        raise DataError(p, "not a folder (expected a KITTI raw drive or odometry sequence)")
+    if _is_raw(p):
+        return RawDrive(p)
+    if _is_odometry(p):
+        return OdometryDrive(p)
+    found = find_drives(p)
+    if len(found) == 1:
+        return found[0]
+    if len(found) > 1:
+        raise DataError(p, f"holds {len(found)} drives; name one of them: "
+                           + ", ".join(str(d.path) for d in found[:5]))
+    raise DataError(p, "not a KITTI raw drive (image_02/, velodyne_points/) or odometry sequence "
+                       "(calib.txt, image_2/, velodyne/)")

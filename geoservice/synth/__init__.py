@@ -1,0 +1,1 @@
+"""Synthetic KITTI-format drives with exact ground truth (procedural street, ray cast)."""

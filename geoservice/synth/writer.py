@@ -1,0 +1,177 @@
+"""Write a synthetic drive in KITTI raw or KITTI odometry layout, with its exact ground truth."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from geoservice.calibration import ODOMETRY_CALIB, RAW_CAM_TO_CAM, RAW_IMU_TO_VELO, RAW_VELO_TO_CAM
+from geoservice.depth_png import write_depth_png
+from geoservice.drive import format_kitti_timestamp, format_poses
+from geoservice.errors import DataError
+from geoservice.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text, write_png
+from geoservice.oxts import format_oxts_record
+from geoservice.se3 import invert
+from geoservice.synth.render import lidar_directions, render_frame
+from geoservice.synth.rig import FRAME_PERIOD_S, kitti_like_rig, oxts_origin, oxts_record, trajectory_for
+from geoservice.synth.scene import build_street
+
+SYNTH_DATE = "2000_01_01"
+START_TIME_S = 946_728_000.0  # 2000-01-01 12:00:00 UTC
+FORMAT_VERSION = 1
+
+_STATE: dict = {}
+
+
+def _init_worker(street, rig, layout_paths) -> None:
+    _STATE.update(street=street, rig=rig, paths=layout_paths, lidar=lidar_directions())
+
+
+def _render_and_write(frame: int) -> np.ndarray:
+    street, rig, paths = _STATE["street"], _STATE["rig"], _STATE["paths"]
+    fd = render_frame(street, rig, frame, _STATE["lidar"])
+    name = f"{frame:0{paths['digits']}d}"
+    write_png(paths["image"] / f"{name}.png", fd.image)
+    atomic_write_bytes(paths["scan"] / f"{name}.bin", fd.scan.astype(np.float32).tobytes())
+    write_depth_png(paths["depth"] / f"{name}.png", fd.depth)
+    write_png(paths["instances"] / f"{name}.png", fd.instances)
+    return fd.T_world_imu
+
+
+def drive_path(out: str | Path, layout: str = "raw", drive_id: int = 1) -> Path:
+    """Where :func:`write_synthetic_drive` puts the drive folder."""
+    out = Path(out)
+    if layout == "raw":
+        return out / SYNTH_DATE / f"{SYNTH_DATE}_drive_{drive_id:04d}_sync"
+    return out / "sequences" / f"{drive_id:02d}"
+
+
+def write_synthetic_drive(out: str | Path, frames: int, seed: int, width: int = 1242, height: int = 375,
+                          lead_vehicles: int = 1, layout: str = "raw", drive_id: int = 1, workers: int | None = None,
+                          overwrite: bool = False, progress: Callable[[int], None] | None = None) -> Path:
+    """Render ``frames`` frames of a street for ``seed`` and write them as a KITTI drive under ``out``.
+
+    Returns the drive folder. The drive appears whole or not at all: it is written into a staging
+    folder beside it and moved into place at the end. Deterministic for a seed and size.
+    """
+    if frames < 1:
+        raise ValueError("frames must be at least 1")
+    if layout not in ("raw", "odometry"):
+        raise ValueError("layout must be 'raw' or 'odometry'")
+    if width < 32 or height < 32:
+        raise ValueError("image size must be at least 32 x 32")
+    out = Path(out)
+    final = drive_path(out, layout, drive_id)
+    if final.exists() and not overwrite:
+        raise DataError(final, "already exists (pass overwrite to replace it)")
+    rig = kitti_like_rig(width, height)
+    rng = np.random.default_rng(seed)
+    traj = trajectory_for(rig, phase=float(rng.uniform(0, 2 * np.pi)))
+    length = traj.speed * frames * FRAME_PERIOD_S
+    street = build_street(seed, -60.0, length + 450.0, traj, lead_vehicles)
+
+    out.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=".synth-", dir=out))
+    try:
+        if layout == "raw":
+            drive = stage / "drive"
+            paths = {"digits": 10, "image": drive / "image_02" / "data",
+                     "scan": drive / "velodyne_points" / "data",
+                     "depth": drive / "proj_depth" / "groundtruth" / "image_02",
+                     "instances": drive / "instances" / "image_02"}
+        else:
+            drive = stage / "drive"
+            paths = {"digits": 6, "image": drive / "image_2", "scan": drive / "velodyne",
+                     "depth": drive / "proj_depth" / "groundtruth" / "image_2",
+                     "instances": drive / "instances" / "image_2"}
+        for key in ("image", "scan", "depth", "instances"):
+            paths[key].mkdir(parents=True, exist_ok=True)
+
+        n_workers = max(1, min(workers or os.cpu_count() or 1, frames))
+        poses: list[np.ndarray] = []
+        if n_workers == 1:
+            _init_worker(street, rig, paths)
+            for f in range(frames):
+                poses.append(_render_and_write(f))
+                if progress:
+                    progress(1)
+        else:
+            with ProcessPoolExecutor(n_workers, initializer=_init_worker, initargs=(street, rig, paths)) as ex:
+                for T in ex.map(_render_and_write, range(frames)):
+                    poses.append(T)
+                    if progress:
+                        progress(1)
+        T_world_imu = np.stack(poses)
+        times = START_TIME_S + np.arange(frames) * FRAME_PERIOD_S
+        _write_metadata(drive, layout, rig, traj, T_world_imu, times, seed, frames, lead_vehicles, (width, height))
+        if layout == "raw":
+            cam, velo, imu = rig.raw_calibration_texts()
+            date_dir = final.parent
+            date_dir.mkdir(parents=True, exist_ok=True)
+            for name, text in ((RAW_CAM_TO_CAM, cam), (RAW_VELO_TO_CAM, velo), (RAW_IMU_TO_VELO, imu)):
+                atomic_write_text(date_dir / name, text)
+        else:
+            final.parent.mkdir(parents=True, exist_ok=True)
+            poses_dir = out / "poses"
+            poses_dir.mkdir(exist_ok=True)
+            atomic_write_text(poses_dir / f"{final.name}.txt", _cam0_poses_text(rig, T_world_imu))
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(drive, final)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    return final
+
+
+def _cam0_poses_text(rig, T_world_imu: np.ndarray) -> str:
+    """KITTI poses of the rectified cam0, relative to the first frame."""
+    T_imu_cam0 = invert(rig.T_rect0_velo @ rig.T_velo_imu)
+    T_w_cam0 = T_world_imu @ T_imu_cam0
+    return format_poses(invert(T_w_cam0[0]) @ T_w_cam0)
+
+
+def _write_metadata(drive: Path, layout: str, rig, traj, T_world_imu: np.ndarray, times: np.ndarray,
+                    seed: int, frames: int, lead_vehicles: int, size: tuple[int, int]) -> None:
+    stamps = "".join(format_kitti_timestamp(t) + "\n" for t in times)
+    if layout == "raw":
+        origin, scale = oxts_origin(traj)
+        oxts_dir = drive / "oxts" / "data"
+        oxts_dir.mkdir(parents=True, exist_ok=True)
+        for f, t in enumerate(times - START_TIME_S):
+            record = oxts_record(traj, float(t), origin, scale)
+            atomic_write_text(oxts_dir / f"{f:010d}.txt", format_oxts_record(record))
+        for sub in ("image_02", "oxts", "velodyne_points"):
+            atomic_write_text(drive / sub / "timestamps.txt", stamps)
+        half = FRAME_PERIOD_S / 2
+        atomic_write_text(drive / "velodyne_points" / "timestamps_start.txt",
+                          "".join(format_kitti_timestamp(t - half) + "\n" for t in times))
+        atomic_write_text(drive / "velodyne_points" / "timestamps_end.txt",
+                          "".join(format_kitti_timestamp(t + half) + "\n" for t in times))
+        atomic_write_text(drive / "poses.txt", _cam0_poses_text(rig, T_world_imu))
+    else:
+        atomic_write_text(drive / ODOMETRY_CALIB, rig.odometry_calibration_text())
+        atomic_write_text(drive / "times.txt", "".join(f"{t - times[0]:.6e}\n" for t in times))
+    T_imu_cam = invert(rig.T_cam2_imu)
+    atomic_write_json(drive / "synth.json", {
+        "format_version": FORMAT_VERSION, "generator": "lidartouch synth", "seed": seed, "frames": frames,
+        "image_size": list(size), "lead_vehicles": lead_vehicles, "lead_vehicle_ids": list(range(1, lead_vehicles + 1)),
+        "speed_m_s": traj.speed, "layout": layout,
+        "T_world_cam": [(T @ T_imu_cam).tolist() for T in T_world_imu],
+        "note": "T_world_cam: exact colour-camera poses (world = street frame). Depth PNGs: camera z, "
+                "0 = sky or beyond 200 m. Instance ids: 1..K lead vehicles, >= 101 parked cars.",
+    })
+
+
+def synthetic_ground_truth(drive: Path) -> dict:
+    """The ``synth.json`` of a synthetic drive, with ``T_world_cam`` as an (N, 4, 4) array."""
+    meta = json.loads((Path(drive) / "synth.json").read_text())
+    meta["T_world_cam"] = np.array(meta["T_world_cam"])
+    return meta
+
