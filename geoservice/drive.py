@@ -144,9 +144,9 @@ class Drive:
         """Frames with an image or a scan on disk, increasing."""
         return sorted(set(self.image_frames) | set(self.scan_frames))
 
-    def image(self, frame: int) -> np.ndarray:
-        """(H, W, 3) uint8 RGB rectified colour image."""
-        return read_image(self.image_path(frame))
+    def image(self, frame: int, grey: bool = False) -> np.ndarray:
+        """(H, W, 3) uint8 RGB rectified colour image, or its (H, W) grey version."""
+        return read_image(self.image_path(frame), grey)
 
     def scan(self, frame: int) -> Scan:
         return load_scan(self.scan_path(frame))

@@ -55,17 +55,18 @@ def write_png(path: str | Path, image: np.ndarray) -> None:
     atomic_write_bytes(path, encode_png(image))
 
 
-def decode_image(data: bytes, name: str = "<upload>") -> np.ndarray:
-    """(H, W, 3) uint8 RGB from encoded PNG/JPEG bytes; DataError naming ``name`` when undecodable."""
+def decode_image(data: bytes, name: str = "<upload>", grey: bool = False) -> np.ndarray:
+    """(H, W, 3) uint8 RGB (or (H, W) grey) from encoded PNG/JPEG bytes; DataError naming ``name``
+    when undecodable."""
     arr = np.frombuffer(data, dtype=np.uint8)
-    img = cv2.imdecode(arr, cv2.IMREAD_COLOR) if arr.size else None
+    img = cv2.imdecode(arr, cv2.IMREAD_GRAYSCALE if grey else cv2.IMREAD_COLOR) if arr.size else None
     if img is None:
         raise DataError(name, "not a decodable image (expected PNG or JPEG)")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return img if grey else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def read_image(path: str | Path) -> np.ndarray:
-    """(H, W, 3) uint8 RGB image from a file; DataError when missing or unreadable."""
+def read_image(path: str | Path, grey: bool = False) -> np.ndarray:
+    """(H, W, 3) uint8 RGB (or (H, W) grey) image from a file; DataError when missing or unreadable."""
     path = Path(path)
     try:
         data = path.read_bytes()
@@ -75,4 +76,4 @@ def read_image(path: str | Path) -> np.ndarray:
         raise DataError(path, f"cannot read image: {exc.strerror}") from None
     if not data:
         raise DataError(path, "image file is empty")
-    return decode_image(data, str(path))
+    return decode_image(data, str(path), grey)

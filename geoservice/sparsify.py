@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -22,6 +21,7 @@ from geoservice.drive import Drive, open_drive
 from geoservice.errors import DataError
 from geoservice.fileio import atomic_write_json
 from geoservice.lidar import motion_compensate, select_rings, sweep_motion
+from geoservice.parallel import run_tasks
 from geoservice.projection import sparse_depth
 from geoservice.types import SparseDepth
 
@@ -171,13 +171,8 @@ def run_sparsify(drive: Drive, out_dir: str | Path, params: SparsifyParams, work
             if progress:
                 progress(1)
 
-        if workers <= 1 or len(tasks) <= 1:
-            for t in tasks:
-                record(_process(t))
-        else:
-            with ProcessPoolExecutor(workers) as ex:
-                for entry in ex.map(_process, tasks, chunksize=4):
-                    record(entry)
+        for entry in run_tasks(_process, tasks, workers):
+            record(entry)
     wanted_frames = set(frames)
     atomic_write_json(out_dir / SUMMARY, [journal[f] for f in sorted(journal) if f in wanted_frames])
     return report

@@ -95,3 +95,53 @@ class SparseDepth:
     index: np.ndarray
     in_image: int = 0
     extra: dict = field(default_factory=dict)
+
+
+class PoseStatus:
+    """Status of a relative pose. ``ok`` and ``smoothed`` carry a usable transform."""
+
+    OK = "ok"
+    TOO_FEW_POINTS = "too_few_points"
+    RANSAC_FAILED = "ransac_failed"
+    REJECTED_BY_MEDIAN = "rejected_by_median"
+    SMOOTHED = "smoothed"
+    INPUT_ERROR = "input_error"
+
+    ALL = (OK, TOO_FEW_POINTS, RANSAC_FAILED, REJECTED_BY_MEDIAN, SMOOTHED, INPUT_ERROR)
+    USABLE = (OK, SMOOTHED)
+
+
+@dataclass(frozen=True)
+class RelativePose:
+    """The motion between a target and a source frame, with its provenance and quality.
+
+    T:            (4, 4) float64, maps points of the TARGET camera frame into the SOURCE camera frame
+                  (metres); None when no pose could be computed.
+    method:       "pnp" (raw RANSAC PnP), "filtered" (after translation-median rejection) or
+                  "smoothed" (GTSAM pose graph).
+    status:       one of :class:`PoseStatus`.
+    inliers, inlier_ratio, rmse_px, correspondences: RANSAC quality (PnP); carried along by filtering.
+    covariance:   (6, 6) marginal covariance in the GTSAM Pose3 tangent (rotation rad, translation m),
+                  right perturbation; None when not computed.
+    reason:       why a pose failed, in words.
+    """
+
+    target: int
+    source: int
+    T: np.ndarray | None
+    status: str
+    method: str = "pnp"
+    inliers: int = 0
+    inlier_ratio: float = 0.0
+    rmse_px: float = float("nan")
+    correspondences: int = 0
+    covariance: np.ndarray | None = None
+    reason: str = ""
+
+    @property
+    def usable(self) -> bool:
+        return self.T is not None and self.status in PoseStatus.USABLE
+
+    @property
+    def translation_norm(self) -> float:
+        return float("nan") if self.T is None else float(np.linalg.norm(self.T[:3, 3]))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import shutil
@@ -23,13 +24,22 @@ def run_cli(*args) -> subprocess.CompletedProcess:
 def test_console_script_help_lists_every_command():
     r = run_cli("--help")
     assert r.returncode == 0
-    for cmd in ("info", "sparsify", "synth", "demo"):
+    for cmd in ("info", "sparsify", "poses", "synth", "demo"):
         assert cmd in r.stdout
-    parser = build_parser()
-    sub = next(a for a in parser._actions if a.dest == "command")
-    for name, p in sub.choices.items():
-        assert p.description, name
-        assert p.format_help().count("--") >= 2
+
+    def leaves(parser, path):
+        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        if not subs:
+            yield path, parser
+        for sub in subs:
+            for name, p in sub.choices.items():
+                assert p.description, " ".join([*path, name])
+                yield from leaves(p, [*path, name])
+
+    found = dict((" ".join(path), p) for path, p in leaves(build_parser(), []))
+    assert {"poses build", "poses export", "poses eval", "sparsify", "demo"} <= set(found)
+    for name, p in found.items():
+        assert p.format_help().count("--") >= 2, name
 
 
 def test_info_json_on_the_real_drive(real_drive_path, capsys):

@@ -10,8 +10,11 @@ import numpy as np
 
 from api.cli.common import print_table, progress_bar
 from api.cli.info import drive_info
+from api.cli.poses import evaluate_cache, print_build_reports, print_evaluation
 from geoservice.depth_compare import compare_with_dense
 from geoservice.drive import open_drive
+from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
+from geoservice.posecache import PoseCache
 from geoservice.sparsify import SparsifyParams, frame_sparse_depth, run_sparsify
 from geoservice.synth.writer import drive_path, write_synthetic_drive
 
@@ -20,7 +23,8 @@ def add_parser(sub) -> None:
     p = sub.add_parser(
         "demo", help="run the whole pipeline on a synthetic drive it renders itself",
         description="Render a synthetic drive with lead vehicles, describe it, sparsify its LiDAR to 4 beams and "
-                    "check the sparse depth against the exact ground truth. Needs no data and no network.")
+                    "check the sparse depth against the exact ground truth, build the pose cache of the drive (SIFT + "
+                    "RANSAC PnP + GTSAM) and evaluate it against the exact poses. Needs no data and no network.")
     p.add_argument("--out", default="lidartouch-demo", help="working folder (default ./lidartouch-demo)")
     p.add_argument("--frames", type=int, default=30, help="frames of the synthetic drive (default 30)")
     p.add_argument("--seed", type=int, default=7, help="scene seed (default 7)")
@@ -74,4 +78,19 @@ def run(args: argparse.Namespace) -> int:
                  ["nearer than ground truth", totals["nearer"]],
                  ["median |error| (smooth)", f"{1000 * np.median(e):.2f} mm"]], ["check", "value"])
     print(f"({time.perf_counter() - t0:.1f} s)")
-    return 0 if totals["nearer"] == 0 else 1
+    ok = totals["nearer"] == 0
+
+    _step("4. pose cache: SIFT + RANSAC PnP on 4 beams, rejection, GTSAM smoothing (offsets -1, 1)")
+    pose_params = PoseBuildParams(beams=4, offsets=(-1, 1))
+    plan = plan_drive(drive, pose_params)
+    with PoseCache(out / "poses.sqlite", pose_params.to_dict(), overwrite=True) as cache, \
+            progress_bar(len(plan.requested), "poses", args.quiet) as advance:
+        reports = build_poses([plan], cache, pose_params, workers=2, progress=advance)
+    print_build_reports(reports)
+
+    _step("5. the poses against the exact ground truth")
+    with PoseCache(out / "poses.sqlite") as cache:
+        evaluation = evaluate_cache(cache, "gt")
+    print_evaluation(evaluation)
+    ok &= evaluation["methods"]["smoothed"]["usable"] == len(plan.requested)
+    return 0 if ok else 1

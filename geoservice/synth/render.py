@@ -44,7 +44,8 @@ def _shade(objects: list, o: np.ndarray, d: np.ndarray, t: np.ndarray, ids: np.n
     g = ids == 0
     if np.any(g):
         p = o[None, :] + t[g, None] * d[g]
-        colour[g] = shading.ground(p, fp[g] / np.maximum(np.abs(unit[g, 2]), 0.05), seed) * shading.lambert(
+        # geometric mean of the footprint across and along the view: keeps detail on the road
+        colour[g] = shading.ground(p, fp[g] / np.sqrt(np.maximum(np.abs(unit[g, 2]), 0.0025)), seed) * shading.lambert(
             np.array([[0.0, 0.0, 1.0]]))[0]
     order = np.argsort(ids, kind="stable")
     sorted_ids = ids[order]

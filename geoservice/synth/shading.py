@@ -70,6 +70,42 @@ def rect_coverage(a: np.ndarray, b: np.ndarray, a0: float, a1: float, b0: float,
     return box_coverage(np.minimum(da, db), footprint)
 
 
+def fade(feature_size_m: float, footprint: np.ndarray) -> np.ndarray:
+    """Weight of a detail of ``feature_size_m``: 1 when it spans 4+ pixels, 0 below 2 pixels."""
+    return np.clip(feature_size_m / (2.0 * footprint) - 1.0, 0.0, 1.0)
+
+
+def spots(x: np.ndarray, y: np.ndarray, cell_x: float, cell_y: float, seed: int, footprint: np.ndarray,
+          density: float = 0.5) -> np.ndarray:
+    """Signed blob field in [-1, 1]: elliptic spots of random size, sign and place, one per
+    (cell_x, cell_y) cell with probability ``density``; faded where they get smaller than the footprint."""
+    cx, cy = np.floor(x / cell_x), np.floor(y / cell_y)
+    scale = 0.12 + 0.2 * cell_random(cx, cy, seed)
+    px = (cx + 0.3 + 0.4 * cell_random(cx, cy, seed + 1)) * cell_x
+    py = (cy + 0.3 + 0.4 * cell_random(cx, cy, seed + 2)) * cell_y
+    rx, ry = scale * cell_x, scale * cell_y
+    d = np.hypot((x - px) / rx, (y - py) / ry)
+    minor = np.minimum(rx, ry)
+    inside = box_coverage((1.0 - d) * minor, footprint)
+    sign = np.where(cell_random(cx, cy, seed + 3) < 0.5, -1.0, 1.0)
+    present = cell_random(cx, cy, seed + 4) < density
+    return inside * sign * present * fade(2 * minor, footprint)
+
+
+def bricks(a: np.ndarray, z: np.ndarray, seed: int, footprint: np.ndarray, w: float = 0.42,
+           h: float = 0.16) -> np.ndarray:
+    """Multiplicative masonry pattern around 1: blocks with their own shade, lighter joints."""
+    row = np.floor(z / h)
+    a2 = a + 0.5 * w * (np.mod(row, 2))
+    col = np.floor(a2 / w)
+    shade = 0.78 + 0.44 * cell_random(col, row, seed)
+    la, lz = a2 - col * w, z - row * h
+    border = np.minimum(np.minimum(la, w - la), np.minimum(lz, h - lz))
+    joint = box_coverage(0.012 - border, footprint)
+    pattern = shade * (1 - joint) + 1.25 * joint
+    return 1.0 + (pattern - 1.0) * fade(h, footprint)
+
+
 def mix(c0: np.ndarray, c1: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Blend (M, 3) or (3,) colours with (M,) weights."""
     return c0 + (np.asarray(c1) - c0) * w[:, None]
@@ -85,8 +121,17 @@ def ground(p: np.ndarray, fp: np.ndarray, seed: int) -> np.ndarray:
     """Asphalt with lane markings, paved sidewalks, then dirt; p (M, 3) world points on z = 0."""
     x, y = p[:, 0], p[:, 1]
     ay = np.abs(y)
-    n = fbm(x, y, seed, 0.7, 7, fp)
-    asphalt = np.array([0.31, 0.31, 0.33])[None, :] * (1.0 + 0.45 * n[:, None])
+    n = fbm(x, y, seed, 0.7, 8, fp)
+    # stains and grit, long along the street so that they stay blobs when seen at a grazing angle
+    grit = spots(x, y, 0.9, 0.3, seed + 31, fp, 0.6) + 0.8 * spots(x, y, 2.4, 0.8, seed + 37, fp, 0.5)
+    asphalt = np.array([0.31, 0.31, 0.33])[None, :] * (1.0 + 0.5 * n + 0.4 * grit)[:, None]
+    # manhole covers: dark discs with a light rim
+    mx, my = np.floor(x / 13.0), np.floor(y / 3.5)
+    mcx = (mx + 0.2 + 0.6 * cell_random(mx, my, seed + 51)) * 13.0
+    mr = np.hypot(x - mcx, y - (my + 0.5) * 3.5)
+    has = cell_random(mx, my, seed + 52) < 0.6
+    asphalt = mix(asphalt, np.array([0.55, 0.55, 0.55]), box_coverage(0.38 - mr, fp) * has)
+    asphalt = mix(asphalt, np.array([0.12, 0.12, 0.13]), box_coverage(0.32 - mr, fp) * has)
     # repaired patches: darker rectangles on a 6 m lattice
     cx, cy = np.floor(x / 6.0), np.floor(y / 3.0)
     r = cell_random(cx, cy, seed + 11)
@@ -103,7 +148,7 @@ def ground(p: np.ndarray, fp: np.ndarray, seed: int) -> np.ndarray:
     lx, ly = x - sx * 0.5, y - sy * 0.5
     border = np.minimum(np.minimum(lx, 0.5 - lx), np.minimum(ly, 0.5 - ly))
     joint = 1.0 - 0.35 * box_coverage(0.02 - border, fp)
-    walk = np.array([0.62, 0.58, 0.52])[None, :] * (slab * joint * (1.0 + 0.15 * n))[:, None]
+    walk = np.array([0.62, 0.58, 0.52])[None, :] * (slab * joint * (1.0 + 0.2 * n + 0.25 * grit))[:, None]
     dirt = np.array([0.36, 0.40, 0.25])[None, :] * (1.0 + 0.4 * n[:, None])
     out = np.where((ay < ROAD_HALF_WIDTH)[:, None], road, np.where((ay < SIDEWALK_OUTER)[:, None], walk, dirt))
     curb = box_coverage(0.1 - np.abs(ay - ROAD_HALF_WIDTH), fp)
@@ -115,8 +160,15 @@ def facade(pl: np.ndarray, face: np.ndarray, fp: np.ndarray, seed: int, params: 
     base, win_w, win_h, pitch_a, floor_h = params
     a = np.where((face == 0) | (face == 3), pl[:, 1], pl[:, 0])
     z = pl[:, 2]
-    n = fbm(a, z, seed, 0.8, 6, fp)
-    wall = np.asarray(base)[None, :] * (1.0 + 0.25 * n[:, None])
+    n = fbm(a, z, seed, 0.8, 7, fp)
+    masonry = bricks(a, z, seed + 41, fp)
+    wall = np.asarray(base)[None, :] * ((1.0 + 0.3 * n) * masonry)[:, None]
+    # posters and shop signs at street level
+    pa, pz = np.floor(a / 2.3), np.floor(z / 1.1)
+    pr = cell_random(pa, pz, seed + 43)
+    poster = rect_coverage(a - pa * 2.3, z - pz * 1.1, 0.3, 0.3 + 1.4 * pr, 0.2, 0.9, fp) * (pr > 0.6) * (z < 3.0)
+    poster_col = np.stack([cell_random(pa, pz, seed + 44 + k) for k in range(3)], axis=1)
+    wall = mix(wall, poster_col * (0.8 + 0.4 * value_noise(a * 6, z * 6, seed + 47))[:, None], poster)
     ca, cz = np.floor(a / pitch_a), np.floor(z / floor_h)
     la, lz = a - ca * pitch_a, z - cz * floor_h
     a0 = (pitch_a - win_w) / 2
@@ -140,8 +192,9 @@ def car(pl: np.ndarray, face: np.ndarray, fp: np.ndarray, seed: int, params: tup
     """Vehicle body or cabin; pl local (x forward along the car, z from the box bottom)."""
     paint, part, half = params
     hx, hy, hz = half
-    n = fbm(pl[:, 0], pl[:, 2] + pl[:, 1], seed, 1.5, 5, fp)
-    out = np.asarray(paint)[None, :] * (1.0 + 0.12 * n[:, None])
+    n = fbm(pl[:, 0], pl[:, 2] + pl[:, 1], seed, 1.5, 6, fp)
+    dirt = spots(pl[:, 0] + pl[:, 1], pl[:, 2], 0.18, 0.18, seed + 5, fp, 0.35)
+    out = np.asarray(paint)[None, :] * (1.0 + 0.15 * n + 0.25 * dirt)[:, None]
     side = (face == 1) | (face == 4)
     rear = face == 0
     front = face == 3

@@ -7,7 +7,6 @@ import os
 import shutil
 import tempfile
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +17,7 @@ from geoservice.drive import format_kitti_timestamp, format_poses
 from geoservice.errors import DataError
 from geoservice.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text, write_png
 from geoservice.oxts import format_oxts_record
+from geoservice.parallel import run_tasks
 from geoservice.se3 import invert
 from geoservice.synth.render import lidar_directions, render_frame
 from geoservice.synth.rig import FRAME_PERIOD_S, kitti_like_rig, oxts_origin, oxts_record, trajectory_for
@@ -27,16 +27,14 @@ SYNTH_DATE = "2000_01_01"
 START_TIME_S = 946_728_000.0  # 2000-01-01 12:00:00 UTC
 FORMAT_VERSION = 1
 
-_STATE: dict = {}
+_LIDAR_DIRS: list[np.ndarray] = []
 
 
-def _init_worker(street, rig, layout_paths) -> None:
-    _STATE.update(street=street, rig=rig, paths=layout_paths, lidar=lidar_directions())
-
-
-def _render_and_write(frame: int) -> np.ndarray:
-    street, rig, paths = _STATE["street"], _STATE["rig"], _STATE["paths"]
-    fd = render_frame(street, rig, frame, _STATE["lidar"])
+def _render_and_write(task: tuple) -> np.ndarray:
+    frame, street, rig, paths = task
+    if not _LIDAR_DIRS:
+        _LIDAR_DIRS.append(lidar_directions())
+    fd = render_frame(street, rig, frame, _LIDAR_DIRS[0])
     name = f"{frame:0{paths['digits']}d}"
     write_png(paths["image"] / f"{name}.png", fd.image)
     atomic_write_bytes(paths["scan"] / f"{name}.bin", fd.scan.astype(np.float32).tobytes())
@@ -94,20 +92,12 @@ def write_synthetic_drive(out: str | Path, frames: int, seed: int, width: int = 
         for key in ("image", "scan", "depth", "instances"):
             paths[key].mkdir(parents=True, exist_ok=True)
 
-        n_workers = max(1, min(workers or os.cpu_count() or 1, frames))
         poses: list[np.ndarray] = []
-        if n_workers == 1:
-            _init_worker(street, rig, paths)
-            for f in range(frames):
-                poses.append(_render_and_write(f))
-                if progress:
-                    progress(1)
-        else:
-            with ProcessPoolExecutor(n_workers, initializer=_init_worker, initargs=(street, rig, paths)) as ex:
-                for T in ex.map(_render_and_write, range(frames)):
-                    poses.append(T)
-                    if progress:
-                        progress(1)
+        tasks = [(f, street, rig, paths) for f in range(frames)]
+        for T in run_tasks(_render_and_write, tasks, workers or os.cpu_count() or 1):
+            poses.append(T)
+            if progress:
+                progress(1)
         T_world_imu = np.stack(poses)
         times = START_TIME_S + np.arange(frames) * FRAME_PERIOD_S
         _write_metadata(drive, layout, rig, traj, T_world_imu, times, seed, frames, lead_vehicles, (width, height))

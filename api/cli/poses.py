@@ -1,0 +1,285 @@
+"""``lidartouch poses build | export | eval``: the batch pose cache."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from api.cli.common import CommandError, parse_int_list, print_json, print_table, progress_bar
+from geoservice.drive import Drive, open_drive, read_poses_file
+from geoservice.errors import DataError
+from geoservice.fileio import atomic_write_text
+from geoservice.posebuild import DriveReport, PoseBuildParams, build_poses, plan_drive
+from geoservice.posecache import METHODS, PoseCache
+from geoservice.se3 import invert
+from geoservice.splits import read_split
+from geoservice.trajectory import (
+    chain_trajectory,
+    format_kitti_trajectory,
+    format_tum_trajectory,
+    pair_errors,
+    summarize,
+)
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("poses", help="build, export and evaluate a pose cache (SIFT + RANSAC PnP + GTSAM)",
+                       description="Metric relative poses between frames: SIFT once per frame, matches with "
+                                   "Lowe's ratio, 3D-2D correspondences from the target's N-beam LiDAR, RANSAC PnP, "
+                                   "translation-median rejection, GTSAM smoothing, all kept in an SQLite cache.")
+    psub = p.add_subparsers(dest="poses_command", metavar="ACTION", required=True)
+
+    b = psub.add_parser("build", help="compute the poses of drives into a cache (resumable)",
+                        description="Compute the relative pose T (target camera -> source camera) of every pair "
+                                    "(t, t + offset) whose frames exist, for one or more drives or for the frames "
+                                    "of a split file. A killed build continues where it stopped when run again; "
+                                    "a cache built with other settings is refused.")
+    src = b.add_mutually_exclusive_group(required=True)
+    src.add_argument("--drive", action="append", help="a drive folder (repeat for several)")
+    src.add_argument("--kitti-root", help="KITTI raw root holding date/drive folders (with --split)")
+    b.add_argument("--split", help="split file (Eigen 'date/drive/image_02/data/N.png' lines): its frames are "
+                                   "the targets")
+    b.add_argument("--cache", required=True, help="SQLite pose cache file (created if missing)")
+    b.add_argument("--offsets", default="-1,1", help="source offsets of the requested pairs (default -1,1)")
+    b.add_argument("--graph-offsets", default="", help="extra offsets computed for the pose graph only, e.g. -2,2")
+    b.add_argument("--beams", type=int, default=4, help="LiDAR beams kept for the 3D points (default 4)")
+    b.add_argument("--smooth", choices=["gtsam", "none"], default="gtsam", help="pose-graph smoothing (default gtsam)")
+    b.add_argument("--oxts-priors", action="store_true",
+                   help="add OXTS GPS position and roll/pitch priors to the graph")
+    b.add_argument("--features", type=int, default=PoseBuildParams().features.n_features,
+                   help="SIFT keypoints kept per frame, strongest first (0 = all; default %(default)s)")
+    b.add_argument("--ratio", type=float, default=0.8, help="Lowe's ratio (default 0.8)")
+    b.add_argument("--no-mutual", action="store_true", help="skip the mutual nearest-neighbour check")
+    b.add_argument("--window", type=int, default=PoseBuildParams().match.window,
+                   help="radius (px) searched around a keypoint for a LiDAR return (default %(default)s)")
+    b.add_argument("--ransac-iterations", type=int, default=100, help="RANSAC iterations (default 100)")
+    b.add_argument("--ransac-threshold", type=float, default=2.0, help="RANSAC reprojection threshold px (default 2)")
+    b.add_argument("--solver", choices=["epnp", "p3p", "ap3p", "sqpnp", "iterative"], default="epnp",
+                   help="minimal solver inside RANSAC (default epnp)")
+    b.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (default: all CPUs)")
+    b.add_argument("--executor", choices=["local", "ray"], default="local", help="local process pool or Ray")
+    b.add_argument("--ray-address", help="address of a running Ray cluster (default: start Ray locally)")
+    b.add_argument("--chunk-size", type=int, help="target frames per work unit (default: one unit per worker, "
+                                                   "at most 64); a killed build redoes the units in flight")
+    b.add_argument("--rebuild", action="store_true", help="empty a cache built with other settings and rebuild")
+    b.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    b.set_defaults(func=run_build)
+
+    e = psub.add_parser("export", help="write the poses of a cache as JSON, KITTI or TUM",
+                        description="JSON: a list of {drive, target, source, T (4x4 row-major, target camera -> "
+                                    "source camera, metres), status, method, inliers}. kitti / tum: the chained "
+                                    "trajectory of the colour camera, relative to its first frame.")
+    e.add_argument("--cache", required=True)
+    e.add_argument("--format", choices=["json", "kitti", "tum"], default="json")
+    e.add_argument("--method", choices=list(METHODS), default="smoothed",
+                   help="raw PnP, after rejection, or smoothed (default smoothed)")
+    e.add_argument("--drive", help="drive name (needed for kitti/tum when the cache holds several)")
+    e.add_argument("--out", help="output file (default: standard output)")
+    e.set_defaults(func=run_export)
+
+    v = psub.add_parser("eval", help="errors of the cached poses against reference poses",
+                        description="Per pair: translation error, rotation error and magnitude ratio against the "
+                                    "reference; a table of median / p90 / max and the count above 0.5 m for raw PnP, "
+                                    "filtered and smoothed poses.")
+    v.add_argument("--cache", required=True)
+    v.add_argument("--reference", default="auto",
+                   help="oxts, gt (the drive's ground-truth poses), a KITTI poses FILE.txt (cam0 poses of the "
+                        "cache's one drive), or auto: gt when present, else oxts (default)")
+    v.add_argument("--json", action="store_true", help="print JSON (summary and per-pair errors)")
+    v.set_defaults(func=run_eval)
+
+
+# --- build -----------------------------------------------------------------------------------------
+
+def _params(args) -> PoseBuildParams:
+    from dataclasses import replace
+    base = PoseBuildParams()
+    offsets = tuple(parse_int_list(args.offsets))
+    graph = tuple(parse_int_list(args.graph_offsets)) if args.graph_offsets else ()
+    if not offsets or 0 in offsets or 0 in graph:
+        raise CommandError("--offsets must be non-zero integers, e.g. -1,1")
+    if args.beams <= 0:
+        raise CommandError("--beams must be positive")
+    return replace(base, beams=args.beams, offsets=offsets, graph_offsets=graph,
+                   smooth=None if args.smooth == "none" else "gtsam", oxts_priors=args.oxts_priors,
+                   features=replace(base.features, n_features=args.features),
+                   match=replace(base.match, ratio=args.ratio, mutual=not args.no_mutual, window=args.window),
+                   pnp=replace(base.pnp, iterations=args.ransac_iterations,
+                               reprojection_error=args.ransac_threshold, solver=args.solver))
+
+
+def _plans(args, params: PoseBuildParams):
+    if args.drive:
+        if args.split:
+            raise CommandError("--split goes with --kitti-root, not --drive")
+        return [plan_drive(open_drive(d), params) for d in args.drive]
+    if not args.split:
+        raise CommandError("--kitti-root needs --split")
+    root = Path(args.kitti_root)
+    split = read_split(args.split)
+    plans, missing = [], []
+    for rel, frames in split.items():
+        path = root / rel
+        if not path.is_dir():
+            missing.append(rel)
+            continue
+        plans.append(plan_drive(open_drive(path), params, frames))
+    if missing:
+        print(f"lidartouch poses build: warning: {len(missing)} drives of the split are not under {root} "
+              f"(first: {missing[0]})", file=sys.stderr)
+    if not plans:
+        raise DataError(root, f"none of the {len(split)} drives of {args.split} is here")
+    return plans
+
+
+def run_build(args: argparse.Namespace) -> int:
+    params = _params(args)
+    plans = _plans(args, params)
+    cache = PoseCache(args.cache, params.to_dict(), overwrite=args.rebuild)
+    total = sum(len(p.requested) for p in plans)
+    with progress_bar(total, "poses", args.quiet) as advance:
+        reports = build_poses(plans, cache, params, workers=args.workers, executor=args.executor,
+                              ray_address=args.ray_address, progress=advance, chunk_size=args.chunk_size)
+    cache.close()
+    print_build_reports(reports)
+    return 0
+
+
+def print_build_reports(reports: list[DriveReport]) -> None:
+    """The summary table of a build on standard output; failed pairs with their reasons on standard error."""
+    rows = [[r.drive, r.pairs, r.ok, r.failed, r.rejected, r.filled, f"{r.median_t:.3f}", f"{r.seconds:.1f}"]
+            for r in reports]
+    print_table(rows, ["drive", "pairs", "ok", "failed", "rejected", "filled by smoothing", "median |t| m", "time s"])
+    for r in reports:
+        for f in r.failures[:10]:
+            print(f"lidartouch poses build: {r.drive} pair {f}", file=sys.stderr)
+        if len(r.failures) > 10:
+            print(f"lidartouch poses build: {r.drive}: {len(r.failures) - 10} more failed pairs", file=sys.stderr)
+
+
+# --- export ------------------------------------------------------------------------------------------
+
+def _one_drive(cache: PoseCache, name: str | None) -> str:
+    names = [d["drive"] for d in cache.drives()]
+    if name is not None:
+        if name not in names:
+            raise DataError(cache.path, f"holds no drive {name!r} (drives: {', '.join(names) or 'none'})")
+        return name
+    if len(names) != 1:
+        raise CommandError(f"the cache holds {len(names)} drives; choose one with --drive ({', '.join(names[:5])})")
+    return names[0]
+
+
+def _trajectory(cache: PoseCache, drive: str, method: str) -> dict[int, np.ndarray]:
+    if method == "smoothed":
+        traj = cache.trajectory(drive)
+        if not traj:
+            raise DataError(cache.path, f"{drive} has no smoothed trajectory (built with --smooth none?)")
+        first = invert(traj[min(traj)])
+        return {f: first @ T for f, T in traj.items()}
+    poses = [p for _, p in cache.poses(drive, method, requested_only=False) if abs(p.source - p.target) == 1]
+    frames = sorted({f for p in poses for f in (p.target, p.source)})
+    traj, guessed = chain_trajectory(poses, frames)
+    if guessed:
+        print(f"lidartouch poses export: warning: {len(guessed)} frames have no usable {method} pose to their "
+              f"neighbour; constant velocity used (first: frame {guessed[0]})", file=sys.stderr)
+    return traj
+
+
+def run_export(args: argparse.Namespace) -> int:
+    cache = PoseCache(args.cache)
+    if args.format == "json":
+        rows = [{"drive": d, "target": p.target, "source": p.source,
+                 "T": None if p.T is None else p.T.tolist(), "status": p.status, "method": p.method,
+                 "inliers": p.inliers} for d, p in cache.poses(args.drive, args.method)]
+        text = json.dumps(rows, indent=1) + "\n"
+    else:
+        drive = _one_drive(cache, args.drive)
+        traj = _trajectory(cache, drive, args.method)
+        if args.format == "kitti":
+            text = format_kitti_trajectory(traj)
+        else:
+            path = next(d["path"] for d in cache.drives() if d["drive"] == drive)
+            try:
+                stamps = open_drive(path).timestamps()
+            except DataError:
+                stamps = None
+            text = format_tum_trajectory(traj, stamps)
+    if args.out:
+        atomic_write_text(args.out, text)
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
+# --- eval --------------------------------------------------------------------------------------------
+
+def _reference(drive: Drive, how: str) -> tuple[dict[int, np.ndarray], str]:
+    if how == "auto":
+        ref = drive.reference_poses()
+        if ref is None:
+            raise DataError(drive.path, "has neither ground-truth poses nor OXTS to compare with")
+        return ref
+    if how == "gt":
+        gt = drive.ground_truth_poses()
+        if gt is None:
+            raise DataError(drive.path, "has no ground-truth poses file")
+        return gt, "ground truth"
+    if how == "oxts":
+        ox = drive.oxts()
+        if ox is None or drive.calibration.T_cam_imu is None:
+            raise DataError(drive.path, "has no OXTS records (or no IMU calibration)")
+        return ox.camera_poses(drive.calibration.T_cam_imu), "oxts"
+    T_w_cam0 = read_poses_file(how)
+    T_cam0_cam = invert(drive.calibration.T_cam_cam0)
+    return {i: T @ T_cam0_cam for i, T in enumerate(T_w_cam0)}, Path(how).name
+
+
+def evaluate_cache(cache: PoseCache, how: str = "auto") -> dict:
+    """Errors of every method of the cache against the reference ``how`` (see ``poses eval --help``):
+    {"reference", "methods": {method: summary}, "pairs": {method: [per-pair errors]}}."""
+    drives = cache.drives()
+    if not drives:
+        raise DataError(cache.path, "holds no drive")
+    if how not in ("auto", "gt", "oxts") and len(drives) != 1:
+        raise CommandError("a reference poses file needs a cache with one drive")
+    reference, kinds = {}, set()
+    for d in drives:
+        reference[d["drive"]], kind = _reference(open_drive(d["path"]), how)
+        kinds.add(kind)
+    out = {"reference": "/".join(sorted(kinds)), "methods": {}, "pairs": {}}
+    for method in METHODS:
+        errors, missing = pair_errors(cache.poses(None, method), reference)
+        out["methods"][method] = summarize(errors, missing)
+        out["pairs"][method] = [vars(e) for e in errors]
+    return out
+
+
+def print_evaluation(out: dict) -> None:
+    """The table of :func:`evaluate_cache`: one row per method."""
+    rows = []
+    for method, s in out["methods"].items():
+        if not s.get("usable"):
+            rows.append([method, f"0/{s['pairs']}"] + ["-"] * 7)
+            continue
+        rows.append([method, f"{s['usable']}/{s['pairs']}", f"{s['t_median_m']:.3f}", f"{s['t_p90_m']:.3f}",
+                     f"{s['t_max_m']:.3f}", s["t_above_0.5m"], f"{s['r_median_deg']:.3f}", f"{s['r_p90_deg']:.3f}",
+                     f"{s['ratio_median']:.3f}"])
+    print(f"reference: {out['reference']}")
+    print_table(rows, ["method", "usable", "t med m", "t p90 m", "t max m", "> 0.5 m", "rot med deg", "rot p90 deg",
+                       "|t| ratio"])
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    with PoseCache(args.cache) as cache:
+        out = evaluate_cache(cache, args.reference)
+    if args.json:
+        print_json(out)
+    else:
+        print_evaluation(out)
+    return 0

@@ -1,0 +1,154 @@
+"""GTSAM pose-graph smoothing of the relative poses of a drive.
+
+One Pose3 variable per frame (the colour camera, T_world_cam), one BetweenFactorPose3 per usable
+relative pose, weighted by its PnP covariance and wrapped in a Huber loss; optional OXTS priors
+(GPS position and roll/pitch, yaw left free); Levenberg-Marquardt. The graph yields a pose for every
+pair of frames in it, including pairs whose PnP failed or was rejected, with a marginal covariance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from geoservice.se3 import invert
+from geoservice.types import RelativePose
+
+
+@dataclass(frozen=True)
+class SmoothingParams:
+    """cov_scale: PnP covariances come from reprojection residuals only (not depth errors), so they
+    are inflated by this factor; sigma_floor_*: lower bounds of a factor's standard deviations;
+    huber_k: Huber threshold in standard deviations; gap_sigma_*: the weak constant-velocity link
+    that keeps consecutive frames without a usable pose connected; oxts_sigma_*: OXTS priors."""
+
+    cov_scale: float = 4.0
+    sigma_floor_rot: float = 2e-4
+    sigma_floor_trans: float = 5e-3
+    fallback_sigma_rot: float = 5e-3
+    fallback_sigma_trans: float = 0.05
+    huber_k: float = 1.345
+    gap_sigma_rot: float = 0.05
+    gap_sigma_trans: float = 0.5
+    oxts_sigma_pos: float = 0.05
+    oxts_sigma_rp: float = float(np.radians(0.1))
+    oxts_sigma_yaw: float = float(np.radians(20.0))
+    max_iterations: int = 100
+
+
+@dataclass(frozen=True)
+class SmoothingResult:
+    """poses: T_world_cam per frame; pairs: (target, source) -> (T target->source, (6, 6) covariance
+    or None); gap_links: consecutive frames that had no usable pose and were tied by the weak link."""
+
+    poses: dict[int, np.ndarray]
+    pairs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray | None]]
+    gap_links: list[tuple[int, int]]
+    error_before: float
+    error_after: float
+
+
+def _key(frame: int) -> int:
+    return gtsam.symbol("x", int(frame))
+
+
+def _noise(cov: np.ndarray | None, p: SmoothingParams):
+    floor = np.diag([p.sigma_floor_rot ** 2] * 3 + [p.sigma_floor_trans ** 2] * 3)
+    if cov is None:
+        base = gtsam.noiseModel.Diagonal.Sigmas(np.array([p.fallback_sigma_rot] * 3 + [p.fallback_sigma_trans] * 3))
+    else:
+        base = gtsam.noiseModel.Gaussian.Covariance(p.cov_scale * cov + floor)
+    return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(p.huber_k), base)
+
+
+def _forward_motion(meas: dict[tuple[int, int], np.ndarray], a: int, b: int) -> np.ndarray | None:
+    """X_a^-1 X_b (frame b in frame a) from a measured pair between a and b, either direction."""
+    if (a, b) in meas:
+        return invert(meas[(a, b)])  # T_b_a maps a into b
+    if (b, a) in meas:
+        return meas[(b, a)]          # T_a_b maps b into a
+    return None
+
+
+def smooth(frames: list[int], measurements: list[RelativePose], wanted: list[tuple[int, int]],
+           priors: dict[int, np.ndarray] | None = None, params: SmoothingParams = SmoothingParams(),
+           covariances: bool = True) -> SmoothingResult:
+    """Optimise the trajectory of ``frames`` from the usable ``measurements``; poses and marginal
+    covariances for the ``wanted`` (target, source) pairs. ``priors``: T_world_cam per frame from
+    OXTS (world = OXTS local frame); without them the first frame is the world origin."""
+    frames = sorted(set(int(f) for f in frames))
+    meas = {(m.target, m.source): m.T for m in measurements if m.usable and m.T is not None}
+    covs = {(m.target, m.source): m.covariance for m in measurements if m.usable and m.T is not None}
+
+    # initial values: OXTS, or the chain of consecutive measurements (constant velocity over gaps)
+    initial = gtsam.Values()
+    chain: dict[int, np.ndarray] = {}
+    gaps: list[tuple[int, int]] = []
+    step_of: dict[tuple[int, int], np.ndarray] = {}
+    last_step = np.eye(4)
+    for i, f in enumerate(frames):
+        if i == 0:
+            chain[f] = np.eye(4)
+            continue
+        prev = frames[i - 1]
+        step = _forward_motion(meas, prev, f)
+        if step is None:
+            gaps.append((prev, f))
+            step = last_step
+        else:
+            step_of[(prev, f)] = step
+            last_step = step
+        chain[f] = chain[prev] @ step
+    start = priors if priors is not None else chain
+    for f in frames:
+        initial.insert(_key(f), gtsam.Pose3(start[f] if f in start else chain[f]))
+
+    graph = gtsam.NonlinearFactorGraph()
+    for (t, s), T in meas.items():
+        if t in chain and s in chain:
+            graph.add(gtsam.BetweenFactorPose3(_key(s), _key(t), gtsam.Pose3(T), _noise(covs[(t, s)], params)))
+    # weak links over gaps: the forward motion of the nearest consecutive pair that has one
+    measured = sorted(step_of)
+    gap_noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([params.gap_sigma_rot] * 3 + [params.gap_sigma_trans] * 3))
+    for a, b in gaps:
+        if measured:
+            nearest = min(measured, key=lambda ab: abs(ab[0] - a))
+            step = step_of[nearest]
+        else:
+            step = np.eye(4)
+        graph.add(gtsam.BetweenFactorPose3(_key(a), _key(b), gtsam.Pose3(step), gap_noise))
+    if priors is not None:
+        # camera axes: x right (pitch), y down (~yaw, left free), z forward (roll)
+        sig = np.array([params.oxts_sigma_rp, params.oxts_sigma_yaw, params.oxts_sigma_rp]
+                       + [params.oxts_sigma_pos] * 3)
+        prior_noise = gtsam.noiseModel.Diagonal.Sigmas(sig)
+        for f in frames:
+            if f in priors:
+                graph.add(gtsam.PriorFactorPose3(_key(f), gtsam.Pose3(priors[f]), prior_noise))
+    else:
+        graph.add(gtsam.PriorFactorPose3(_key(frames[0]), gtsam.Pose3(np.eye(4)),
+                                         gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+
+    lm_params = gtsam.LevenbergMarquardtParams()
+    lm_params.setMaxIterations(params.max_iterations)
+    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, initial, lm_params)
+    result = optimizer.optimize()
+    poses = {f: result.atPose3(_key(f)).matrix() for f in frames}
+
+    marginals = gtsam.Marginals(graph, result) if covariances else None
+    pairs = {}
+    for t, s in wanted:
+        if t not in poses or s not in poses:
+            continue
+        T_rel = invert(poses[s]) @ poses[t]
+        cov = None
+        if marginals is not None:
+            keys = gtsam.KeyVector([_key(s), _key(t)])
+            joint = marginals.jointMarginalCovariance(keys).fullMatrix()
+            J = np.hstack([-gtsam.Pose3(invert(T_rel)).AdjointMap(), np.eye(6)])
+            cov = J @ joint @ J.T
+        pairs[(t, s)] = (T_rel, cov)
+    return SmoothingResult(poses=poses, pairs=pairs, gap_links=gaps, error_before=float(graph.error(initial)),
+                           error_after=float(graph.error(result)))

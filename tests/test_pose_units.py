@@ -1,0 +1,207 @@
+"""Pose-engine units with exact answers: PnP, rejection, smoothing, trajectories, splits."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from geoservice.errors import DataError
+from geoservice.matching import lidar_depth_at, match_descriptors
+from geoservice.pnp import PnPParams, solve_pnp
+from geoservice.projection import project
+from geoservice.rejection import RejectionParams, reject_by_translation_median
+from geoservice.se3 import invert, make_T, relative, rotation_error_deg, rpy_to_R, transform_points
+from geoservice.smoothing import smooth
+from geoservice.splits import read_split
+from geoservice.trajectory import chain_trajectory, format_kitti_trajectory, format_tum_trajectory
+from geoservice.types import PoseStatus, RelativePose
+
+K = np.array([[721.5, 0.0, 609.6], [0.0, 721.5, 172.9], [0.0, 0.0, 1.0]])
+
+
+def _motion(step: float = 1.0, yaw_deg: float = 1.0) -> np.ndarray:
+    """Target camera -> source camera for a forward motion of ``step`` m with a small yaw."""
+    T_s_t_inv = make_T(rpy_to_R(0.0, np.radians(yaw_deg), 0.0), np.array([0.05, 0.0, step]))
+    return invert(T_s_t_inv)
+
+
+def _scene(rng, n: int = 400) -> np.ndarray:
+    return np.column_stack([rng.uniform(-10, 10, n), rng.uniform(-2, 1.5, n), rng.uniform(4, 40, n)])
+
+
+def test_pnp_recovers_exact_pose_with_outliers() -> None:
+    rng = np.random.default_rng(0)
+    X = _scene(rng)
+    T = _motion()
+    uv, z = project(K, transform_points(T, X))
+    assert np.all(z > 0)
+    uv = uv.copy()
+    bad = rng.choice(len(uv), 80, replace=False)
+    uv[bad] += rng.uniform(20, 60, (80, 2))
+    pose = solve_pnp(X, uv, K, PnPParams(), target=3, source=4)
+    assert pose.status == PoseStatus.OK and pose.usable
+    assert np.abs(pose.T - T).max() < 1e-6
+    assert pose.inliers == 320 and pose.inlier_ratio == pytest.approx(0.8)
+    assert pose.rmse_px < 1e-4
+    assert pose.covariance is not None and pose.covariance.shape == (6, 6)
+    assert np.all(np.linalg.eigvalsh(pose.covariance) > 0)
+
+
+def test_pnp_covariance_grows_with_pixel_noise() -> None:
+    rng = np.random.default_rng(1)
+    X = _scene(rng)
+    T = _motion()
+    uv, _ = project(K, transform_points(T, X))
+    traces = []
+    for sigma in (0.2, 1.0):
+        pose = solve_pnp(X, uv + rng.normal(0, sigma, uv.shape), K)
+        traces.append(np.trace(pose.covariance[3:, 3:]))
+        assert rotation_error_deg(pose.T, T) < 0.1
+    assert traces[1] > 10 * traces[0]
+
+
+def test_pnp_too_few_points_and_ransac_failure_have_reasons() -> None:
+    rng = np.random.default_rng(2)
+    few = solve_pnp(_scene(rng, 3), rng.uniform(0, 300, (3, 2)), K)
+    assert few.status == PoseStatus.TOO_FEW_POINTS and few.T is None and "3 correspondences" in few.reason
+    noise = solve_pnp(_scene(rng, 200), rng.uniform(0, 1200, (200, 2)), K)
+    assert noise.status == PoseStatus.RANSAC_FAILED and not noise.usable and "inliers" in noise.reason
+
+
+def test_lidar_depth_at_takes_nearest_return_in_window_and_keeps_subpixel_keypoints() -> None:
+    depth = np.zeros((20, 20))
+    depth[10, 12] = 7.0
+    depth[10, 13] = 7.1
+    d = lidar_depth_at(np.array([[10.4, 10.3], [2.0, 2.0]]), depth, window=2)
+    assert d[0] == pytest.approx(7.0)
+    assert d[1] == 0
+
+
+def test_ratio_and_mutual_matching() -> None:
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(50, 128)).astype(np.float32)
+    perm = rng.permutation(50)
+    b = a[perm] + rng.normal(0, 0.01, (50, 128)).astype(np.float32)
+    m = match_descriptors(a, b, ratio=0.8, mutual=True)
+    ia, ib = m[:, 0], m[:, 1]
+    assert len(ia) == 50
+    assert np.array_equal(perm[ib], ia)
+    # a duplicate descriptor makes the ratio test ambiguous: dropped
+    b2 = np.vstack([b, b[:1]])
+    m2 = match_descriptors(a, b2, ratio=0.8, mutual=True)
+    assert perm[0] not in set(m2[:, 0].tolist()) and len(m2) == 49
+
+
+def _pose(t: int, s: int, T: np.ndarray | None, status: str = PoseStatus.OK) -> RelativePose:
+    return RelativePose(t, s, T, status, inliers=100, inlier_ratio=0.5, rmse_px=0.5, correspondences=200)
+
+
+def test_rejection_drops_poses_far_from_the_median_only() -> None:
+    poses = [_pose(i, i + 1, _motion(1.0)) for i in range(10)]
+    poses[4] = _pose(4, 5, _motion(90.0))        # the "90 m" failure of the official recipe
+    poses[6] = _pose(6, 7, _motion(1.2))          # 20 % off: inside the 30 % band
+    poses[7] = _pose(7, 8, None, PoseStatus.RANSAC_FAILED)
+    out = reject_by_translation_median(poses, RejectionParams(band_rel=0.3, band_abs=0.1, window=0))
+    assert all(p.method == "filtered" for p in out)
+    assert [p.status for p in out].count(PoseStatus.REJECTED_BY_MEDIAN) == 1
+    assert out[4].status == PoseStatus.REJECTED_BY_MEDIAN and "median" in out[4].reason
+    assert out[6].status == PoseStatus.OK and out[7].status == PoseStatus.RANSAC_FAILED
+
+
+def test_rejection_window_follows_a_drive_that_slows_down() -> None:
+    steps = [1.0] * 15 + [0.3] * 15
+    poses = [_pose(i, i + 1, _motion(s)) for i, s in enumerate(steps)]
+    whole = reject_by_translation_median(poses, RejectionParams(window=0))
+    local = reject_by_translation_median(poses, RejectionParams(window=7))
+    # one median for the whole drive (0.65 m) lies between the two speeds: everything is rejected
+    assert sum(p.status == PoseStatus.REJECTED_BY_MEDIAN for p in whole) == 30
+    assert sum(p.status == PoseStatus.REJECTED_BY_MEDIAN for p in local) == 0
+
+
+def _trajectory(n: int) -> dict[int, np.ndarray]:
+    """T_world_cam of a camera driving 1 m per frame along z with a slow turn."""
+    return {i: make_T(rpy_to_R(0.0, np.radians(0.5 * i), 0.0), np.array([0.02 * i * i, 0.0, 1.0 * i]))
+            for i in range(n)}
+
+
+def test_smoothing_fills_failed_pairs_and_averages_noise() -> None:
+    rng = np.random.default_rng(4)
+    world = _trajectory(12)
+    frames = list(world)
+    wanted = [(t, t + o) for t in frames for o in (-1, 1) if t + o in world]
+    meas = []
+    for t, s in wanted + [(t, t + 2) for t in frames if t + 2 in world]:
+        T = relative(world[t], world[s])
+        if (t, s) in {(5, 6), (6, 5)}:
+            meas.append(_pose(t, s, None, PoseStatus.RANSAC_FAILED))
+            continue
+        noisy = make_T(rpy_to_R(*rng.normal(0, 2e-4, 3)) @ T[:3, :3], T[:3, 3] + rng.normal(0, 0.01, 3))
+        meas.append(_pose(t, s, noisy))
+    res = smooth(frames, meas, wanted)
+    assert set(res.pairs) == set(wanted)
+    err = [np.linalg.norm(res.pairs[p][0][:3, 3] - relative(world[p[0]], world[p[1]])[:3, 3]) for p in wanted]
+    raw = [np.linalg.norm(m.T[:3, 3] - relative(world[m.target], world[m.source])[:3, 3])
+           for m in meas if m.T is not None and (m.target, m.source) in set(wanted)]
+    assert np.median(err) < np.median(raw)
+    filled, cov = res.pairs[(5, 6)]
+    assert np.linalg.norm(filled[:3, 3] - relative(world[5], world[6])[:3, 3]) < 0.05
+    assert cov is not None and np.all(np.linalg.eigvalsh(cov) > 0)
+    # the failed step also gets the weak constant-velocity link; the +-2 factors dominate it
+    assert res.gap_links == [(5, 6)]
+    assert res.error_after < res.error_before
+
+
+def test_smoothing_huber_limits_a_gross_outlier() -> None:
+    world = _trajectory(8)
+    frames = list(world)
+    wanted = [(t, t + 1) for t in frames[:-1]]
+    meas = [_pose(t, s, relative(world[t], world[s])) for t, s in wanted + [(t, t + 2) for t in frames[:-2]]]
+    meas[3] = _pose(3, 4, _motion(30.0))
+    res = smooth(frames, meas, wanted)
+    T34 = res.pairs[(3, 4)][0]
+    assert np.linalg.norm(T34[:3, 3] - relative(world[3], world[4])[:3, 3]) < 0.2
+
+
+def test_smoothing_links_a_frame_with_no_pose_at_all() -> None:
+    world = _trajectory(6)
+    frames = list(world)
+    wanted = [(t, t + 1) for t in frames[:-1]]
+    meas = [_pose(t, s, relative(world[t], world[s])) for t, s in wanted if t != 2]
+    res = smooth(frames, meas, wanted)
+    assert res.gap_links == [(2, 3)]
+    assert set(res.pairs) == set(wanted)
+    assert np.linalg.norm(res.pairs[(2, 3)][0][:3, 3] - relative(world[2], world[3])[:3, 3]) < 0.1
+
+
+def test_chain_trajectory_and_text_formats() -> None:
+    world = _trajectory(5)
+    poses = [_pose(t, t + 1, relative(world[t], world[t + 1])) for t in range(4)]
+    poses[2] = _pose(2, 3, None, PoseStatus.RANSAC_FAILED)
+    traj, guessed = chain_trajectory(poses, list(world))
+    first = invert(world[0])
+    for f in (0, 1, 2):
+        assert np.allclose(traj[f], first @ world[f], atol=1e-9)
+    assert guessed == [3]
+    kitti = format_kitti_trajectory(traj).splitlines()
+    assert len(kitti) == 5 and all(len(line.split()) == 12 for line in kitti)
+    assert np.allclose(np.array(kitti[1].split(), float).reshape(3, 4), traj[1][:3])
+    tum = format_tum_trajectory(traj, {i: 10.0 + 0.1 * i for i in range(5)}).splitlines()
+    tum = [line for line in tum if not line.startswith("#")]
+    assert len(tum) == 5 and all(len(line.split()) == 8 for line in tum)
+    assert float(tum[2].split()[0]) == pytest.approx(10.2)
+    assert np.allclose(np.array(tum[1].split()[1:4], float), traj[1][:3, 3])
+
+
+def test_read_split_both_formats(tmp_path, data_root) -> None:
+    eigen = read_split(data_root / "splits" / "eigen_test_files.txt") if (
+        data_root / "splits" / "eigen_test_files.txt").exists() else None
+    f = tmp_path / "split.txt"
+    f.write_text("2011_09_26/2011_09_26_drive_0009_sync/image_02/data/0000000016.png\n"
+                 "2011_09_26/2011_09_26_drive_0009_sync 32 l\n\n"
+                 "2011_09_26/2011_09_26_drive_0009_sync/image_02/data/0000000016.png\n")
+    assert read_split(f) == {"2011_09_26/2011_09_26_drive_0009_sync": [16, 32]}
+    f.write_text("garbage line\n")
+    with pytest.raises(DataError, match="line 1"):
+        read_split(f)
+    if eigen is not None:
+        assert "2011_09_26/2011_09_26_drive_0009_sync" in eigen
