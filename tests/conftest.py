@@ -61,3 +61,24 @@ def synth_odometry(tmp_path_factory):
     root = tmp_path_factory.mktemp("synth_odo")
     write_synthetic_drive(root, frames=6, seed=11, lead_vehicles=2, layout="odometry", workers=2)
     return open_drive(root)
+
+
+@pytest.fixture(scope="session")
+def trained_checkpoint(real_drive_path: Path, tmp_path_factory) -> Path:
+    """A LiDARTouch Monodepth2-L (PnP poses, photometric + masked 4-beam LiDAR) trained on the real
+    drive for 120 steps at 96x320 (a minute or two on 2 CPU cores); its last checkpoint."""
+    from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
+    from geoservice.posecache import PoseCache
+    from learn.config import load_config
+    from learn.trainer import Training, build_dataset, with_resolution
+
+    out = tmp_path_factory.mktemp("trained")
+    drive = open_drive(real_drive_path)
+    params = PoseBuildParams(beams=4, offsets=(-1, 1))
+    with PoseCache(out / "poses.sqlite", params.to_dict()) as cache:
+        build_poses([plan_drive(drive, params)], cache, params, workers=2)
+    cfg = with_resolution(load_config(REPO / "configs" / "lidartouch_monodepth2l.yaml",
+                                      ["optim.max_steps=120", "optim.lr=5e-4", "data.batch_size=4",
+                                       "run.checkpoint_every=40"]), 96, 320)
+    result = Training(cfg, build_dataset(cfg, [drive], out / "poses.sqlite"), out / "run").run()
+    return result.last

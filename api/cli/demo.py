@@ -9,14 +9,23 @@ from pathlib import Path
 import numpy as np
 
 from api.cli.common import print_table, progress_bar
+from api.cli.evaluate import print_depth_evaluation
 from api.cli.info import drive_info
 from api.cli.poses import evaluate_cache, print_build_reports, print_evaluation
 from geoservice.depth_compare import compare_with_dense
+from geoservice.depth_png import write_depth_png
 from geoservice.drive import open_drive
+from geoservice.fileio import write_png
 from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
 from geoservice.posecache import PoseCache
 from geoservice.sparsify import SparsifyParams, frame_sparse_depth, run_sparsify
 from geoservice.synth.writer import drive_path, write_synthetic_drive
+from learn.config import load_config
+from learn.evaluate import evaluate_drive, predict_frame
+from learn.evaluation.cdr import plot_cdr, write_cdr_csv
+from learn.inference import DepthPredictor
+from learn.runlog import colourise_depth
+from learn.trainer import Training, build_dataset, with_resolution
 
 
 def add_parser(sub) -> None:
@@ -24,10 +33,15 @@ def add_parser(sub) -> None:
         "demo", help="run the whole pipeline on a synthetic drive it renders itself",
         description="Render a synthetic drive with lead vehicles, describe it, sparsify its LiDAR to 4 beams and "
                     "check the sparse depth against the exact ground truth, build the pose cache of the drive (SIFT + "
-                    "RANSAC PnP + GTSAM) and evaluate it against the exact poses. Needs no data and no network.")
+                    "RANSAC PnP + GTSAM) and evaluate it against the exact poses, train a small LiDARTouch "
+                    "Monodepth2-L on the drive and evaluate it (Eigen metrics, CDR plot, a depth PNG). Needs no data "
+                    "and no network.")
     p.add_argument("--out", default="lidartouch-demo", help="working folder (default ./lidartouch-demo)")
     p.add_argument("--frames", type=int, default=30, help="frames of the synthetic drive (default 30)")
     p.add_argument("--seed", type=int, default=7, help="scene seed (default 7)")
+    p.add_argument("--train-steps", type=int, default=150,
+                   help="training steps of the small depth model (default 150, a few minutes on 2 CPU cores; "
+                        "0 skips training)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -93,4 +107,38 @@ def run(args: argparse.Namespace) -> int:
         evaluation = evaluate_cache(cache, "gt")
     print_evaluation(evaluation)
     ok &= evaluation["methods"]["smoothed"]["usable"] == len(plan.requested)
+    if args.train_steps > 0:
+        ok &= train_and_evaluate(drive, out, out / "poses.sqlite", args.train_steps, args.quiet)
     return 0 if ok else 1
+
+
+def train_and_evaluate(drive, out: Path, poses: Path, steps: int, quiet: bool) -> bool:
+    """Steps 6-7: a small LiDARTouch Monodepth2-L on the drive, its metrics, a depth PNG and the CDR plot."""
+    t0 = _step(f"6. train LiDARTouch-Monodepth2-L (PnP poses, photometric + masked 4-beam LiDAR), {steps} steps "
+               "at 96x320 on the CPU")
+    # The defaults are configs/lidartouch_monodepth2l.yaml (the paper's LiDARTouch setting).
+    cfg = with_resolution(load_config(None, [f"optim.max_steps={steps}", "optim.lr=5e-4", "data.batch_size=4",
+                                             "run.checkpoint_every=50", "run.log_every=10"]), 96, 320)
+    training = Training(cfg, build_dataset(cfg, [drive], poses), out / "run")
+    with progress_bar(training.total_steps, "train", quiet) as advance:
+        advance(training.step)
+        training.progress = lambda step, total: advance(1)
+        result = training.run()
+    print(f"{result.steps} steps, last loss {result.loss:.3f}, {result.samples_per_second:.1f} samples/s "
+          f"({time.perf_counter() - t0:.0f} s); checkpoint {result.last}")
+
+    t0 = _step("7. evaluate against the exact ground truth (no rescaling), depth PNG and CDR plot")
+    predictor = DepthPredictor.load(result.last)
+    frames = sorted(set(drive.image_frames) & set(drive.scan_frames))
+    with progress_bar(len(frames), "evaluate", quiet) as advance:
+        ev = evaluate_drive(predictor, drive, frames, progress=advance)
+    print_depth_evaluation(ev)
+    frame = frames[len(frames) // 2]
+    depth = predict_frame(predictor, drive, frame)
+    write_depth_png(out / f"depth_{frame:010d}.png", depth)
+    write_png(out / f"depth_{frame:010d}.preview.png", colourise_depth(depth, predictor.spec["max_depth"]))
+    write_cdr_csv(out / "cdr.csv", {"LiDARTouch-Monodepth2-L": ev.cdr})
+    plot_cdr(out / "cdr.png", {"LiDARTouch-Monodepth2-L": ev.cdr})
+    print(f"wrote {out / f'depth_{frame:010d}.png'} (+ .preview.png), {out / 'cdr.csv'}, {out / 'cdr.png'} "
+          f"({time.perf_counter() - t0:.0f} s)")
+    return bool(np.isfinite(ev.metric.abs_rel))

@@ -1,0 +1,97 @@
+"""Training and inference speed of Monodepth2-L (LiDARTouch loss, PnP poses), 192x640 by default.
+
+Training: samples/s of full optimisation steps (forward of the depth network, warping of both
+sources at 4 scales, the loss, backward, Adam) on batches of real frames loaded beforehand, so the
+number is the model's; the data loading time per sample is reported beside it. Inference: ms per
+frame through ``DepthPredictor`` (resize, network, upsampling to 1242x375). CPU, and CUDA (plain and
+mixed precision) when a GPU is present.
+
+    python bench/train_speed.py [--height 192 --width 640] [--batch 4] [--steps 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+from common import real_drive_path
+
+from geoservice.drive import open_drive
+from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
+from geoservice.posecache import PoseCache
+from learn.checkpoint import save_checkpoint
+from learn.config import load_config
+from learn.data.dataset import collate
+from learn.evaluate import predict_frame
+from learn.inference import DepthPredictor
+from learn.trainer import Training, _to, build_dataset, with_resolution
+
+CONFIG = Path(__file__).resolve().parents[1] / "configs" / "lidartouch_monodepth2l.yaml"
+
+
+def measure(device: str, amp: bool, args, dataset, batches, tmp: Path) -> tuple[float, float]:
+    cfg = with_resolution(load_config(CONFIG, [f"data.batch_size={args.batch}", f"run.device={device}",
+                                               f"run.amp={str(amp).lower()}", "optim.max_steps=1000"]),
+                          args.height, args.width)
+    training = Training(cfg, dataset, tmp / f"run-{device}-{amp}")
+    dev = training.device
+    training._train_step(_to(batches[0], dev))   # warm-up (allocations, kernels)
+    if dev.type == "cuda":
+        torch.cuda.synchronize()
+    t0 = time.perf_counter()
+    for b in batches[1:]:
+        training._train_step(_to(b, dev))
+    if dev.type == "cuda":
+        torch.cuda.synchronize()
+    train_sps = (len(batches) - 1) * args.batch / (time.perf_counter() - t0)
+    ckpt = tmp / f"m-{device}.pt"
+    save_checkpoint(ckpt, {"spec": training.spec, "model": training.model.state_dict(), "config": cfg.model_dump()})
+    predictor = DepthPredictor.load(ckpt, device)
+    drive = dataset.drives[0]
+    predict_frame(predictor, drive, 10)
+    t0 = time.perf_counter()
+    frames = range(10, 10 + args.frames)
+    for f in frames:
+        predict_frame(predictor, drive, f)
+    infer_ms = 1000 * (time.perf_counter() - t0) / len(frames)
+    return train_sps, infer_ms
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--height", type=int, default=192)
+    ap.add_argument("--width", type=int, default=640)
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--steps", type=int, default=5, help="timed training steps (after one warm-up step)")
+    ap.add_argument("--frames", type=int, default=10, help="timed inference frames")
+    args = ap.parse_args()
+    drive = open_drive(real_drive_path())
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        params = PoseBuildParams(beams=4, offsets=(-1, 1))
+        with PoseCache(tmp / "poses.sqlite", params.to_dict()) as cache:
+            build_poses([plan_drive(drive, params)], cache, params, workers=2)
+        cfg = with_resolution(load_config(CONFIG), args.height, args.width)
+        dataset = build_dataset(cfg, [drive], tmp / "poses.sqlite")
+        t0 = time.perf_counter()
+        n = (args.steps + 1) * args.batch
+        samples = [dataset[i % len(dataset)] for i in range(n)]
+        load_ms = 1000 * (time.perf_counter() - t0) / n
+        batches = [collate(samples[i:i + args.batch]) for i in range(0, n, args.batch)]
+        rows = [("cpu", False, f"cpu ({torch.get_num_threads()} threads)")]
+        if torch.cuda.is_available():
+            name = torch.cuda.get_device_name(0)
+            rows += [("cuda", False, f"cuda fp32 ({name})"), ("cuda", True, f"cuda amp ({name})")]
+        print(f"Monodepth2-L, LiDARTouch loss (PnP, P+L4 masked, 2 sources, 4 scales), {args.height}x{args.width}, "
+              f"batch {args.batch}; data loading {load_ms:.0f} ms/sample on the CPU (not in the figures below)")
+        print(f"{'device':40s} {'train samples/s':>16s} {'inference ms/frame':>19s}")
+        for device, amp, label in rows:
+            sps, ms = measure(device, amp, args, dataset, batches, tmp)
+            print(f"{label:40s} {sps:16.2f} {ms:19.1f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

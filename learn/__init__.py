@@ -1,0 +1,1 @@
+"""Learning layer of lidartouch (PyTorch): datasets, networks, losses, trainer, evaluation."""

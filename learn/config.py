@@ -1,0 +1,178 @@
+"""Typed training configuration: YAML files under ``configs/``, ``--set key=value`` overrides.
+
+Defaults follow the paper (REFERENCE sections 4-6) where it and the official code differ; the
+official choices are options (``loss.lidar_space: inverse_depth``, ``optim.schedule: official``,
+``loss.smoothness: 0.01``, ``pose.output_scale: 0.1``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class DataConfig(_Section):
+    height: int = Field(192, gt=0, description="training height, px (multiple of 32)")
+    width: int = Field(640, gt=0, description="training width, px (multiple of 32)")
+    source_offsets: list[int] = Field(default_factory=lambda: [-1, 1])
+    beams: int = Field(4, gt=0, description="LiDAR beams fed to the network and the loss")
+    flip_prob: float = Field(0.5, ge=0, le=1)
+    jitter: bool = True
+    batch_size: int = Field(4, gt=0, description="global batch (split over DDP processes)")
+    num_workers: int = Field(0, ge=0)
+
+    @field_validator("height", "width")
+    @classmethod
+    def _multiple_of_32(cls, v: int) -> int:
+        if v % 32:
+            raise ValueError(f"{v} is not a multiple of 32 (the encoder halves the image 5 times)")
+        return v
+
+    @field_validator("source_offsets")
+    @classmethod
+    def _offsets(cls, v: list[int]) -> list[int]:
+        if not v or 0 in v:
+            raise ValueError("source_offsets must be non-empty and non-zero, e.g. [-1, 1]")
+        return v
+
+
+class ModelConfig(_Section):
+    arch: Literal["monodepth2", "monodepth2l"] = "monodepth2l"
+    num_layers: Literal[18, 34] = 18
+    min_depth: float = Field(0.1, gt=0)
+    max_depth: float = Field(100.0, gt=0)
+
+
+class PoseConfig(_Section):
+    """source: "pnp" reads poses from a pose cache (built first when none is given), "service" from
+    the HTTP service (``service_url``), "posenet" trains a pose network, "none" uses no poses (LiDAR or
+    ground-truth supervision only)."""
+
+    source: Literal["pnp", "service", "posenet", "none"] = "pnp"
+    method: Literal["pnp", "filtered", "smoothed"] = "smoothed"
+    service_url: str | None = None
+    service_api_key: str | None = None
+    output_scale: float = Field(0.01, gt=0, description="pose network output scale (0.1 official)")
+    translation_scale: float = Field(1.0, gt=0, description="PnP scale trick of Table 5 (*): 0.1 divides the "
+                                                             "translation in training; depth is x10 at inference")
+
+
+class LossConfig(_Section):
+    photometric: bool = True
+    ssim_alpha: float = Field(0.85, ge=0, le=1)
+    automask: bool = True
+    lidar: Literal["none", "naive", "masked", "hinted"] = "masked"
+    lidar_space: Literal["depth", "inverse_depth"] = "depth"
+    lidar_weight: float = Field(1.0, ge=0)
+    lidar_dilation: int = Field(0, ge=0, description="dilate the LiDAR supervision with this square kernel (0 = off; "
+                                                     "the paper uses 10)")
+    lidar_dilation_iterations: int = Field(2, ge=1)
+    supervised_gt: bool = Field(False, description="supervise with the ground-truth depth instead (Lgt)")
+    smoothness: float = Field(1e-3, ge=0)
+    imu: float = Field(0.0, ge=0, description="IMU translation-magnitude loss weight (0.05 official)")
+    scales: int = Field(4, ge=1, le=4)
+
+
+class OptimConfig(_Section):
+    lr: float = Field(1e-4, gt=0)
+    weight_decay: float = Field(0.0, ge=0)
+    epochs: int = Field(30, gt=0)
+    max_steps: int | None = Field(None, gt=0, description="stop after this many steps (overrides epochs)")
+    schedule: Literal["paper", "official"] = Field("paper", description="paper: lr halved halfway; official: "
+                                                                        "x0.1 every 15 epochs")
+
+
+class RunConfig(_Section):
+    seed: int = 0
+    device: str = "auto"
+    amp: bool = False
+    log_every: int = Field(10, gt=0)
+    checkpoint_every: int = Field(100, gt=0)
+    image_every: int = Field(200, gt=0)
+    bn_recalibration_batches: int = Field(8, ge=0, description="before each checkpoint, re-estimate the batch-norm "
+                                                               "statistics on this many batches (0 = off)")
+
+
+class TrainConfig(_Section):
+    name: str = "lidartouch"
+    data: DataConfig = Field(default_factory=DataConfig)
+    model: ModelConfig = Field(default_factory=ModelConfig)
+    pose: PoseConfig = Field(default_factory=PoseConfig)
+    loss: LossConfig = Field(default_factory=LossConfig)
+    optim: OptimConfig = Field(default_factory=OptimConfig)
+    run: RunConfig = Field(default_factory=RunConfig)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> TrainConfig:
+        if self.model.arch == "monodepth2l" and self.data.beams <= 0:
+            raise ValueError("monodepth2l needs LiDAR beams")
+        if self.pose.source == "service" and not self.pose.service_url:
+            raise ValueError("pose.source service needs pose.service_url")
+        if not (self.loss.photometric or self.loss.lidar != "none" or self.loss.supervised_gt):
+            raise ValueError("no loss left: enable loss.photometric, loss.lidar or loss.supervised_gt")
+        if self.loss.photometric and not self.loss.supervised_gt and self.pose.source == "none":
+            raise ValueError("the photometric loss needs poses: pose.source pnp, service or posenet")
+        if self.loss.imu > 0 and self.pose.source != "posenet":
+            raise ValueError("loss.imu supervises a pose network: set pose.source posenet")
+        return self
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.model_dump(), sort_keys=False)
+
+
+class ConfigError(ValueError):
+    """A configuration file or override that cannot be used; the message says which key and why."""
+
+
+def _parse_value(text: str):
+    return yaml.safe_load(text) if text.strip() else ""
+
+
+def apply_overrides(data: dict, overrides: list[str]) -> dict:
+    """``section.key=value`` strings applied to a nested dict (values parsed as YAML: 1e-4, [-1, 1], true)."""
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} is not key=value")
+        key, value = item.split("=", 1)
+        parts = key.strip().split(".")
+        node = data
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override {key!r}: {p!r} is not a section")
+        node[parts[-1]] = _parse_value(value)
+    return data
+
+
+def _format_errors(exc: ValidationError, source: str) -> str:
+    items = [f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in exc.errors()]
+    return f"{source}: " + "; ".join(items)
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> TrainConfig:
+    """The config of a YAML file (or the defaults) with overrides applied; ConfigError naming the bad keys."""
+    data: dict = {}
+    source = "defaults"
+    if path is not None:
+        source = str(path)
+        try:
+            loaded = yaml.safe_load(Path(path).read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"{path}: config file not found") from None
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{path}: not valid YAML ({exc.__class__.__name__})") from None
+        if loaded is not None and not isinstance(loaded, dict):
+            raise ConfigError(f"{path}: expected a mapping of sections")
+        data = loaded or {}
+    data = apply_overrides(data, overrides or [])
+    try:
+        return TrainConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_format_errors(exc, source)) from None

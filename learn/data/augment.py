@@ -1,0 +1,113 @@
+"""Training augmentation written with torch alone: colour jitter and the geometry of a horizontal flip.
+
+Colour jitter follows the Monodepth2 recipe (brightness, contrast, saturation factors in
+[1 - x, 1 + x], hue shift in [-h, h] turns of the colour wheel, the four applied in a random
+order). One :class:`Jitter` is drawn per sample and applied to the target and every source alike.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+# Mirror about the camera's y-z plane: x -> -x.
+MIRROR = np.diag([-1.0, 1.0, 1.0, 1.0])
+_GREY = (0.299, 0.587, 0.114)
+
+
+@dataclass(frozen=True)
+class JitterParams:
+    """Jitter strengths (Monodepth2 / official LiDARTouch: 0.2, 0.2, 0.2, 0.05)."""
+
+    brightness: float = 0.2
+    contrast: float = 0.2
+    saturation: float = 0.2
+    hue: float = 0.05
+
+
+@dataclass(frozen=True)
+class Jitter:
+    """One drawn jitter: multiplicative factors, a hue shift (turns) and the order of the four
+    operations (0 brightness, 1 contrast, 2 saturation, 3 hue)."""
+
+    brightness: float
+    contrast: float
+    saturation: float
+    hue: float
+    order: tuple[int, ...]
+
+
+def sample_jitter(params: JitterParams, generator: torch.Generator) -> Jitter:
+    """Draw a :class:`Jitter` from ``generator`` (reproducible for a seeded generator)."""
+    u = torch.rand(4, generator=generator, dtype=torch.float64).tolist()
+
+    def factor(strength: float, x: float) -> float:
+        lo = max(0.0, 1.0 - strength)
+        return lo + (1.0 + strength - lo) * x
+
+    order = tuple(torch.randperm(4, generator=generator).tolist())
+    return Jitter(factor(params.brightness, u[0]), factor(params.contrast, u[1]),
+                  factor(params.saturation, u[2]), (2.0 * u[3] - 1.0) * params.hue, order)
+
+
+def grey(images: torch.Tensor) -> torch.Tensor:
+    """(..., 1, H, W) luma of (..., 3, H, W) RGB images."""
+    r, g, b = images.unbind(-3)
+    return (_GREY[0] * r + _GREY[1] * g + _GREY[2] * b).unsqueeze(-3)
+
+
+def rgb_to_hsv(images: torch.Tensor) -> torch.Tensor:
+    """(..., 3, H, W) RGB in [0, 1] -> HSV, every channel in [0, 1] (hue in turns)."""
+    r, g, b = images.unbind(-3)
+    maxc = images.amax(dim=-3)
+    delta = maxc - images.amin(dim=-3)
+    # Grey pixels (delta 0) get hue 0 and saturation 0; the clamped divisors only avoid 0 / 0.
+    d = delta.clamp_min(1e-12)
+    h = torch.where(maxc == r, (g - b) / d, torch.where(maxc == g, (b - r) / d + 2.0, (r - g) / d + 4.0))
+    h = (h / 6.0) % 1.0
+    s = delta / maxc.clamp_min(1e-12)
+    return torch.stack([h, s, maxc], dim=-3)
+
+
+def hsv_to_rgb(hsv: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`rgb_to_hsv`."""
+    h, s, v = hsv.unsqueeze(-3).unbind(-4)
+    # Closed form per channel: c = v - v s clamp(min(k, 4 - k), 0, 1), k = (n + 6 h) mod 6, n = 5, 3, 1
+    # for r, g, b; one pass instead of selecting among six sectors.
+    n = torch.tensor([5.0, 3.0, 1.0], dtype=hsv.dtype, device=hsv.device).view(3, 1, 1)
+    k = (n + 6.0 * h) % 6.0
+    return v - v * s * torch.minimum(k, 4.0 - k).clamp(0.0, 1.0)
+
+
+def apply_jitter(images: torch.Tensor, jitter: Jitter) -> torch.Tensor:
+    """Jitter (..., 3, H, W) float RGB images in [0, 1]; each image's contrast pivots on its own mean grey."""
+    out = images
+    for op in jitter.order:
+        if op == 0:
+            out = out * jitter.brightness
+        elif op == 1:
+            mean = grey(out).mean(dim=(-3, -2, -1), keepdim=True)
+            out = (out - mean) * jitter.contrast + mean
+        elif op == 2:
+            g = grey(out)
+            out = (out - g) * jitter.saturation + g
+        else:
+            hsv = rgb_to_hsv(out)
+            out = hsv_to_rgb(torch.cat([(hsv[..., :1, :, :] + jitter.hue) % 1.0, hsv[..., 1:, :, :]], dim=-3))
+        out = out.clamp(0.0, 1.0)
+    return out
+
+
+def flip_intrinsics(K: np.ndarray, width: int) -> np.ndarray:
+    """(3, 3) intrinsics of the horizontally flipped image: column u -> width - 1 - u."""
+    out = np.array(K, dtype=np.float64)
+    out[0, 2] = width - 1 - out[0, 2]
+    out[0, 1] = -out[0, 1]  # the skew changes sign with x
+    return out
+
+
+def mirror_pose(T: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) relative pose between mirrored cameras: F T F with F = diag(-1, 1, 1, 1)."""
+    return MIRROR @ np.asarray(T, dtype=np.float64) @ MIRROR

@@ -1,0 +1,319 @@
+"""A torch Dataset of LiDARTouch training / evaluation samples over one or more drives.
+
+Each sample is a target frame t with its source frames t + o (o in ``source_offsets``), resized to
+the training resolution, the N-beam sparse depth of t computed on the fly, the relative poses from
+a pose cache (or none, for a pose network), the OXTS translation magnitudes (IMU loss) and, in
+evaluation, the ground-truth depth at full resolution.
+
+Sample keys (S = number of sources, (H, W) = training resolution):
+
+=================  ======================  =======================================================
+"image"            (3, H, W) float32       target RGB in [0, 1], the one the losses compare with
+"image_aug"        (3, H, W) float32       target as the network sees it (colour-jittered in training)
+"sources"          (S, 3, H, W) float32    source images, not jittered
+"sources_aug"      (S, 3, H, W) float32    source images with the target's jitter
+"sparse_depth"     (1, H, W) float32       N-beam LiDAR depth, metres (camera z), 0 = no return
+"K"                (3, 3) float32          intrinsics at (H, W), flip included
+"T"                (S, 4, 4) float32       target camera -> source camera, metres; only with a pose
+                                           cache; identity where no usable pose
+"pose_valid"       (S,) bool               a usable pose from the cache (False without a cache);
+                                           the loss should ignore sources where it is False
+"imu_translation"  (S,) float32            |translation| target -> source camera from OXTS, metres
+"imu_valid"        (S,) bool               whether OXTS gave that translation (0 in the value if not)
+"frame"            () int64                target frame index
+"drive"            () int64                index into ``dataset.drives``
+"flipped"          () bool                 whether the sample was mirrored
+"gt_depth"         (1, Hf, Wf) float32     evaluation only: full-resolution ground truth, metres, 0 = none
+=================  ======================  =======================================================
+
+Augmentation (training only) is drawn from (seed, epoch, index) alone, so a run is reproducible
+whatever the number of DataLoader workers; call :meth:`DepthDataset.set_epoch` each epoch (with
+``persistent_workers=False``, so workers see it).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from geoservice.drive import Drive, open_drive
+from geoservice.errors import DataError
+from geoservice.posecache import METHODS, PoseCache
+from geoservice.se3 import relative
+from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from learn.data.augment import (
+    Jitter,
+    JitterParams,
+    apply_jitter,
+    flip_intrinsics,
+    mirror_pose,
+    sample_jitter,
+)
+from learn.data.resize import resize_image, resize_sparse_depth, scale_intrinsics
+from learn.evaluation.ground_truth import GT_SOURCES, ground_truth_depth
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """What a sample holds. ``height``/``width``: training resolution, px. ``pose_method``: which
+    poses of the cache to read ("pnp", "filtered", "smoothed"). ``gt_source``: ground truth in
+    evaluation ("auto", "png", "scan"; None for none)."""
+
+    height: int = 192
+    width: int = 640
+    source_offsets: tuple[int, ...] = (-1, 1)
+    sparsify: SparsifyParams = field(default_factory=lambda: SparsifyParams(beams=4))
+    pose_method: str = "smoothed"
+    flip_prob: float = 0.5
+    jitter: JitterParams | None = field(default_factory=JitterParams)
+    gt_source: str | None = "auto"
+    seed: int = 0
+    train_gt: bool = False
+
+    def __post_init__(self) -> None:
+        if self.height < 1 or self.width < 1:
+            raise ValueError("height and width must be positive")
+        if 0 in self.source_offsets:
+            raise ValueError("source offsets must be non-zero")
+        if self.pose_method not in METHODS:
+            raise ValueError(f"pose_method must be one of {METHODS}")
+        if self.gt_source is not None and self.gt_source not in GT_SOURCES:
+            raise ValueError(f"gt_source must be one of {GT_SOURCES} or None")
+
+
+@dataclass(frozen=True)
+class Augmentation:
+    """The random choices of one sample."""
+
+    flip: bool
+    jitter: Jitter | None
+
+
+def valid_targets(drive: Drive, offsets: Sequence[int]) -> list[int]:
+    """Frames with an image and a scan whose every source frame has an image."""
+    images = set(drive.image_frames)
+    scans = set(drive.scan_frames)
+    return [t for t in sorted(images & scans) if all(t + o in images for o in offsets)]
+
+
+def _to_tensor(images: list[np.ndarray]) -> torch.Tensor:
+    """(N, 3, H, W) float32 in [0, 1] from N (H, W, 3) uint8 images."""
+    return torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float().div_(255.0)
+
+
+class DepthDataset(Dataset):
+    """Samples (drive index, target frame) over ``drives`` (paths or opened drives).
+
+    ``samples`` defaults to every valid target of every drive. ``pose_cache``: a pose cache file
+    (opened read-only, once per process) or None. ``train``: augmentation on, no ground truth;
+    otherwise no augmentation and "gt_depth" per ``config.gt_source``.
+    """
+
+    def __init__(self, drives: Sequence[str | Path | Drive], config: DatasetConfig | None = None,
+                 samples: Sequence[tuple[int, int]] | None = None,
+                 pose_cache: str | Path | PoseCache | None = None, train: bool = True) -> None:
+        self.config = config or DatasetConfig()
+        self.drives = [d if isinstance(d, Drive) else open_drive(d) for d in drives]
+        self.train = train
+        self.epoch = 0
+        # A cache file is reopened in each worker process; another pose source (an object with the cache's
+        # ``get(drive, target, source, method)``, e.g. learn.pose_client.HttpPoseSource) is used as it is.
+        self.pose_source = None
+        if pose_cache is None or isinstance(pose_cache, (str, Path, PoseCache)):
+            self.pose_cache_path = pose_cache.path if isinstance(pose_cache, PoseCache) else (
+                None if pose_cache is None else Path(pose_cache))
+        else:
+            self.pose_cache_path = None
+            self.pose_source = pose_cache
+        valid = [set(valid_targets(d, self.config.source_offsets)) for d in self.drives]
+        if samples is None:
+            samples = [(i, t) for i, ok in enumerate(valid) for t in sorted(ok)]
+        self.samples = [(int(i), int(t)) for i, t in samples]
+        # Checked here, not in a DataLoader worker halfway through an epoch.
+        for i, t in self.samples:
+            if not 0 <= i < len(self.drives):
+                raise ValueError(f"sample refers to drive {i}, but there are {len(self.drives)} drives")
+            if t not in valid[i]:
+                raise DataError(self.drives[i].path, f"frame {t} lacks its image, scan or a source frame "
+                                                     f"(offsets {self.config.source_offsets})")
+        self._reset_caches()
+
+    def _reset_caches(self) -> None:
+        self._cache: PoseCache | None = None
+        self._cache_pid: int | None = None
+        self._camera_poses: dict[int, dict[int, np.ndarray] | None] = {}
+        self._imu_poses: dict[int, dict[int, np.ndarray] | None] = {}
+
+    def __getstate__(self) -> dict:
+        # The SQLite connection cannot cross processes; workers reopen the cache.
+        state = self.__dict__.copy()
+        for k in ("_cache", "_cache_pid", "_camera_poses", "_imu_poses"):
+            state.pop(k, None)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._reset_caches()
+
+    @classmethod
+    def from_split(cls, split_path: str | Path, kitti_root: str | Path, config: DatasetConfig | None = None,
+                   pose_cache: str | Path | PoseCache | None = None, train: bool = True) -> DepthDataset:
+        """Dataset of the frames of an Eigen-format split file found under a KITTI raw root; frames
+        and drives not on disk are left out (see :func:`learn.data.splits.samples_from_split`)."""
+        from learn.data.splits import samples_from_split
+
+        config = config or DatasetConfig()
+        found = samples_from_split(split_path, kitti_root, config.source_offsets)
+        return cls(found.drives, config, found.samples, pose_cache, train)
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Draw other augmentations in this epoch."""
+        self.epoch = int(epoch)
+
+    # --- randomness ------------------------------------------------------------------------------
+    def augmentation(self, index: int) -> Augmentation:
+        """The flip and jitter of sample ``index`` in the current epoch (none in evaluation)."""
+        if not self.train:
+            return Augmentation(False, None)
+        seed = np.random.SeedSequence([self.config.seed, self.epoch, int(index)]).generate_state(1, np.uint64)[0]
+        g = torch.Generator().manual_seed(int(seed) & 0x7FFF_FFFF_FFFF_FFFF)
+        flip = bool(torch.rand(1, generator=g).item() < self.config.flip_prob)
+        jitter = None if self.config.jitter is None else sample_jitter(self.config.jitter, g)
+        return Augmentation(flip, jitter)
+
+    # --- per-drive data ----------------------------------------------------------------------------
+    def _pose_cache(self) -> PoseCache | None:
+        if self.pose_source is not None:
+            return self.pose_source
+        if self.pose_cache_path is None:
+            return None
+        if self._cache is None or self._cache_pid != os.getpid():
+            self._cache = PoseCache(self.pose_cache_path)
+            self._cache_pid = os.getpid()
+        return self._cache
+
+    def _oxts_camera_poses(self, di: int) -> dict[int, np.ndarray] | None:
+        if di not in self._camera_poses:
+            drive = self.drives[di]
+            ox = drive.oxts()
+            T_cam_imu = drive.calibration.T_cam_imu
+            self._camera_poses[di] = None if ox is None or T_cam_imu is None else ox.camera_poses(T_cam_imu)
+        return self._camera_poses[di]
+
+    def _motion_poses(self, di: int) -> dict[int, np.ndarray] | None:
+        if not self.config.sparsify.motion_compensation:
+            return None
+        if di not in self._imu_poses:
+            ox = self.drives[di].oxts()
+            self._imu_poses[di] = None if ox is None else ox.imu_poses()
+        return self._imu_poses[di]
+
+    def poses(self, di: int, target: int) -> tuple[np.ndarray, np.ndarray]:
+        """(S, 4, 4) float64 target -> source poses (identity where missing) and (S,) bool usable."""
+        offsets = self.config.source_offsets
+        T = np.tile(np.eye(4), (len(offsets), 1, 1))
+        ok = np.zeros(len(offsets), dtype=bool)
+        cache = self._pose_cache()
+        if cache is not None:
+            name = self.drives[di].name
+            for k, o in enumerate(offsets):
+                p = cache.get(name, target, target + o, self.config.pose_method)
+                if p is not None and p.usable and np.all(np.isfinite(p.T)):
+                    T[k], ok[k] = p.T, True
+        return T, ok
+
+    def imu_translations(self, di: int, target: int) -> tuple[np.ndarray, np.ndarray]:
+        """(S,) float64 OXTS camera translation magnitude target -> source, metres, and (S,) bool valid."""
+        offsets = self.config.source_offsets
+        out = np.zeros(len(offsets))
+        ok = np.zeros(len(offsets), dtype=bool)
+        cams = self._oxts_camera_poses(di)
+        if cams is not None and target in cams:
+            for k, o in enumerate(offsets):
+                if target + o in cams:
+                    out[k] = np.linalg.norm(relative(cams[target], cams[target + o])[:3, 3])
+                    ok[k] = True
+        return out, ok
+
+    # --- samples -----------------------------------------------------------------------------------
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        di, t = self.samples[index]
+        drive = self.drives[di]
+        cfg = self.config
+        size = (cfg.width, cfg.height)
+        aug = self.augmentation(index)
+
+        raw = [drive.image(f) for f in [t] + [t + o for o in cfg.source_offsets]]
+        h0, w0 = raw[0].shape[:2]
+        calib = drive.calibration
+        if calib.image_size != (w0, h0):
+            raise DataError(drive.image_path(t), f"image is {w0}x{h0} but the calibration says {calib.image_size}")
+        K = scale_intrinsics(calib.K, (w0, h0), size)
+        images = _to_tensor([resize_image(im, size) for im in raw])
+        sd, _ = frame_sparse_depth(drive, t, cfg.sparsify, self._motion_poses(di))
+        depth = resize_sparse_depth(sd, calib.K, K, size)
+        T, pose_ok = self.poses(di, t)
+        imu, imu_ok = self.imu_translations(di, t)
+
+        if aug.flip:
+            images = images.flip(-1)
+            depth = depth[:, ::-1]
+            K = flip_intrinsics(K, cfg.width)
+            T = mirror_pose(T)
+        images_aug = images if aug.jitter is None else apply_jitter(images, aug.jitter)
+
+        sample = {
+            "image": images[0],
+            "image_aug": images_aug[0],
+            "sources": images[1:],
+            "sources_aug": images_aug[1:],
+            "sparse_depth": torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32))[None],
+            "K": torch.from_numpy(K.astype(np.float32)),
+            "pose_valid": torch.from_numpy(pose_ok),
+            "imu_translation": torch.from_numpy(imu.astype(np.float32)),
+            "imu_valid": torch.from_numpy(imu_ok),
+            "frame": torch.tensor(t, dtype=torch.int64),
+            "drive": torch.tensor(di, dtype=torch.int64),
+            "flipped": torch.tensor(aug.flip),
+        }
+        if self.pose_cache_path is not None or self.pose_source is not None:
+            sample["T"] = torch.from_numpy(T.astype(np.float32))
+        if self.train and cfg.train_gt:
+            gt = self._ground_truth(drive, t, (h0, w0))
+            gt = cv2.resize(gt, size, interpolation=cv2.INTER_NEAREST)  # nearest: no invented depths
+            sample["gt_train"] = torch.from_numpy(np.ascontiguousarray(gt[:, ::-1] if aug.flip else gt))[None]
+        if not self.train and cfg.gt_source is not None:
+            sample["gt_depth"] = torch.from_numpy(self._ground_truth(drive, t, (h0, w0)))[None]
+        return sample
+
+    def _ground_truth(self, drive: Drive, frame: int, shape: tuple[int, int]) -> np.ndarray:
+        """(H, W) float32 metres; zeros where the requested source has nothing for this frame, so
+        the metrics count the frame as without ground truth instead of failing the run."""
+        try:
+            gt, _ = ground_truth_depth(drive, frame, self.config.gt_source)
+        except DataError:
+            return np.zeros(shape, dtype=np.float32)
+        return np.ascontiguousarray(gt, dtype=np.float32)
+
+
+def collate(batch: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor | list[torch.Tensor]]:
+    """Stack samples into a batch; a key whose tensors differ in shape (full-resolution "gt_depth"
+    of drives with different image sizes) becomes a list."""
+    keys = batch[0].keys()
+    if any(b.keys() != keys for b in batch):
+        raise ValueError("samples of one batch hold different keys")
+    out: dict[str, torch.Tensor | list[torch.Tensor]] = {}
+    for k in keys:
+        vals = [b[k] for b in batch]
+        out[k] = torch.stack(vals) if all(v.shape == vals[0].shape for v in vals) else vals
+    return out

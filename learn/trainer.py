@@ -1,0 +1,350 @@
+"""Training: the loop, its schedule, checkpoints with exact resume, and DDP.
+
+Exact resume rests on three things: the order of the samples of an epoch is a permutation drawn from
+(seed, epoch) alone, the augmentation of a sample from (seed, epoch, index) alone (see the dataset),
+and the checkpoint holds the model, optimizer and scheduler states and the step. A run resumed at
+step N therefore takes the same batches and the same updates as one that never stopped.
+
+DDP (``torchrun --nproc-per-node K lidartouch train ...``): ``data.batch_size`` is the global batch;
+each process takes its share of every global batch, gradients are averaged by DDP, the logged loss is
+averaged over processes, and only rank 0 writes.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, Dataset
+
+from geoservice.errors import DataError
+from geoservice.fileio import atomic_write_text
+from geoservice.sparsify import SparsifyParams
+from learn.checkpoint import build_from_spec, load_checkpoint, model_spec, save_checkpoint
+from learn.config import TrainConfig
+from learn.data.augment import JitterParams
+from learn.data.dataset import DatasetConfig, DepthDataset, collate
+from learn.networks.pose_net import PoseNet
+from learn.objective import compute_objective
+from learn.runlog import RunLogger
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise ValueError(f"unknown device {name!r} (use auto, cpu, cuda or cuda:N)") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError("run.device is cuda but no CUDA device is available")
+    return device
+
+
+def dataset_config(cfg: TrainConfig, train: bool = True) -> DatasetConfig:
+    return DatasetConfig(height=cfg.data.height, width=cfg.data.width, source_offsets=tuple(cfg.data.source_offsets),
+                         sparsify=SparsifyParams(beams=cfg.data.beams), pose_method=cfg.pose.method,
+                         flip_prob=cfg.data.flip_prob if train else 0.0,
+                         jitter=JitterParams() if cfg.data.jitter and train else None,
+                         gt_source="auto", seed=cfg.run.seed, train_gt=cfg.loss.supervised_gt and train)
+
+
+def lr_factor(cfg: TrainConfig, step: int, total_steps: int, steps_per_epoch: int) -> float:
+    """Learning-rate multiplier at ``step``: paper = halved halfway; official = x0.1 every 15 epochs."""
+    if cfg.optim.schedule == "paper":
+        return 0.5 if step >= total_steps // 2 else 1.0
+    return 0.1 ** (step // (15 * steps_per_epoch))
+
+
+class _Batches(torch.utils.data.Sampler):
+    """Index lists of this process for steps ``start``..``stop``: step k is batch k % n of the epoch
+    k // n permutation (drawn from seed and epoch), cut into ``world`` shares."""
+
+    def __init__(self, n: int, batch: int, seed: int, start: int, stop: int, rank: int, world: int) -> None:
+        self.n, self.batch, self.seed, self.start, self.stop = n, batch, seed, start, stop
+        self.rank, self.world = rank, world
+        self.per_epoch = n // batch
+
+    def __len__(self) -> int:
+        return self.stop - self.start
+
+    def __iter__(self) -> Iterator[list[tuple[int, int]]]:
+        epoch, perm = -1, None
+        for step in range(self.start, self.stop):
+            e, k = divmod(step, self.per_epoch)
+            if e != epoch:
+                g = torch.Generator().manual_seed(self.seed * 1_000_003 + e)
+                perm, epoch = torch.randperm(self.n, generator=g).tolist(), e
+            idx = perm[k * self.batch:(k + 1) * self.batch]
+            yield [(e, i) for i in idx[self.rank::self.world]]
+
+
+class _EpochIndexed(Dataset):
+    """The dataset addressed by (epoch, index), so DataLoader workers see the epoch of every sample."""
+
+    def __init__(self, ds: DepthDataset) -> None:
+        self.ds = ds
+
+    def __len__(self) -> int:
+        return len(self.ds)
+
+    def __getitem__(self, key: tuple[int, int]) -> dict:
+        epoch, index = key
+        if self.ds.epoch != epoch:
+            self.ds.set_epoch(epoch)
+        return self.ds[index]
+
+
+@dataclass
+class TrainResult:
+    steps: int
+    loss: float
+    last: Path
+    best: Path | None
+    seconds: float
+    samples_per_second: float
+
+
+def _dist_info() -> tuple[int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    return rank, world
+
+
+def _seed_everything(seed: int) -> None:
+    torch.manual_seed(seed)
+    np.random.seed(seed % (2 ** 32))
+
+
+def _to(batch: dict, device: torch.device) -> dict:
+    return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+
+
+def _diagnostics(disp0: torch.Tensor, sparse: torch.Tensor, T: torch.Tensor | None,
+                 valid: torch.Tensor) -> dict[str, float]:
+    """The overfitting signs of the paper's appendix: median disparity with and without LiDAR, |t|."""
+    has = sparse > 0
+    out = {}
+    if has.any():
+        out["diag/median_disp_lidar"] = float(disp0.detach()[has].median())
+    if (~has).any():
+        out["diag/median_disp_no_lidar"] = float(disp0.detach()[~has].median())
+    if T is not None and valid.any():
+        out["diag/pose_translation_m"] = float(T[..., :3, 3].norm(dim=-1)[valid].mean())
+    return out
+
+
+class Training:
+    """One training run: ``Training(cfg, dataset, out).run()``. Resumes from ``out/checkpoints/last.pt``."""
+
+    def __init__(self, cfg: TrainConfig, dataset: DepthDataset, out: str | Path,
+                 progress: Callable[[int, int], None] | None = None) -> None:
+        self.cfg, self.dataset, self.out = cfg, dataset, Path(out)
+        self.progress = progress
+        self.rank, self.world = _dist_info()
+        self.device = resolve_device(cfg.run.device)
+        if self.world > 1 and not dist.is_initialized():
+            backend = "nccl" if self.device.type == "cuda" else "gloo"
+            dist.init_process_group(backend)
+            if self.device.type == "cuda":
+                self.device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+                torch.cuda.set_device(self.device)
+        if cfg.data.batch_size % self.world:
+            raise ValueError(f"data.batch_size {cfg.data.batch_size} is not divisible by {self.world} processes")
+        n = len(dataset)
+        if n < cfg.data.batch_size:
+            raise ValueError(f"{n} training samples, fewer than data.batch_size {cfg.data.batch_size}")
+        self.steps_per_epoch = n // cfg.data.batch_size
+        self.total_steps = cfg.optim.max_steps or cfg.optim.epochs * self.steps_per_epoch
+        _seed_everything(cfg.run.seed)
+        self.spec = model_spec(cfg)
+        self.model = build_from_spec(self.spec).to(self.device)
+        self.pose_net = (PoseNet(18, cfg.pose.output_scale).to(self.device)
+                         if cfg.pose.source == "posenet" else None)
+        params = list(self.model.parameters()) + ([] if self.pose_net is None else list(self.pose_net.parameters()))
+        self.optimizer = torch.optim.Adam(params, lr=cfg.optim.lr, betas=(0.9, 0.999),
+                                          weight_decay=cfg.optim.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, lambda s: lr_factor(cfg, s, self.total_steps, self.steps_per_epoch))
+        self.step = 0
+        self.best_loss = math.inf
+        self.ckpt_dir = self.out / "checkpoints"
+        self._resume()
+        self.train_model: nn.Module = self.model
+        self.train_pose: nn.Module | None = self.pose_net
+        if self.world > 1:
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.train_model = DistributedDataParallel(self.model, device_ids=ids)
+            if self.pose_net is not None:
+                self.train_pose = DistributedDataParallel(self.pose_net, device_ids=ids)
+        amp = cfg.run.amp
+        self.autocast_dtype = torch.float16 if self.device.type == "cuda" else torch.bfloat16
+        self.use_amp = amp
+        self.scaler = torch.amp.GradScaler("cuda", enabled=amp and self.device.type == "cuda")
+
+    # --- checkpoints ---------------------------------------------------------------------------
+    def _resume(self) -> None:
+        last = self.ckpt_dir / "last.pt"
+        if not last.exists():
+            return
+        payload = load_checkpoint(last, map_location=self.device)
+        if payload["spec"] != self.spec:
+            raise DataError(last, "was written for another network or resolution; use another --out")
+        self.model.load_state_dict(payload["model"])
+        if self.pose_net is not None:
+            if payload.get("pose_net") is None:
+                raise DataError(last, "has no pose network but the config trains one")
+            self.pose_net.load_state_dict(payload["pose_net"])
+        state = payload["state"]
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.step = int(state["step"])
+        self.best_loss = float(state["best_loss"])
+
+    def _recalibrate_batchnorm(self) -> None:
+        """Population statistics for the batch norms, from a fixed set of batches, before a checkpoint.
+
+        The running averages lag far behind weights that change quickly (short runs, high learning
+        rates): on the real drive after 100 steps, eval-mode depth was 55 % off at the LiDAR pixels
+        against 10 % in train mode. Training itself never reads these statistics.
+        """
+        n = self.cfg.run.bn_recalibration_batches
+        norms = [m for m in self.model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+        if n == 0 or not norms:
+            return
+        saved = [m.momentum for m in norms]
+        for m in norms:
+            m.reset_running_stats()
+            m.momentum = None  # cumulative average over the batches below
+        was_training = self.model.training
+        self.model.train()
+        bs = self.cfg.data.batch_size
+        with torch.no_grad():
+            for k in range(min(n, len(self.dataset) // bs)):
+                batch = _to(collate([self.dataset[i] for i in range(k * bs, (k + 1) * bs)]), self.device)
+                self.model(batch["image"], batch["sparse_depth"] if self.spec["needs_lidar"] else None)
+        for m, mom in zip(norms, saved, strict=True):
+            m.momentum = mom
+        self.model.train(was_training)
+
+    def _save(self, name: str, loss: float) -> Path:
+        path = self.ckpt_dir / name
+        if self.rank == 0:
+            save_checkpoint(path, {
+                "spec": self.spec, "config": self.cfg.model_dump(), "model": self.model.state_dict(),
+                "pose_net": None if self.pose_net is None else self.pose_net.state_dict(),
+                "state": {"step": self.step, "optimizer": self.optimizer.state_dict(),
+                          "scheduler": self.scheduler.state_dict(), "best_loss": self.best_loss, "loss": loss},
+            })
+        return path
+
+    # --- one step -----------------------------------------------------------------------------------
+    def _poses(self, batch: dict) -> tuple[torch.Tensor | None, torch.Tensor, torch.Tensor | None]:
+        """(T (B, S, 4, 4) or None, valid (B, S), pose-network translations (B, S, 3) or None)."""
+        if self.train_pose is None:
+            if "T" not in batch:
+                return None, batch["pose_valid"], None
+            T = batch["T"].clone()
+            T[..., :3, 3] *= self.cfg.pose.translation_scale
+            return T, batch["pose_valid"], None
+        T = torch.stack([self.train_pose(batch["image_aug"], batch["sources_aug"][:, j])
+                         for j in range(batch["sources_aug"].shape[1])], dim=1)
+        # The translation of T is the network's translation (T = [R | t]), which the IMU loss supervises.
+        ts = T[..., :3, 3]
+        return T, torch.ones(T.shape[:2], dtype=torch.bool, device=T.device), ts
+
+    def _train_step(self, batch: dict) -> dict[str, float]:
+        self.train_model.train()
+        if self.train_pose is not None:
+            self.train_pose.train()
+        lidar = batch["sparse_depth"] if self.spec["needs_lidar"] else None
+        with torch.autocast(self.device.type, dtype=self.autocast_dtype, enabled=self.use_amp):
+            disps = self.train_model(batch["image_aug"], lidar)
+            T, valid, trans = self._poses(batch)
+        disps = [d.float() for d in disps]
+        if T is not None:
+            T = T.float()
+        obj = compute_objective(disps, self.model.depth, batch, T, valid, self.cfg.loss, trans)
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(obj.loss).backward()
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        self.scheduler.step()
+        parts = dict(obj.parts)
+        parts.update(_diagnostics(disps[0], batch["sparse_depth"], T, valid))
+        parts["lr"] = self.optimizer.param_groups[0]["lr"]
+        self._last_depth = obj.depth
+        return parts
+
+    def _reduce(self, values: dict[str, float]) -> dict[str, float]:
+        if self.world == 1:
+            return values
+        keys = sorted(values)
+        t = torch.tensor([values[k] for k in keys], dtype=torch.float64)
+        dist.all_reduce(t)
+        return {k: float(v) / self.world for k, v in zip(keys, t.tolist(), strict=True)}
+
+    # --- the loop --------------------------------------------------------------------------------------
+    def run(self) -> TrainResult:
+        cfg = self.cfg
+        if self.rank == 0:
+            self.out.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(self.out / "config.yaml", cfg.to_yaml())
+        logger = RunLogger(self.out, enabled=self.rank == 0)
+        sampler = _Batches(len(self.dataset), cfg.data.batch_size, cfg.run.seed, self.step, self.total_steps,
+                           self.rank, self.world)
+        loader = DataLoader(_EpochIndexed(self.dataset), batch_sampler=sampler, collate_fn=collate,
+                            num_workers=cfg.data.num_workers, persistent_workers=False)
+        t0 = time.perf_counter()
+        first_step = self.step
+        window: list[float] = []
+        last_loss = float("nan")
+        try:
+            for batch in loader:
+                parts = self._reduce(self._train_step(_to(batch, self.device)))
+                self.step += 1
+                last_loss = parts["loss"]
+                window.append(last_loss)
+                if self.progress:
+                    self.progress(self.step, self.total_steps)
+                if self.step % cfg.run.log_every == 0 or self.step == self.total_steps:
+                    logger.scalars(self.step, {f"train/{k}" if "/" not in k else k: v for k, v in parts.items()})
+                if self.step % cfg.run.image_every == 0 and self._last_depth is not None:
+                    logger.depth_image(self.step, "train/depth", self._last_depth[0, 0], cfg.model.max_depth)
+                if self.step % cfg.run.checkpoint_every == 0 or self.step == self.total_steps:
+                    self._recalibrate_batchnorm()
+                    # "best" is the lowest mean training loss over a checkpoint interval (lower is better).
+                    mean = float(np.mean(window)) if window else math.inf
+                    window = []
+                    if mean < self.best_loss:
+                        self.best_loss = mean
+                        self._save("best.pt", mean)
+                    self._save("last.pt", last_loss)
+        finally:
+            logger.close()
+        seconds = time.perf_counter() - t0
+        done = self.step - first_step
+        best = self.ckpt_dir / "best.pt"
+        return TrainResult(self.step, last_loss, self.ckpt_dir / "last.pt", best if best.exists() else None, seconds,
+                           done * cfg.data.batch_size / seconds if seconds > 0 and done else 0.0)
+
+
+def build_dataset(cfg: TrainConfig, drives: list[str | Path], pose_source=None, train: bool = True) -> DepthDataset:
+    """The training dataset of ``drives``; ``pose_source``: a pose cache path, a PoseCache, or any
+    object with the cache's ``get(drive, target, source, method)`` (e.g. the HTTP pose client)."""
+    return DepthDataset(drives, dataset_config(cfg, train), pose_cache=pose_source, train=train)
+
+
+def with_resolution(cfg: TrainConfig, height: int | None, width: int | None) -> TrainConfig:
+    """``cfg`` with the training resolution replaced where given (validated again)."""
+    data = {**cfg.data.model_dump(), **{k: v for k, v in (("height", height), ("width", width)) if v}}
+    return TrainConfig.model_validate({**cfg.model_dump(), "data": data})

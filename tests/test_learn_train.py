@@ -1,0 +1,169 @@
+"""Training end to end: configs, exact resume after a kill, DDP on the CPU, predict and evaluate."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from api.cli.main import main
+from geoservice.depth_png import read_depth_png
+from geoservice.synth.writer import write_synthetic_drive
+from learn.checkpoint import build_from_spec, load_checkpoint
+from learn.config import ConfigError, load_config
+from learn.runlog import read_metrics
+
+REPO = Path(__file__).resolve().parents[1]
+SMALL = ["--height", "64", "--width", "192", "--set", "data.batch_size=2", "--set", "run.log_every=1",
+         "--set", "run.bn_recalibration_batches=2", "-q"]
+
+
+@pytest.fixture(scope="module")
+def tiny_drive(tmp_path_factory) -> Path:
+    """A 6-frame synthetic drive at 192x64 with a lead vehicle."""
+    return write_synthetic_drive(tmp_path_factory.mktemp("tiny"), frames=6, seed=3, width=192, height=64,
+                                 lead_vehicles=1, workers=1)
+
+
+@pytest.mark.parametrize("path", sorted((REPO / "configs").glob("*.yaml")), ids=lambda p: p.stem)
+def test_every_shipped_config_is_valid(path: Path) -> None:
+    cfg = load_config(path)
+    assert cfg.data.height % 32 == 0 and cfg.name
+
+
+def test_overrides_and_errors_name_the_key(tmp_path) -> None:
+    cfg = load_config(REPO / "configs" / "lidartouch_monodepth2l.yaml",
+                      ["optim.lr=2e-4", "loss.lidar=hinted", "data.source_offsets=[-2, 2]"])
+    assert cfg.optim.lr == 2e-4 and cfg.loss.lidar == "hinted" and cfg.data.source_offsets == [-2, 2]
+    with pytest.raises(ConfigError, match=r"data\.height"):
+        load_config(None, ["data.height=100"])
+    with pytest.raises(ConfigError, match=r"loss\.lidar"):
+        load_config(None, ["loss.lidar=sometimes"])
+    with pytest.raises(ConfigError, match="nonsense"):
+        load_config(None, ["model.nonsense=1"])
+    with pytest.raises(ConfigError, match="pose"):
+        load_config(None, ["loss.imu=0.05"])  # the IMU loss needs a pose network
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("model: [1, 2\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config(bad)
+
+
+def _train(drive: Path, out: Path, *extra: str) -> int:
+    return main(["train", "--config", str(REPO / "configs" / "lidartouch_monodepth2l.yaml"), "--drive", str(drive),
+                 "--out", str(out), "--workers", "1", *SMALL, *extra])
+
+
+def test_train_writes_run_folder_and_loss_goes_down(tiny_drive, tmp_path) -> None:
+    out = tmp_path / "run"
+    assert _train(tiny_drive, out, "--max-steps", "8", "--set", "optim.lr=1e-3") == 0
+    assert (out / "config.yaml").exists() and (out / "checkpoints" / "last.pt").exists()
+    assert (out / "checkpoints" / "best.pt").exists() and (out / "poses.sqlite").exists()
+    assert list((out / "tensorboard").iterdir())
+    log = read_metrics(out)
+    assert [r["step"] for r in log] == list(range(1, 9))
+    assert np.mean([r["train/lidar"] for r in log[-3:]]) < np.mean([r["train/lidar"] for r in log[:3]])
+    assert all(0.5 < r["diag/pose_translation_m"] < 2.0 for r in log)   # metric PnP poses reach the loss
+    assert {"diag/median_disp_lidar", "diag/median_disp_no_lidar", "train/photometric"} <= set(log[0])
+    ckpt = load_checkpoint(out / "checkpoints" / "last.pt")
+    assert ckpt["spec"]["height"] == 64 and ckpt["spec"]["needs_lidar"] and ckpt["state"]["step"] == 8
+
+
+def test_killed_run_resumes_to_the_same_weights(tiny_drive, tmp_path) -> None:
+    common = ["--max-steps", "6", "--set", "run.checkpoint_every=2"]
+    whole = tmp_path / "whole"
+    assert _train(tiny_drive, whole, *common) == 0
+    killed = tmp_path / "killed"
+    # the pose cache is built first, so both runs read the same poses
+    (killed).mkdir()
+    (killed / "poses.sqlite").write_bytes((whole / "poses.sqlite").read_bytes())
+    args = ["train", "--config", str(REPO / "configs" / "lidartouch_monodepth2l.yaml"), "--drive", str(tiny_drive),
+            "--out", str(killed), "--pose-cache", str(killed / "poses.sqlite"), *SMALL, *common]
+    proc = subprocess.Popen([sys.executable, "-m", "api.cli.main", *args], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    last = killed / "checkpoints" / "last.pt"
+    try:
+        deadline = time.monotonic() + 300
+        while not last.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    stopped_at = load_checkpoint(last)["state"]["step"]
+    assert stopped_at < 6, "the run was not killed before its end"
+    assert main(args) == 0
+    a = load_checkpoint(whole / "checkpoints" / "last.pt")
+    b = load_checkpoint(last)
+    assert b["state"]["step"] == 6
+    for k, v in a["model"].items():
+        assert torch.equal(v, b["model"][k]), k
+    la = {r["step"]: r["train/loss"] for r in read_metrics(whole)}
+    lb = {r["step"]: r["train/loss"] for r in read_metrics(killed)}
+    assert all(la[s] == lb[s] for s in range(stopped_at + 1, 7))
+
+
+def test_ddp_two_processes_match_one_process(tiny_drive, tmp_path) -> None:
+    cache = tmp_path / "poses.sqlite"
+    one = tmp_path / "one"
+    common = ["--max-steps", "3", "--set", "data.batch_size=4", "--set", "data.flip_prob=0",
+              "--set", "data.jitter=false", "--pose-cache", str(cache)]
+    assert main(["poses", "build", "--drive", str(tiny_drive), "--cache", str(cache), "--workers", "1", "-q"]) == 0
+    cmd = ["train", "--config", str(REPO / "configs" / "lidartouch_monodepth2l.yaml"), "--drive", str(tiny_drive),
+           *SMALL, *common]
+    assert main([*cmd, "--out", str(one)]) == 0
+    two = tmp_path / "two"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port",
+                        str(29500 + os.getpid() % 1000), "-m", "api.cli.main", *cmd, "--out", str(two)],
+                       capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    l1 = [x["train/loss"] for x in read_metrics(one)]
+    l2 = [x["train/loss"] for x in read_metrics(two)]
+    assert len(l1) == len(l2) == 3
+    # The same global batch: the losses differ only by batch-norm statistics over 2 instead of 4
+    # samples and by the per-process normalisation of the masked means.
+    assert abs(l2[0] - l1[0]) / l1[0] < 0.05
+    # Both runs start from the same seeded weights and take the same steps on the same batches.
+    assert all(abs(b - a) / a < 0.05 for a, b in zip(l1, l2, strict=True)), (l1, l2)
+    ckpt_two = load_checkpoint(two / "checkpoints" / "last.pt")
+    assert ckpt_two["state"]["step"] == 3
+    torch.manual_seed(0)
+    init = build_from_spec(ckpt_two["spec"]).state_dict()
+    assert any(not torch.equal(init[k], v) for k, v in ckpt_two["model"].items() if v.dtype.is_floating_point)
+
+
+def test_predict_and_evaluate_cli(tiny_drive, tmp_path, capsys) -> None:
+    out = tmp_path / "run"
+    assert _train(tiny_drive, out, "--max-steps", "2") == 0
+    ckpt = out / "checkpoints" / "last.pt"
+    image = tiny_drive / "image_02" / "data" / "0000000002.png"
+    scan = tiny_drive / "velodyne_points" / "data" / "0000000002.bin"
+    calib = tiny_drive.parent
+    depth_png = tmp_path / "d.png"
+    assert main(["predict", "--checkpoint", str(ckpt), "--image", str(image), "--scan", str(scan), "--calib",
+                 str(calib), "--out", str(depth_png), "--preview"]) == 0
+    depth = read_depth_png(depth_png)
+    assert depth.shape == (64, 192) and (depth > 0).all()
+    assert (tmp_path / "d.preview.png").exists()
+    capsys.readouterr()
+    assert main(["predict", "--checkpoint", str(ckpt), "--image", str(image), "--out", str(depth_png)]) == 2
+    assert "needs the LiDAR" in capsys.readouterr().err
+    assert main(["evaluate", "--checkpoint", str(ckpt), "--drive", str(tiny_drive), "--json", "--out",
+                 str(tmp_path / "eval")]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["frames"] == 6 and res["gt_sources"] == {"png": 6}
+    assert res["metric"]["count"] == 6 and res["metric"]["abs_rel"] > 0
+    assert set(res["cdr"]) == {f"{t / 10:.1f}" for t in range(1, 11)}
+    assert (tmp_path / "eval" / "cdr.png").exists() and (tmp_path / "eval" / "cdr.csv").exists()
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    assert main(["predict", "--checkpoint", str(bad), "--image", str(image), "--out", str(depth_png)]) == 2
