@@ -1,0 +1,80 @@
+"""The assembled training objective: sources without a pose, LiDAR-only and ground-truth supervision."""
+
+from __future__ import annotations
+
+import torch
+
+from learn.config import LossConfig
+from learn.networks.depth_net import disp_to_depth
+from learn.objective import compute_objective
+
+
+def _batch(b: int = 2, h: int = 16, w: int = 24, seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    image = torch.rand(b, 3, h, w, generator=g)
+    sources = torch.stack([image.roll(1, dims=-1), image.roll(-1, dims=-1)], dim=1)
+    sparse = torch.zeros(b, 1, h, w)
+    sparse[:, :, 5, ::3] = 8.0
+    K = torch.tensor([[20.0, 0, (w - 1) / 2], [0, 20.0, (h - 1) / 2], [0, 0, 1]]).expand(b, 3, 3)
+    return {"image": image, "sources": sources, "sparse_depth": sparse, "K": K.clone(),
+            "imu_translation": torch.ones(b, 2), "imu_valid": torch.ones(b, 2, dtype=torch.bool)}
+
+
+def _depth(d):
+    return disp_to_depth(d, 0.1, 100.0)
+
+
+def _disps(b: int = 2, h: int = 16, w: int = 24, value: float = 0.3) -> list[torch.Tensor]:
+    return [torch.full((b, 1, h // 2 ** s, w // 2 ** s), value) for s in range(4)]
+
+
+def test_a_source_without_pose_never_counts() -> None:
+    batch = _batch()
+    T = torch.eye(4).expand(2, 2, 4, 4).clone()
+    T[:, :, 0, 3] = 0.1
+    cfg = LossConfig(lidar="none", smoothness=0.0, automask=False, scales=1)
+    one_valid = torch.tensor([[True, False], [True, False]])
+    ref = compute_objective(_disps(), _depth, batch, T, one_valid, cfg).loss
+    garbage = dict(batch)
+    garbage["sources"] = batch["sources"].clone()
+    garbage["sources"][:, 1] = torch.rand_like(garbage["sources"][:, 1])
+    assert torch.allclose(compute_objective(_disps(), _depth, garbage, T, one_valid, cfg).loss, ref)
+    only_first = dict(batch)
+    only_first["sources"] = batch["sources"][:, :1]
+    alone = compute_objective(_disps(), _depth, only_first, T[:, :1], one_valid[:, :1], cfg).loss
+    assert torch.allclose(alone, ref)
+    none_valid = torch.zeros(2, 2, dtype=torch.bool)
+    assert compute_objective(_disps(), _depth, batch, T, none_valid, cfg).loss == 0
+
+
+def test_masked_lidar_term_is_the_mean_abs_depth_error_at_lidar_pixels() -> None:
+    batch = _batch()
+    cfg = LossConfig(photometric=False, lidar="masked", smoothness=0.0, scales=4)
+    disps = _disps(value=0.3)
+    obj = compute_objective(disps, _depth, batch, None, torch.zeros(2, 2, dtype=torch.bool), cfg)
+    expected = (_depth(torch.tensor(0.3)) - 8.0).abs()
+    assert torch.allclose(obj.loss, expected, rtol=1e-5)
+    assert obj.parts["photometric"] == 0
+
+
+def test_supervised_ground_truth_loss() -> None:
+    batch = _batch()
+    gt = torch.zeros(2, 1, 16, 24)
+    gt[:, :, 10:, :] = 5.0
+    batch["gt_train"] = gt
+    cfg = LossConfig(supervised_gt=True, photometric=False, lidar="none", smoothness=0.0, scales=1)
+    obj = compute_objective(_disps(value=0.5), _depth, batch, None, torch.zeros(2, 2, dtype=torch.bool), cfg)
+    assert torch.allclose(obj.loss, (_depth(torch.tensor(0.5)) - 5.0).abs(), rtol=1e-5)
+
+
+def test_imu_loss_joins_with_its_weight() -> None:
+    batch = _batch()
+    T = torch.eye(4).expand(2, 2, 4, 4).clone()
+    valid = torch.ones(2, 2, dtype=torch.bool)
+    cfg = LossConfig(lidar="none", smoothness=0.0, scales=1, imu=0.5)
+    trans = torch.zeros(2, 2, 3)
+    trans[..., 2] = 3.0                      # |t| = 3 m against an IMU magnitude of 1 m
+    with_imu = compute_objective(_disps(), _depth, batch, T, valid, cfg, trans)
+    without = compute_objective(_disps(), _depth, batch, T, valid, cfg.model_copy(update={"imu": 0.0}), trans)
+    assert abs(with_imu.parts["imu"] - 2.0) < 1e-6
+    assert torch.allclose(with_imu.loss - without.loss, torch.tensor(1.0))
