@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import tempfile
-import time
 from pathlib import Path
 
 from common import real_drive_path
@@ -38,25 +37,18 @@ MODELS = {"LiDARTouch-Monodepth2-L (PnP, P+L4)": "lidartouch_monodepth2l.yaml",
           "Monodepth2 + pose net + IMU": "monodepth2_posenet_imu.yaml"}
 
 
-def _config(name: str, args, steps: int | None):
-    sets = [f"data.batch_size={args.batch}", "run.log_every=10", f"optim.lr={args.lr}", "run.checkpoint_every=100000"]
-    if steps:
-        sets.append(f"optim.max_steps={steps}")
+def _config(name: str, args):
+    # A time budget instead of a step count, so the learning rate stays constant within it.
+    sets = [f"data.batch_size={args.batch}", "run.log_every=10", f"optim.lr={args.lr}", "optim.max_steps=1000000",
+            "run.checkpoint_every=1000000", f"run.time_budget_s={args.budget}", "data.cache_images=true"]
     return with_resolution(load_config(CONFIGS / name, sets), args.height, args.width)
 
 
-def train_for(name: str, drive, cache: Path | None, out: Path, args) -> tuple[Path, int, float]:
-    """Train config ``name`` for about ``args.budget`` seconds: a few timed steps, then the rest."""
-    probe = _config(name, args, 3)
-    ds = build_dataset(probe, [drive], cache)
-    t0 = time.perf_counter()
-    Training(probe, ds, out / "probe").run()
-    per_step = (time.perf_counter() - t0) / 3
-    steps = max(10, int(args.budget / per_step))
-    cfg = _config(name, args, steps)
-    t0 = time.perf_counter()
-    result = Training(cfg, build_dataset(cfg, [drive], cache), out / "run").run()
-    return result.last, steps, time.perf_counter() - t0
+def train_for(name: str, drive, cache: Path | None, out: Path, args) -> tuple[Path, int]:
+    """Train config ``name`` for ``args.budget`` seconds; its last checkpoint and the steps taken."""
+    cfg = _config(name, args)
+    result = Training(cfg, build_dataset(cfg, [drive], cache), out).run()
+    return result.last, result.steps
 
 
 def pose_cache(drive, path: Path) -> Path:
@@ -73,7 +65,7 @@ def table(title: str, train_drive, test_drive, args, tmp: Path) -> None:
     print(f"{'model':40s} {'steps':>6s} {'AbsRel':>7s} {'RMSE m':>7s} {'d<1.25':>7s} {'scale':>6s} "
           f"{'CDR(0.5)':>9s} {'masks':>6s}")
     for label, cfg_name in MODELS.items():
-        ckpt, steps, _ = train_for(cfg_name, train_drive, cache, tmp / title / cfg_name, args)
+        ckpt, steps = train_for(cfg_name, train_drive, cache, tmp / title / cfg_name, args)
         ev = evaluate_drive(DepthPredictor.load(ckpt), test_drive)
         m = ev.metric
         cdr = ev.cdr.get(0.5, float("nan"))

@@ -27,6 +27,7 @@ class DataConfig(_Section):
     jitter: bool = True
     batch_size: int = Field(4, gt=0, description="global batch (split over DDP processes)")
     num_workers: int = Field(0, ge=0)
+    cache_images: bool = Field(False, description="keep the resized images in memory (small drives)")
 
     @field_validator("height", "width")
     @classmethod
@@ -96,6 +97,8 @@ class RunConfig(_Section):
     log_every: int = Field(10, gt=0)
     checkpoint_every: int = Field(100, gt=0)
     image_every: int = Field(200, gt=0)
+    time_budget_s: float | None = Field(None, gt=0, description="stop (with a checkpoint) after this many "
+                                                                "seconds of training")
     bn_recalibration_batches: int = Field(8, ge=0, description="before each checkpoint, re-estimate the batch-norm "
                                                                "statistics on this many batches (0 = off)")
 

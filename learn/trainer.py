@@ -55,7 +55,8 @@ def dataset_config(cfg: TrainConfig, train: bool = True) -> DatasetConfig:
                          sparsify=SparsifyParams(beams=cfg.data.beams), pose_method=cfg.pose.method,
                          flip_prob=cfg.data.flip_prob if train else 0.0,
                          jitter=JitterParams() if cfg.data.jitter and train else None,
-                         gt_source="auto", seed=cfg.run.seed, train_gt=cfg.loss.supervised_gt and train)
+                         gt_source="auto", seed=cfg.run.seed, train_gt=cfg.loss.supervised_gt and train,
+                         cache_images=cfg.data.cache_images)
 
 
 def lr_factor(cfg: TrainConfig, step: int, total_steps: int, steps_per_epoch: int) -> float:
@@ -139,7 +140,7 @@ def _diagnostics(disp0: torch.Tensor, sparse: torch.Tensor, T: torch.Tensor | No
     if (~has).any():
         out["diag/median_disp_no_lidar"] = float(disp0.detach()[~has].median())
     if T is not None and valid.any():
-        out["diag/pose_translation_m"] = float(T[..., :3, 3].norm(dim=-1)[valid].mean())
+        out["diag/pose_translation_m"] = float(T.detach()[..., :3, 3].norm(dim=-1)[valid].mean())
     return out
 
 
@@ -293,6 +294,14 @@ class Training:
         dist.all_reduce(t)
         return {k: float(v) / self.world for k, v in zip(keys, t.tolist(), strict=True)}
 
+    def _agree(self, flag: bool) -> bool:
+        """True on every process when it is True on one (all processes stop at the same step)."""
+        if self.world == 1:
+            return flag
+        t = torch.tensor([1.0 if flag else 0.0])
+        dist.all_reduce(t, op=dist.ReduceOp.MAX)
+        return bool(t.item() > 0)
+
     # --- the loop --------------------------------------------------------------------------------------
     def run(self) -> TrainResult:
         cfg = self.cfg
@@ -320,7 +329,9 @@ class Training:
                     logger.scalars(self.step, {f"train/{k}" if "/" not in k else k: v for k, v in parts.items()})
                 if self.step % cfg.run.image_every == 0 and self._last_depth is not None:
                     logger.depth_image(self.step, "train/depth", self._last_depth[0, 0], cfg.model.max_depth)
-                if self.step % cfg.run.checkpoint_every == 0 or self.step == self.total_steps:
+                out_of_time = self._agree(cfg.run.time_budget_s is not None
+                                          and time.perf_counter() - t0 >= cfg.run.time_budget_s)
+                if self.step % cfg.run.checkpoint_every == 0 or self.step == self.total_steps or out_of_time:
                     self._recalibrate_batchnorm()
                     # "best" is the lowest mean training loss over a checkpoint interval (lower is better).
                     mean = float(np.mean(window)) if window else math.inf
@@ -329,6 +340,8 @@ class Training:
                         self.best_loss = mean
                         self._save("best.pt", mean)
                     self._save("last.pt", last_loss)
+                if out_of_time:
+                    break
         finally:
             logger.close()
         seconds = time.perf_counter() - t0

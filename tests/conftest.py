@@ -79,6 +79,6 @@ def trained_checkpoint(real_drive_path: Path, tmp_path_factory) -> Path:
         build_poses([plan_drive(drive, params)], cache, params, workers=2)
     cfg = with_resolution(load_config(REPO / "configs" / "lidartouch_monodepth2l.yaml",
                                       ["optim.max_steps=120", "optim.lr=5e-4", "data.batch_size=4",
-                                       "run.checkpoint_every=40"]), 96, 320)
+                                       "run.checkpoint_every=40", "data.cache_images=true"]), 96, 320)
     result = Training(cfg, build_dataset(cfg, [drive], out / "poses.sqlite"), out / "run").run()
     return result.last

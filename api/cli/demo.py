@@ -118,7 +118,8 @@ def train_and_evaluate(drive, out: Path, poses: Path, steps: int, quiet: bool) -
                "at 96x320 on the CPU")
     # The defaults are configs/lidartouch_monodepth2l.yaml (the paper's LiDARTouch setting).
     cfg = with_resolution(load_config(None, [f"optim.max_steps={steps}", "optim.lr=5e-4", "data.batch_size=4",
-                                             "run.checkpoint_every=50", "run.log_every=10"]), 96, 320)
+                                             "run.checkpoint_every=50", "run.log_every=10",
+                                             "data.cache_images=true"]), 96, 320)
     training = Training(cfg, build_dataset(cfg, [drive], poses), out / "run")
     with progress_bar(training.total_steps, "train", quiet) as advance:
         advance(training.step)

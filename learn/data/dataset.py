@@ -76,6 +76,7 @@ class DatasetConfig:
     gt_source: str | None = "auto"
     seed: int = 0
     train_gt: bool = False
+    cache_images: bool = False
 
     def __post_init__(self) -> None:
         if self.height < 1 or self.width < 1:
@@ -150,11 +151,12 @@ class DepthDataset(Dataset):
         self._cache_pid: int | None = None
         self._camera_poses: dict[int, dict[int, np.ndarray] | None] = {}
         self._imu_poses: dict[int, dict[int, np.ndarray] | None] = {}
+        self._images: dict[tuple[int, int], tuple[np.ndarray, tuple[int, int]]] = {}
 
     def __getstate__(self) -> dict:
         # The SQLite connection cannot cross processes; workers reopen the cache.
         state = self.__dict__.copy()
-        for k in ("_cache", "_cache_pid", "_camera_poses", "_imu_poses"):
+        for k in ("_cache", "_cache_pid", "_camera_poses", "_imu_poses", "_images"):
             state.pop(k, None)
         return state
 
@@ -253,13 +255,13 @@ class DepthDataset(Dataset):
         size = (cfg.width, cfg.height)
         aug = self.augmentation(index)
 
-        raw = [drive.image(f) for f in [t] + [t + o for o in cfg.source_offsets]]
-        h0, w0 = raw[0].shape[:2]
+        resized = [self._resized_image(di, f) for f in [t] + [t + o for o in cfg.source_offsets]]
+        h0, w0 = resized[0][1]
         calib = drive.calibration
         if calib.image_size != (w0, h0):
             raise DataError(drive.image_path(t), f"image is {w0}x{h0} but the calibration says {calib.image_size}")
         K = scale_intrinsics(calib.K, (w0, h0), size)
-        images = _to_tensor([resize_image(im, size) for im in raw])
+        images = _to_tensor([im for im, _ in resized])
         sd, _ = frame_sparse_depth(drive, t, cfg.sparsify, self._motion_poses(di))
         depth = resize_sparse_depth(sd, calib.K, K, size)
         T, pose_ok = self.poses(di, t)
@@ -295,6 +297,18 @@ class DepthDataset(Dataset):
         if not self.train and cfg.gt_source is not None:
             sample["gt_depth"] = torch.from_numpy(self._ground_truth(drive, t, (h0, w0)))[None]
         return sample
+
+    def _resized_image(self, di: int, frame: int) -> tuple[np.ndarray, tuple[int, int]]:
+        """A frame at the training resolution and its original (height, width); kept in memory with
+        ``config.cache_images`` (decoding a KITTI PNG costs more than a small training step)."""
+        key = (di, frame)
+        if key in self._images:
+            return self._images[key]
+        raw = self.drives[di].image(frame)
+        out = (resize_image(raw, (self.config.width, self.config.height)), raw.shape[:2])
+        if self.config.cache_images:
+            self._images[key] = out
+        return out
 
     def _ground_truth(self, drive: Drive, frame: int, shape: tuple[int, int]) -> np.ndarray:
         """(H, W) float32 metres; zeros where the requested source has nothing for this frame, so
