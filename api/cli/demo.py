@@ -34,8 +34,8 @@ def add_parser(sub) -> None:
         description="Render a synthetic drive with lead vehicles, describe it, sparsify its LiDAR to 4 beams and "
                     "check the sparse depth against the exact ground truth, build the pose cache of the drive (SIFT + "
                     "RANSAC PnP + GTSAM) and evaluate it against the exact poses, train a small LiDARTouch "
-                    "Monodepth2-L on the drive and evaluate it (Eigen metrics, CDR plot, a depth PNG). Needs no data "
-                    "and no network.")
+                    "Monodepth2-L on the drive and evaluate it (Eigen metrics, CDR plot, a depth PNG), and call the "
+                    "HTTP service once for depth and once for a pose. Needs no data and no network.")
     p.add_argument("--out", default="lidartouch-demo", help="working folder (default ./lidartouch-demo)")
     p.add_argument("--frames", type=int, default=30, help="frames of the synthetic drive (default 30)")
     p.add_argument("--seed", type=int, default=7, help="scene seed (default 7)")
@@ -107,12 +107,52 @@ def run(args: argparse.Namespace) -> int:
         evaluation = evaluate_cache(cache, "gt")
     print_evaluation(evaluation)
     ok &= evaluation["methods"]["smoothed"]["usable"] == len(plan.requested)
+    checkpoint = None
     if args.train_steps > 0:
-        ok &= train_and_evaluate(drive, out, out / "poses.sqlite", args.train_steps, args.quiet)
+        checkpoint = train_and_evaluate(drive, out, out / "poses.sqlite", args.train_steps, args.quiet)
+        ok &= checkpoint is not None
+    ok &= call_service(drive, out, checkpoint)
     return 0 if ok else 1
 
 
-def train_and_evaluate(drive, out: Path, poses: Path, steps: int, quiet: bool) -> bool:
+def _files(drive, frame: int) -> dict:
+    raw = drive.path.parent
+    return {"scan": ("scan.bin", drive.scan_path(frame).read_bytes(), "application/octet-stream"),
+            "calib": ("calib_cam_to_cam.txt", (raw / "calib_cam_to_cam.txt").read_bytes(), "text/plain"),
+            "calib_velo": ("calib_velo_to_cam.txt", (raw / "calib_velo_to_cam.txt").read_bytes(), "text/plain")}
+
+
+def call_service(drive, out: Path, checkpoint: Path | None) -> bool:
+    """Step 8: the HTTP service on loopback, asked once for depth and once for a pose, then stopped."""
+    import httpx
+
+    from api.service.client_demo import serve_in_background
+    from api.service.settings import Settings
+
+    t0 = _step("8. the HTTP service: POST /v1/depth and POST /v1/pose on 127.0.0.1, then stop it")
+    frame = drive.frames[len(drive.frames) // 2]
+    image = ("image.png", drive.image_path(frame).read_bytes(), "image/png")
+    source = ("source.png", drive.image_path(frame + 1).read_bytes(), "image/png")
+    settings = Settings(checkpoint=checkpoint, data_root=out / "data", pose_cache=out / "poses.sqlite",
+                        compute_threads=2)
+    ok = True
+    with serve_in_background(settings) as url, httpx.Client(base_url=url, timeout=120) as client:
+        print(f"serving on {url}")
+        if checkpoint is not None:
+            r = client.post("/v1/depth", params={"format": "json"}, files={"image": image, **_files(drive, frame)})
+            ok &= r.status_code == 200
+            print(f"POST /v1/depth?format=json (frame {frame}) -> {r.status_code}: {r.text[:400]}")
+        r = client.post("/v1/pose", files={"image_target": image, "image_source": source, **_files(drive, frame)})
+        ok &= r.status_code == 200
+        body = r.json()
+        T = body.get("T")
+        print(f"POST /v1/pose (target {frame}, source {frame + 1}) -> {r.status_code}: status {body.get('status')}, "
+              f"inliers {body.get('inliers')}, t = {None if T is None else [round(row[3], 3) for row in T[:3]]} m")
+    print(f"server stopped ({time.perf_counter() - t0:.0f} s)")
+    return ok
+
+
+def train_and_evaluate(drive, out: Path, poses: Path, steps: int, quiet: bool) -> Path | None:
     """Steps 6-7: a small LiDARTouch Monodepth2-L on the drive, its metrics, a depth PNG and the CDR plot."""
     t0 = _step(f"6. train LiDARTouch-Monodepth2-L (PnP poses, photometric + masked 4-beam LiDAR), {steps} steps "
                "at 96x320 on the CPU")
@@ -142,4 +182,4 @@ def train_and_evaluate(drive, out: Path, poses: Path, steps: int, quiet: bool) -
     plot_cdr(out / "cdr.png", {"LiDARTouch-Monodepth2-L": ev.cdr})
     print(f"wrote {out / f'depth_{frame:010d}.png'} (+ .preview.png), {out / 'cdr.csv'}, {out / 'cdr.png'} "
           f"({time.perf_counter() - t0:.0f} s)")
-    return bool(np.isfinite(ev.metric.abs_rel))
+    return result.last if np.isfinite(ev.metric.abs_rel) else None

@@ -11,7 +11,7 @@ from api.cli.common import CommandError
 from geoservice.errors import DataError
 
 # Sub-command modules, in the order --help lists them.
-COMMANDS = ["info", "sparsify", "poses", "synth", "demo"]
+COMMANDS = ["info", "sparsify", "poses", "synth", "train", "evaluate", "predict", "serve", "demo"]
 
 
 def _version() -> str:

@@ -1,0 +1,87 @@
+"""``POST /v1/depth``: the depth network on an uploaded frame; ``GET /v1/models``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Depends, File, HTTPException, Query, Request, UploadFile
+from fastapi.responses import JSONResponse, Response
+
+from api.service import inputs, render, uploads
+from api.service.fields import Beams, beams_or_all, geometry_fields
+from api.service.inputs import GeometryUploads
+from api.service.schemas import DepthStats, ErrorOut, ModelOut, ModelsOut
+from api.service.state import ServiceState, State, add_queue_time
+from api.service.uploads import require_multipart
+
+router = APIRouter(prefix="/v1", tags=["depth"])
+
+_ERRORS = {413: {"model": ErrorOut, "description": "request too large"},
+           415: {"model": ErrorOut, "description": "not multipart, or a part of the wrong type"},
+           422: {"model": ErrorOut, "description": "a field that cannot be used (undecodable, wrong calibration)"},
+           503: {"model": ErrorOut, "description": "this server has no depth model"}}
+
+
+@router.get("/models", response_model=ModelsOut, summary="the depth model this server answers with")
+def models(state: State) -> ModelsOut:
+    if state.model is None:
+        return ModelsOut(models=[])
+    return ModelsOut(models=[ModelOut(name="default", needs_lidar=state.model.needs_lidar, info=state.model.info)])
+
+
+@dataclass(frozen=True)
+class _Answer:
+    body: bytes | dict
+    media_type: str
+    model_s: float
+    waited_s: float
+
+
+def _predict(state: ServiceState, image_bytes: bytes, geo: GeometryUploads, beams: int | None, fmt: str,
+             preview: bool) -> _Answer:
+    limit = state.settings.max_image_pixels
+    rgb = inputs.image(image_bytes, "image", limit)
+    h, w = rgb.shape[:2]
+    lidar = inputs.lidar_input(geo, (w, h), beams, limit)
+    model = state.model
+    if model.needs_lidar and lidar.sparse is None:
+        raise HTTPException(422, "this model needs LiDAR: send scan with calib, or sparse_depth")
+    depth, model_s, waited_s = model.predict(rgb, lidar.sparse, lidar.K)
+    if preview:
+        return _Answer(render.preview_png(depth), "image/png", model_s, waited_s)
+    if fmt == "npy":
+        return _Answer(render.npy(depth), render.NPY_MEDIA_TYPE, model_s, waited_s)
+    if fmt == "json":
+        stats = render.depth_stats(depth, lidar.sparse)
+        return _Answer(DepthStats(**stats, model_ms=round(model_s * 1000, 3), model=model.info).model_dump(),
+                       "application/json", model_s, waited_s)
+    return _Answer(render.depth_png(depth), "image/png", model_s, waited_s)
+
+
+@router.post("/depth", dependencies=[Depends(require_multipart)], response_class=Response,
+             summary="depth map of a frame (PNG/JPEG), optionally with its LiDAR scan or sparse depth",
+             responses={200: {"description": "KITTI depth PNG (uint16, metres x 256; default), float32 .npy "
+                                             "(format=npy), statistics (format=json) or a colour preview "
+                                             "(preview=true)",
+                              "model": DepthStats, "content": {"image/png": {}, render.NPY_MEDIA_TYPE: {}}},
+                        **_ERRORS})
+async def depth(request: Request, state: State,
+                image: Annotated[UploadFile, File(description="the rectified colour image, PNG or JPEG")],
+                geo: Annotated[GeometryUploads, Depends(geometry_fields)],
+                beams: Beams = 4,
+                format: Annotated[Literal["png", "npy", "json"], Query(description="answer format")] = "png",
+                preview: Annotated[bool, Query(description="a colourised PNG instead of the depth values")] = False,
+                ) -> Response:
+    if state.model is None:
+        raise HTTPException(503, "this server has no depth model (start it with LIDARTOUCH_CHECKPOINT)")
+    if preview and format != "png":
+        raise HTTPException(422, "preview=true answers a PNG: leave format out (or format=png)")
+    image_bytes = await uploads.read_file(image, "image", uploads.IMAGE)
+    answer = await state.compute(request, _predict, state, image_bytes, geo, beams_or_all(beams), format, preview)
+    request.state.compute_s = answer.model_s
+    add_queue_time(request, answer.waited_s)
+    state.metrics.compute.labels("depth_model").observe(answer.model_s)
+    if isinstance(answer.body, dict):
+        return JSONResponse(answer.body)
+    return Response(answer.body, media_type=answer.media_type)

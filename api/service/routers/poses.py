@@ -1,0 +1,88 @@
+"""``POST /v1/pose`` (the pose of an uploaded pair) and ``GET /v1/poses`` (cached, or computed on a miss)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Depends, File, HTTPException, Query, Request, UploadFile
+
+from api.service import inputs, uploads
+from api.service.fields import Beams, beams_or_all, geometry_fields
+from api.service.inputs import GeometryUploads
+from api.service.routers.depth import _ERRORS
+from api.service.schemas import CachedPoseOut, ErrorOut, PoseOut
+from api.service.state import ServiceState, State
+from api.service.uploads import require_multipart
+from geoservice.errors import DataError
+from geoservice.posebuild import PoseBuildParams, estimate_pose
+from geoservice.types import RelativePose
+
+router = APIRouter(prefix="/v1", tags=["poses"])
+
+DEFAULT_BEAMS = PoseBuildParams().beams
+ImageFile = Annotated[UploadFile, File(description="rectified colour image, PNG or JPEG")]
+
+
+def _pose(state: ServiceState, target: bytes, source: bytes, geo: GeometryUploads,
+          beams: int | None) -> tuple[RelativePose, float]:
+    limit = state.settings.max_image_pixels
+    # Grey, decoded as a build decodes the PNG files of a drive: the same bytes give the same pose.
+    grey_t = inputs.image(target, "image_target", limit, grey=True)
+    grey_s = inputs.image(source, "image_source", limit, grey=True)
+    if grey_t.shape != grey_s.shape:
+        raise DataError("image_source", f"is {grey_s.shape[1]}x{grey_s.shape[0]} but image_target is "
+                                        f"{grey_t.shape[1]}x{grey_t.shape[0]}")
+    h, w = grey_t.shape
+    lidar = inputs.lidar_input(geo, (w, h), beams, limit)
+    t0 = time.perf_counter()
+    pose = estimate_pose(grey_t, grey_s, lidar.sparse, lidar.K, replace(PoseBuildParams(), beams=beams))
+    return pose, time.perf_counter() - t0
+
+
+@router.post("/pose", dependencies=[Depends(require_multipart)], response_model=PoseOut,
+             summary="metric pose (target camera -> source camera) of an image pair, from the target's LiDAR",
+             description="SIFT on both grey images, matches, 3D points from the target's N-beam LiDAR, RANSAC PnP: "
+                         "the raw pose of a pair exactly as `lidartouch poses build` computes it (method pnp).",
+             responses={k: v for k, v in _ERRORS.items() if k != 503})
+async def pose(request: Request, state: State, image_target: ImageFile, image_source: ImageFile,
+               geo: Annotated[GeometryUploads, Depends(geometry_fields)],
+               beams: Beams = DEFAULT_BEAMS) -> PoseOut:
+    if not geo.has_lidar:
+        raise HTTPException(422, "the target's LiDAR is needed: send scan with calib, or sparse_depth with "
+                                 "calib or fx/fy/cx/cy")
+    if geo.calib is None and geo.intrinsics is None:
+        raise HTTPException(422, "intrinsics are needed: send calib, or fx, fy, cx, cy")
+    target = await uploads.read_file(image_target, "image_target", uploads.IMAGE)
+    source = await uploads.read_file(image_source, "image_source", uploads.IMAGE)
+    p, seconds = await state.compute(request, _pose, state, target, source, geo, beams_or_all(beams))
+    request.state.compute_s = seconds
+    state.metrics.compute.labels("pose").observe(seconds)
+    return PoseOut.of(p)
+
+
+@router.get("/poses", response_model=CachedPoseOut,
+            summary="the pose of a pair of a drive: from the pose cache, or computed now on a miss",
+            responses={404: {"model": ErrorOut, "description": "unknown drive or frame"},
+                       422: {"model": ErrorOut, "description": "invalid parameters"}})
+async def get_pose(request: Request, state: State,
+                   drive: Annotated[str, Query(min_length=1, max_length=512,
+                                               description="drive name as in the cache (date/drive, sequences/NN) "
+                                                           "or its path relative to the data root")],
+                   target: Annotated[int, Query(ge=0, le=10_000_000)],
+                   source: Annotated[int, Query(ge=0, le=10_000_000)],
+                   method: Annotated[Literal["pnp", "filtered", "smoothed"],
+                                     Query(description="which pose of the cache")] = "smoothed",
+                   compute: Annotated[bool, Query(description="compute the raw PnP pose on a cache miss")] = True,
+                   ) -> CachedPoseOut:
+    if target == source:
+        raise HTTPException(422, "target and source must differ")
+    t0 = time.perf_counter()
+    name, p, cached = await state.compute(request, state.poses.lookup, drive, target, source, method, compute)
+    if not cached:
+        request.state.compute_s = time.perf_counter() - t0 - getattr(request.state, "queue_s", 0.0)
+        state.metrics.compute.labels("pose").observe(request.state.compute_s)
+    state.metrics.pose_lookups.labels("cache" if cached else "computed").inc()
+    out = PoseOut.of(p).model_dump() | {"reason": state.redact(p.reason)}
+    return CachedPoseOut(**out, drive=name, target=target, source=source, cached=cached)

@@ -1,0 +1,206 @@
+"""Load on the HTTP service: N concurrent clients on loopback against depth, pose and sparse depth.
+
+Starts ``lidartouch serve`` in a subprocess on a free loopback port (or uses --url), uploads frame 10
+(and 11 for the pose) of the real KITTI drive, and prints one table per run: requests/s, client
+latency p50/p99, errors (must be 0), the server's own split of each answer from its Server-Timing
+header (compute = the model or the geometry alone; API = the rest of the server's time: parsing the
+upload, decoding, encoding; transport = client latency minus the server's time), and the server's
+resident memory (from /metrics) before and after.
+
+    python bench/load.py --checkpoint RUN/checkpoints/last.pt [--clients 1,4] [--requests 40]
+    python bench/load.py --url http://127.0.0.1:8000 [--api-key KEY]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+
+import httpx
+import numpy as np
+from common import REPO, real_drive_path
+
+from api.cli.common import print_table
+
+
+@dataclass
+class Sample:
+    ok: bool
+    latency_s: float
+    total_ms: float = float("nan")
+    queue_ms: float = float("nan")
+    compute_ms: float = float("nan")
+
+
+@dataclass
+class Endpoint:
+    name: str
+    method: str
+    path: str
+    files: dict = field(default_factory=dict)
+    params: dict = field(default_factory=dict)
+
+
+def inputs() -> dict[str, tuple]:
+    d = real_drive_path()
+    date = d.parent
+    return {"image_10": ("10.png", (d / "image_02/data/0000000010.png").read_bytes(), "image/png"),
+            "image_11": ("11.png", (d / "image_02/data/0000000011.png").read_bytes(), "image/png"),
+            "scan_10": ("10.bin", (d / "velodyne_points/data/0000000010.bin").read_bytes(), "application/octet-stream"),
+            "calib": ("calib_cam_to_cam.txt", (date / "calib_cam_to_cam.txt").read_bytes(), "text/plain"),
+            "calib_velo": ("calib_velo_to_cam.txt", (date / "calib_velo_to_cam.txt").read_bytes(), "text/plain")}
+
+
+def endpoints(f: dict, with_depth: bool) -> list[Endpoint]:
+    geo = {"scan": f["scan_10"], "calib": f["calib"], "calib_velo": f["calib_velo"]}
+    out = []
+    if with_depth:
+        out.append(Endpoint("depth", "POST", "/v1/depth", {"image": f["image_10"], **geo}))
+    out.append(Endpoint("pose", "POST", "/v1/pose", {"image_target": f["image_10"], "image_source": f["image_11"],
+                                                      **geo}))
+    out.append(Endpoint("sparse-depth", "POST", "/v1/sparse-depth", geo))
+    return out
+
+
+def _timing(header: str | None) -> tuple[float, float, float]:
+    """(total, queue, compute) milliseconds of a Server-Timing header (queue 0 when absent)."""
+    parts = dict(p.strip().split(";dur=") for p in (header or "").split(",") if ";dur=" in p)
+    return float(parts.get("total", "nan")), float(parts.get("queue", "0")), float(parts.get("compute", "nan"))
+
+
+def rss_mb(client: httpx.Client) -> float:
+    for line in client.get("/metrics").text.splitlines():
+        if line.startswith("process_resident_memory_bytes"):
+            return float(line.split()[-1]) / 2 ** 20
+    return float("nan")
+
+
+def run_load(url: str, ep: Endpoint, clients: int, requests: int, headers: dict) -> list[Sample]:
+    """``requests`` requests spread over ``clients`` threads, each with its own connection."""
+    samples: list[Sample] = []
+    lock = threading.Lock()
+    counter = iter(range(requests))
+
+    def client_loop() -> None:
+        with httpx.Client(base_url=url, timeout=300, headers=headers) as c:
+            while True:
+                with lock:
+                    if next(counter, None) is None:
+                        return
+                t0 = time.perf_counter()
+                try:
+                    r = c.request(ep.method, ep.path, files=ep.files or None, params=ep.params)
+                    s = Sample(r.status_code == 200, time.perf_counter() - t0, *_timing(r.headers.get("server-timing")))
+                except httpx.HTTPError:
+                    s = Sample(False, time.perf_counter() - t0)
+                with lock:
+                    samples.append(s)
+
+    threads = [threading.Thread(target=client_loop) for _ in range(clients)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return samples
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_server(checkpoint: str | None, threads: int | None) -> tuple[subprocess.Popen, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("LIDARTOUCH_") or k == "LIDARTOUCH_TEST_DATA"}
+    if checkpoint:
+        env["LIDARTOUCH_CHECKPOINT"] = str(checkpoint)
+    if threads:
+        env["LIDARTOUCH_COMPUTE_THREADS"] = str(threads)
+    port = _free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "api.cli.main", "serve", "--port", str(port), "--log-level",
+                             "warning"], env=env, cwd=REPO, stdin=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            sys.exit(f"lidartouch serve exited with {proc.returncode}")
+        try:
+            if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
+                return proc, url
+        except httpx.TransportError:
+            pass
+        time.sleep(0.2)
+    proc.kill()
+    sys.exit("lidartouch serve did not become ready")
+
+
+def _p(values: list[float], q: float) -> float:
+    v = [x for x in values if np.isfinite(x)]
+    return float(np.percentile(v, q)) if v else float("nan")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--url", help="an already running server (default: start one)")
+    ap.add_argument("--checkpoint", help="depth checkpoint for the server it starts (without one: no depth rows)")
+    ap.add_argument("--api-key", help="X-API-Key to send")
+    ap.add_argument("--clients", default="1,4", help="comma-separated numbers of concurrent clients (default 1,4)")
+    ap.add_argument("--requests", type=int, default=40, help="requests per endpoint (default 40)")
+    ap.add_argument("--compute-threads", type=int, help="LIDARTOUCH_COMPUTE_THREADS of the server it starts")
+    ap.add_argument("--only", help="comma-separated endpoints to load (depth, pose, sparse-depth)")
+    args = ap.parse_args()
+    client_counts = [int(n) for n in args.clients.split(",")]
+
+    proc = None
+    url = args.url
+    if url is None:
+        proc, url = start_server(args.checkpoint, args.compute_threads)
+    headers = {"X-API-Key": args.api_key} if args.api_key else {}
+    try:
+        with httpx.Client(base_url=url, timeout=60, headers=headers) as c:
+            has_model = bool(c.get("/v1/models").json()["models"])
+            eps = endpoints(inputs(), has_model)
+            if args.only:
+                eps = [e for e in eps if e.name in args.only.split(",")]
+            rows = []
+            for ep in eps:
+                run_load(url, ep, 1, 2, headers)  # warm-up: first SIFT / first forward pass
+                for clients in client_counts:
+                    rows.append(_row(url, ep, clients, args.requests, headers, c))
+            print(f"server {url}  ({os.cpu_count()} CPUs here; model: {'yes' if has_model else 'none'}); "
+                  "compute = the model (depth) / SIFT + PnP (pose) / projection (sparse-depth); queue = waiting for "
+                  "a compute thread or the model; API = server time - queue - compute; transport = client - server")
+            print_table(rows, ["endpoint", "clients", "requests", "errors", "req/s", "p50 ms", "p99 ms",
+                               "compute p50 ms", "queue p50 ms", "API p50 ms", "transport p50 ms", "RSS before MB",
+                               "RSS after MB"])
+            return 1 if any(int(r[3]) for r in rows) else 0
+    finally:
+        if proc is not None:
+            proc.terminate()
+            proc.wait(60)
+
+
+def _row(url: str, ep: Endpoint, clients: int, requests: int, headers: dict, c: httpx.Client) -> list:
+    before = rss_mb(c)
+    t0 = time.perf_counter()
+    samples = run_load(url, ep, clients, requests, headers)
+    wall = time.perf_counter() - t0
+    after = rss_mb(c)
+    ok = [s for s in samples if s.ok]
+    lat = [s.latency_s * 1000 for s in ok]
+    api = [s.total_ms - s.queue_ms - s.compute_ms for s in ok]
+    transport = [s.latency_s * 1000 - s.total_ms for s in ok]
+    return [ep.name, clients, len(samples), len(samples) - len(ok), f"{len(ok) / wall:.2f}", f"{_p(lat, 50):.1f}",
+            f"{_p(lat, 99):.1f}", f"{_p([s.compute_ms for s in ok], 50):.1f}",
+            f"{_p([s.queue_ms for s in ok], 50):.1f}", f"{_p(api, 50):.1f}", f"{_p(transport, 50):.1f}",
+            f"{before:.0f}", f"{after:.0f}"]
+
+
+if __name__ == "__main__":
+    sys.exit(main())

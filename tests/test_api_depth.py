@@ -1,0 +1,127 @@
+"""``POST /v1/depth`` against a real uvicorn with the session's trained checkpoint, on a real KITTI frame."""
+
+from __future__ import annotations
+
+import io
+import threading
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+
+from api.service.client_demo import serve_in_background
+from api.service.settings import Settings
+from geoservice.depth_png import decode_depth_png, encode_depth_png
+from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+
+
+@pytest.fixture(scope="module")
+def client(trained_checkpoint: Path):
+    with serve_in_background(Settings(checkpoint=trained_checkpoint, compute_threads=2)) as url, \
+            httpx.Client(base_url=url, timeout=120) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def frame(real_drive_path: Path) -> dict:
+    d, date = real_drive_path, real_drive_path.parent
+    return {"image": ("10.png", (d / "image_02/data/0000000010.png").read_bytes(), "image/png"),
+            "scan": ("10.bin", (d / "velodyne_points/data/0000000010.bin").read_bytes(), "application/octet-stream"),
+            "calib": ("calib_cam_to_cam.txt", (date / "calib_cam_to_cam.txt").read_bytes(), "text/plain"),
+            "calib_velo": ("calib_velo_to_cam.txt", (date / "calib_velo_to_cam.txt").read_bytes(), "text/plain")}
+
+
+@pytest.fixture(scope="module")
+def lidar(real_drive) -> np.ndarray:
+    """The 4-beam LiDAR depth of frame 10 (what the endpoint projects from the uploaded scan)."""
+    return frame_sparse_depth(real_drive, 10, SparsifyParams(beams=4))[0].depth
+
+
+def test_the_service_answers_what_the_predictor_computes(client, frame, lidar, real_drive, trained_checkpoint) -> None:
+    from learn.inference import DepthPredictor
+
+    want = DepthPredictor.load(trained_checkpoint).predict(real_drive.image(10), lidar, real_drive.calibration.K)
+    got = decode_depth_png(client.post("/v1/depth", files=frame).content)
+    assert np.abs(got - np.clip(want, 0, 65535 / 256)).max() <= 0.5 / 256 + 1e-5
+
+
+def test_depth_of_a_real_frame_agrees_with_its_lidar(client, frame, lidar) -> None:
+    r = client.post("/v1/depth", files=frame)
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == "image/png"
+    raw = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert raw.dtype == np.uint16 and raw.shape == (375, 1242)  # a KITTI depth PNG of the image's size
+    depth = decode_depth_png(r.content)
+    at = lidar > 0
+    rel = np.abs(depth[at] - lidar[at]) / lidar[at]
+    assert at.sum() > 1000
+    assert np.median(rel) < 0.10, f"median relative error at the LiDAR pixels {np.median(rel):.3f}"
+    timing = dict(p.split(";dur=") for p in r.headers["server-timing"].split(", "))
+    assert 0 < float(timing["compute"]) <= float(timing["total"])
+
+
+def test_depth_formats(client, frame, lidar) -> None:
+    png = decode_depth_png(client.post("/v1/depth", files=frame).content)
+    r = client.post("/v1/depth", files=frame, params={"format": "npy"})
+    assert r.status_code == 200 and r.headers["content-type"] == "application/x-npy"
+    npy = np.load(io.BytesIO(r.content), allow_pickle=False)
+    assert npy.dtype == np.float32 and npy.shape == (375, 1242)
+    assert np.abs(npy - png).max() <= 0.5 / 256 + 1e-6  # the PNG is the same map at 1/256 m
+    stats = client.post("/v1/depth", files=frame, params={"format": "json"}).json()
+    assert stats["width"] == 1242 and stats["height"] == 375 and stats["lidar_pixels"] == int((lidar > 0).sum())
+    assert 0 < stats["min_m"] <= stats["median_m"] <= stats["max_m"] and stats["model"]["needs_lidar"]
+    at = lidar > 0
+    assert abs(stats["lidar_abs_rel"] - float(np.mean(np.abs(npy[at] - lidar[at]) / lidar[at]))) < 1e-4
+    assert stats["model_ms"] > 0
+    preview = client.post("/v1/depth", files=frame, params={"preview": "true"})
+    img = cv2.imdecode(np.frombuffer(preview.content, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert preview.headers["content-type"] == "image/png" and img.shape == (375, 1242, 3)
+    assert client.post("/v1/depth", files=frame, params={"preview": "true", "format": "npy"}).status_code == 422
+
+
+def test_depth_from_a_sparse_depth_png(client, frame, lidar, real_drive) -> None:
+    K = real_drive.calibration.K
+    files = {"image": frame["image"], "sparse_depth": ("10.png", encode_depth_png(lidar), "image/png")}
+    data = {"fx": str(K[0, 0]), "fy": str(K[1, 1]), "cx": str(K[0, 2]), "cy": str(K[1, 2])}
+    r = client.post("/v1/depth", files=files, data=data)
+    assert r.status_code == 200, r.text
+    by_scan = decode_depth_png(client.post("/v1/depth", files=frame).content)
+    assert np.median(np.abs(decode_depth_png(r.content) - by_scan) / by_scan) < 0.01
+
+
+def test_models_readiness_and_bad_depth_requests(client, frame) -> None:
+    models = client.get("/v1/models").json()["models"]
+    assert len(models) == 1 and models[0]["needs_lidar"] and models[0]["info"]["arch"]
+    assert "/" not in models[0]["info"]["checkpoint"]  # no server paths in answers
+    assert client.get("/readyz").json()["checks"]["model"] == "loaded"
+    r = client.post("/v1/depth", files={"image": frame["image"]})
+    assert r.status_code == 422 and "needs LiDAR" in r.json()["detail"]
+    r = client.post("/v1/depth", files=frame | {"image": ("x.png", b"\x89PNG\r\n\x1a\n" + b"\x00" * 40)})
+    assert r.status_code == 422 and r.json()["detail"].startswith("image:")
+    r = client.post("/v1/depth", files=frame | {"scan": ("s.bin", frame["scan"][1][:-3])})
+    assert r.status_code == 422 and "truncated" in r.json()["detail"]
+    assert client.get("/healthz").status_code == 200
+
+
+def test_concurrent_depth_requests_are_served_off_the_event_loop(client, frame) -> None:
+    results: list[bytes] = []
+    errors: list[str] = []
+
+    def one() -> None:
+        r = client.post("/v1/depth", files=frame)
+        (results.append(r.content) if r.status_code == 200 else errors.append(r.text))
+
+    threads = [threading.Thread(target=one) for _ in range(4)]
+    for t in threads:
+        t.start()
+    answered_meanwhile = 0
+    while any(t.is_alive() for t in threads):
+        if client.get("/healthz").status_code == 200 and any(t.is_alive() for t in threads):
+            answered_meanwhile += 1
+    for t in threads:
+        t.join()
+    assert not errors and len(results) == 4
+    assert all(r == results[0] for r in results)  # the locked model answers the same for the same frame
+    assert answered_meanwhile > 0  # health checks were answered while the model was busy
