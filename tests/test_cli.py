@@ -181,6 +181,12 @@ def test_synth_cli_writes_both_layouts(tmp_path):
 
 
 def test_demo_runs_end_to_end(tmp_path):
-    r = run_cli("demo", "--out", tmp_path / "demo", "--frames", "4", "-q")
+    out = tmp_path / "demo"
+    r = run_cli("demo", "--out", out, "--frames", "6", "--train-steps", "3", "-q")
     assert r.returncode == 0, r.stderr
     assert "within 1 cm" in r.stdout and "sparsify to 4 beams" in r.stdout
+    assert "smoothed  8/8" in r.stdout                       # every requested pair has a pose
+    assert "POST /v1/depth?format=json" in r.stdout and "-> 200" in r.stdout
+    assert "POST /v1/pose (target 3, source 4) -> 200: status ok" in r.stdout
+    assert (out / "cdr.png").exists() and (out / "run" / "checkpoints" / "last.pt").exists()
+    assert read_depth_png(next(out.glob("depth_*[0-9].png"))).shape == (375, 1242)

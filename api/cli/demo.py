@@ -157,7 +157,9 @@ def train_and_evaluate(drive, out: Path, poses: Path, steps: int, quiet: bool) -
     t0 = _step(f"6. train LiDARTouch-Monodepth2-L (PnP poses, photometric + masked 4-beam LiDAR), {steps} steps "
                "at 96x320 on the CPU")
     # The defaults are configs/lidartouch_monodepth2l.yaml (the paper's LiDARTouch setting).
-    cfg = with_resolution(load_config(None, [f"optim.max_steps={steps}", "optim.lr=5e-4", "data.batch_size=4",
+    samples = len(build_dataset(with_resolution(load_config(None), 96, 320), [drive], poses))
+    cfg = with_resolution(load_config(None, [f"optim.max_steps={steps}", "optim.lr=5e-4",
+                                             f"data.batch_size={max(1, min(4, samples))}",
                                              "run.checkpoint_every=50", "run.log_every=10",
                                              "data.cache_images=true"]), 96, 320)
     training = Training(cfg, build_dataset(cfg, [drive], poses), out / "run")
