@@ -14,6 +14,7 @@ import gtsam
 import numpy as np
 
 from geoservice.se3 import invert
+from geoservice.trajectory import chain_poses
 from geoservice.types import RelativePose
 
 
@@ -63,15 +64,6 @@ def _noise(cov: np.ndarray | None, p: SmoothingParams):
     return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(p.huber_k), base)
 
 
-def _forward_motion(meas: dict[tuple[int, int], np.ndarray], a: int, b: int) -> np.ndarray | None:
-    """X_a^-1 X_b (frame b in frame a) from a measured pair between a and b, either direction."""
-    if (a, b) in meas:
-        return invert(meas[(a, b)])  # T_b_a maps a into b
-    if (b, a) in meas:
-        return meas[(b, a)]          # T_a_b maps b into a
-    return None
-
-
 def smooth(frames: list[int], measurements: list[RelativePose], wanted: list[tuple[int, int]],
            priors: dict[int, np.ndarray] | None = None, params: SmoothingParams = SmoothingParams(),
            covariances: bool = True) -> SmoothingResult:
@@ -84,23 +76,8 @@ def smooth(frames: list[int], measurements: list[RelativePose], wanted: list[tup
 
     # initial values: OXTS, or the chain of consecutive measurements (constant velocity over gaps)
     initial = gtsam.Values()
-    chain: dict[int, np.ndarray] = {}
-    gaps: list[tuple[int, int]] = []
-    step_of: dict[tuple[int, int], np.ndarray] = {}
-    last_step = np.eye(4)
-    for i, f in enumerate(frames):
-        if i == 0:
-            chain[f] = np.eye(4)
-            continue
-        prev = frames[i - 1]
-        step = _forward_motion(meas, prev, f)
-        if step is None:
-            gaps.append((prev, f))
-            step = last_step
-        else:
-            step_of[(prev, f)] = step
-            last_step = step
-        chain[f] = chain[prev] @ step
+    walk = chain_poses(meas, frames)
+    chain, gaps, step_of = walk.poses, walk.gaps, walk.steps
     start = priors if priors is not None else chain
     for f in frames:
         initial.insert(_key(f), gtsam.Pose3(start[f] if f in start else chain[f]))

@@ -11,32 +11,54 @@ from geoservice.se3 import R_to_quat, invert, rotation_error_deg
 from geoservice.types import RelativePose
 
 
-def chain_trajectory(poses: list[RelativePose], frames: list[int]) -> tuple[dict[int, np.ndarray], list[int]]:
-    """T_world_cam per frame (world = first frame) by chaining consecutive pairs, either direction.
+def _forward_motion(meas: dict[tuple[int, int], np.ndarray], a: int, b: int) -> np.ndarray | None:
+    """T_a_b (frame b expressed in frame a) from a measured pair between a and b, either direction."""
+    if (a, b) in meas:
+        return invert(meas[(a, b)])  # the pose (a, b) maps a into b
+    if (b, a) in meas:
+        return meas[(b, a)]          # the pose (b, a) maps b into a
+    return None
 
-    Where neither (f, f') nor (f', f) has a usable pose, the previous step is repeated (constant
-    velocity); returns the trajectory and the frames reached that way.
-    """
-    meas = {(p.target, p.source): p.T for p in poses if p.usable}
+
+@dataclass(frozen=True)
+class Chain:
+    """poses: T_world_cam per frame (world = first frame); steps: the measured T_prev_f of consecutive
+    frames; gaps: consecutive (prev, f) with no usable pose, bridged by repeating the previous step."""
+
+    poses: dict[int, np.ndarray]
+    steps: dict[tuple[int, int], np.ndarray]
+    gaps: list[tuple[int, int]]
+
+
+def chain_poses(meas: dict[tuple[int, int], np.ndarray], frames: list[int]) -> Chain:
+    """Chain the (target, source) -> T measurements of consecutive frames, either direction; where
+    neither direction is measured the previous step is repeated (constant velocity)."""
     frames = sorted(frames)
-    out: dict[int, np.ndarray] = {}
-    guessed = []
+    poses: dict[int, np.ndarray] = {}
+    steps: dict[tuple[int, int], np.ndarray] = {}
+    gaps: list[tuple[int, int]] = []
     last = np.eye(4)
     for i, f in enumerate(frames):
         if i == 0:
-            out[f] = np.eye(4)
+            poses[f] = np.eye(4)
             continue
         a = frames[i - 1]
-        if (a, f) in meas:
-            step = invert(meas[(a, f)])
-        elif (f, a) in meas:
-            step = meas[(f, a)]
-        else:
+        step = _forward_motion(meas, a, f)
+        if step is None:
+            gaps.append((a, f))
             step = last
-            guessed.append(f)
-        out[f] = out[a] @ step
+        else:
+            steps[(a, f)] = step
+        poses[f] = poses[a] @ step
         last = step
-    return out, guessed
+    return Chain(poses, steps, gaps)
+
+
+def chain_trajectory(poses: list[RelativePose], frames: list[int]) -> tuple[dict[int, np.ndarray], list[int]]:
+    """T_world_cam per frame (world = first frame) by chaining the usable poses of consecutive frames;
+    returns the trajectory and the frames reached by repeating the previous step (no usable pose)."""
+    chain = chain_poses({(p.target, p.source): p.T for p in poses if p.usable}, frames)
+    return chain.poses, [f for _, f in chain.gaps]
 
 
 def format_kitti_trajectory(traj: dict[int, np.ndarray]) -> str:
