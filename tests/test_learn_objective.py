@@ -78,3 +78,35 @@ def test_imu_loss_joins_with_its_weight() -> None:
     without = compute_objective(_disps(), _depth, batch, T, valid, cfg.model_copy(update={"imu": 0.0}), trans)
     assert abs(with_imu.parts["imu"] - 2.0) < 1e-6
     assert torch.allclose(with_imu.loss - without.loss, torch.tensor(1.0))
+
+
+def test_photometric_objective_is_lowest_at_the_true_depth_with_cached_pnp_poses(tmp_path) -> None:
+    """The whole chain (synthetic drive, PnP pose cache, dataset, warping, loss) rewards the true depth."""
+    from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
+    from geoservice.posecache import PoseCache
+    from geoservice.synth.writer import write_synthetic_drive
+    from learn.config import load_config
+    from learn.data.dataset import collate
+    from learn.trainer import build_dataset, with_resolution
+
+    root = write_synthetic_drive(tmp_path / "d", frames=4, seed=5, width=320, height=96, lead_vehicles=0, workers=1)
+    params = PoseBuildParams()
+    from geoservice.drive import open_drive
+    with PoseCache(tmp_path / "p.sqlite", params.to_dict()) as cache:
+        build_poses([plan_drive(open_drive(root), params)], cache, params)
+    cfg = with_resolution(load_config(None), 96, 320)
+    ds = build_dataset(cfg, [root], tmp_path / "p.sqlite", train=False)
+    batch = collate([ds[i] for i in range(len(ds))])
+    assert batch["pose_valid"].all()
+    gt = torch.where(batch["gt_depth"] > 0, batch["gt_depth"], torch.full_like(batch["gt_depth"], 100.0))
+    cfg_loss = LossConfig(lidar="none", smoothness=0.0, scales=1, automask=False)
+    errors = {}
+    for scale in (0.8, 0.9, 1.0, 1.1, 1.25):
+        d = (gt * scale).clamp(0.1, 100.0)
+        disp = (1 / d - 1 / 100.0) / (1 / 0.1 - 1 / 100.0)
+        obj = compute_objective([disp], _depth, batch, batch["T"], batch["pose_valid"], cfg_loss)
+        errors[scale] = obj.parts["photometric"]
+    assert min(errors, key=errors.get) == 1.0
+    # at 96x320 interpolation blurs the optimum: measured 0.041 at the true depth, 0.050 at x0.9, 0.054 at x1.1
+    assert errors[1.0] < 0.9 * min(errors[0.9], errors[1.1])
+    assert errors[0.8] > errors[0.9] and errors[1.25] > errors[1.1]
