@@ -11,9 +11,11 @@ from __future__ import annotations
 
 import math
 import multiprocessing
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 
 import cv2
@@ -120,19 +122,44 @@ def plan_drive(drive: Drive, params: PoseBuildParams, targets: Sequence[int] | N
 
 # --- chunks (run in workers) ---------------------------------------------------------------------
 
-def compute_chunk(drive_path: str, pairs: list[tuple[int, int]], params: PoseBuildParams) -> list[RelativePose]:
-    """PnP poses of ``pairs`` (their targets are one chunk); an unreadable input fails its pairs only."""
+def _frame_features(drive: Drive, frames: list[int], params: PoseBuildParams, threads: int
+                    ) -> list[tuple[int, Features | str]]:
+    """SIFT of every frame (or the reason it failed), on ``threads`` threads of one OpenCV thread each:
+    frames side by side use two cores better than OpenCV's own threads inside one SIFT (measured on
+    the real drive: 81 ms/frame against 121 ms/frame)."""
+
+    def one(f: int) -> tuple[int, Features | str]:
+        try:
+            return f, frame_features(drive.image(f, grey=True), params)
+        except DataError as exc:
+            return f, str(exc)
+
+    if threads <= 1 or len(frames) <= 1:
+        return [one(f) for f in frames]
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        with ThreadPoolExecutor(threads) as pool:
+            return list(pool.map(one, frames))
+    finally:
+        cv2.setNumThreads(before)
+
+
+def compute_chunk(drive_path: str, pairs: list[tuple[int, int]], params: PoseBuildParams,
+                  threads: int = 1) -> list[RelativePose]:
+    """PnP poses of ``pairs`` (their targets are one chunk); an unreadable input fails its pairs only.
+    ``threads``: threads for the features (1 inside worker processes, which already fill the cores)."""
     drive = open_drive(drive_path)
     calib = drive.calibration
     feats: dict[int, Features] = {}
     # A source needs only its image; a target also needs its scan, so the two kinds of error are kept apart.
     image_errors: dict[int, str] = {}
     target_errors: dict[int, str] = {}
-    for f in sorted({x for p in pairs for x in p}):
-        try:
-            feats[f] = frame_features(drive.image(f, grey=True), params)
-        except DataError as exc:
-            image_errors[f] = str(exc)
+    for f, result in _frame_features(drive, sorted({x for p in pairs for x in p}), params, threads):
+        if isinstance(result, Features):
+            feats[f] = result
+        else:
+            image_errors[f] = result
     tpoints: dict[int, TargetPoints] = {}
     sp = SparsifyParams(beams=params.beams, rings=params.rings)
     for t in sorted({t for t, _ in pairs}):
@@ -158,7 +185,8 @@ def _chunk_task(args) -> list[RelativePose]:
         # One OpenCV thread per worker process: the workers already use every core, and
         # oversubscribed threads make SIFT slower, not faster.
         cv2.setNumThreads(1)
-    return compute_chunk(*args)
+        return compute_chunk(*args)
+    return compute_chunk(*args, threads=os.cpu_count() or 1)
 
 
 def _in_ray_worker() -> bool:
