@@ -157,12 +157,13 @@ def train_and_evaluate(drive, out: Path, poses: Path, steps: int, quiet: bool) -
     t0 = _step(f"6. train LiDARTouch-Monodepth2-L (PnP poses, photometric + masked 4-beam LiDAR), {steps} steps "
                "at 96x320 on the CPU")
     # The defaults are configs/lidartouch_monodepth2l.yaml (the paper's LiDARTouch setting).
-    samples = len(build_dataset(with_resolution(load_config(None), 96, 320), [drive], poses))
-    cfg = with_resolution(load_config(None, [f"optim.max_steps={steps}", "optim.lr=5e-4",
-                                             f"data.batch_size={max(1, min(4, samples))}",
-                                             "run.checkpoint_every=50", "run.log_every=10",
-                                             "data.cache_images=true"]), 96, 320)
-    training = Training(cfg, build_dataset(cfg, [drive], poses), out / "run")
+    settings = [f"optim.max_steps={steps}", "optim.lr=5e-4", "run.checkpoint_every=50", "run.log_every=10",
+                "data.cache_images=true"]
+    cfg = with_resolution(load_config(None, settings), 96, 320)
+    dataset = build_dataset(cfg, [drive], poses)
+    # The batch size does not shape the samples, so one dataset serves; a tiny drive gets a smaller batch.
+    cfg = cfg.model_copy(update={"data": cfg.data.model_copy(update={"batch_size": max(1, min(4, len(dataset)))})})
+    training = Training(cfg, dataset, out / "run")
     with progress_bar(training.total_steps, "train", quiet) as advance:
         advance(training.step)
         training.progress = lambda step, total: advance(1)
