@@ -98,7 +98,8 @@ class RunConfig(_Section):
     checkpoint_every: int = Field(100, gt=0)
     image_every: int = Field(200, gt=0)
     time_budget_s: float | None = Field(None, gt=0, description="stop (with a checkpoint) after this many "
-                                                                "seconds of training")
+                                                                "seconds of training; the schedule's halfway is "
+                                                                "then half of them (or of the steps, if sooner)")
     bn_recalibration_batches: int = Field(8, ge=0, description="before each checkpoint, re-estimate the batch-norm "
                                                                "statistics on this many batches (0 = off)")
 

@@ -59,11 +59,19 @@ def dataset_config(cfg: TrainConfig, train: bool = True) -> DatasetConfig:
                          cache_images=cfg.data.cache_images)
 
 
-def lr_factor(cfg: TrainConfig, step: int, total_steps: int, steps_per_epoch: int) -> float:
-    """Learning-rate multiplier at ``step``: paper = halved halfway; official = x0.1 every 15 epochs."""
+def lr_factor(cfg: TrainConfig, step: int, total_steps: int, steps_per_epoch: int,
+              time_fraction: float = 0.0) -> float:
+    """Learning-rate multiplier at ``step``: paper = halved halfway; official = x0.1 every 15 epochs.
+
+    ``time_fraction``: the part of ``run.time_budget_s`` already spent (0 without a budget). A run with
+    a time budget ends when either its steps or its time run out, so "halfway" (and the official epoch
+    15 of 30) is whichever of the two comes first.
+    """
     if cfg.optim.schedule == "paper":
-        return 0.5 if step >= total_steps // 2 else 1.0
-    return 0.1 ** (step // (15 * steps_per_epoch))
+        return 0.5 if step >= total_steps // 2 or time_fraction >= 0.5 else 1.0
+    epoch_steps = 15 * steps_per_epoch
+    stages = max(step // epoch_steps, int(time_fraction * cfg.optim.epochs // 15))
+    return 0.1 ** stages
 
 
 class _Batches(torch.utils.data.Sampler):
@@ -174,8 +182,9 @@ class Training:
         params = list(self.model.parameters()) + ([] if self.pose_net is None else list(self.pose_net.parameters()))
         self.optimizer = torch.optim.Adam(params, lr=cfg.optim.lr, betas=(0.9, 0.999),
                                           weight_decay=cfg.optim.weight_decay)
+        self._time_fraction = 0.0  # of run.time_budget_s, the same on every process (see _agree_max)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
-            self.optimizer, lambda s: lr_factor(cfg, s, self.total_steps, self.steps_per_epoch))
+            self.optimizer, lambda s: lr_factor(cfg, s, self.total_steps, self.steps_per_epoch, self._time_fraction))
         self.step = 0
         self.best_loss = math.inf
         self.ckpt_dir = self.out / "checkpoints"
@@ -294,13 +303,14 @@ class Training:
         dist.all_reduce(t)
         return {k: float(v) / self.world for k, v in zip(keys, t.tolist(), strict=True)}
 
-    def _agree(self, flag: bool) -> bool:
-        """True on every process when it is True on one (all processes stop at the same step)."""
+    def _agree_max(self, value: float) -> float:
+        """The largest ``value`` over the processes, so that all of them stop (and change the learning
+        rate) at the same step."""
         if self.world == 1:
-            return flag
-        t = torch.tensor([1.0 if flag else 0.0])
+            return value
+        t = torch.tensor([value], dtype=torch.float64)
         dist.all_reduce(t, op=dist.ReduceOp.MAX)
-        return bool(t.item() > 0)
+        return float(t.item())
 
     # --- the loop --------------------------------------------------------------------------------------
     def run(self) -> TrainResult:
@@ -329,8 +339,9 @@ class Training:
                     logger.scalars(self.step, {f"train/{k}" if "/" not in k else k: v for k, v in parts.items()})
                 if self.step % cfg.run.image_every == 0 and self._last_depth is not None:
                     logger.depth_image(self.step, "train/depth", self._last_depth[0, 0], cfg.model.max_depth)
-                out_of_time = self._agree(cfg.run.time_budget_s is not None
-                                          and time.perf_counter() - t0 >= cfg.run.time_budget_s)
+                if cfg.run.time_budget_s is not None:
+                    self._time_fraction = self._agree_max((time.perf_counter() - t0) / cfg.run.time_budget_s)
+                out_of_time = self._time_fraction >= 1.0
                 if self.step % cfg.run.checkpoint_every == 0 or self.step == self.total_steps or out_of_time:
                     self._recalibrate_batchnorm()
                     # "best" is the lowest mean training loss over a checkpoint interval (lower is better).

@@ -20,6 +20,7 @@ from geoservice.synth.writer import write_synthetic_drive
 from learn.checkpoint import build_from_spec, load_checkpoint
 from learn.config import ConfigError, load_config
 from learn.runlog import read_metrics
+from learn.trainer import lr_factor
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = ["--height", "64", "--width", "192", "--set", "data.batch_size=2", "--set", "run.log_every=1",
@@ -55,6 +56,19 @@ def test_overrides_and_errors_name_the_key(tmp_path) -> None:
     bad.write_text("model: [1, 2\n")
     with pytest.raises(ConfigError, match="not valid YAML"):
         load_config(bad)
+
+
+def test_schedules_halve_halfway_in_steps_or_in_time() -> None:
+    paper = load_config(None, ["optim.schedule=paper"])
+    assert [lr_factor(paper, s, 100, 10) for s in (0, 49, 50, 99)] == [1.0, 1.0, 0.5, 0.5]
+    # With a time budget, half the budget spent is halfway even when few of the steps are done.
+    assert lr_factor(paper, 3, 100, 10, time_fraction=0.49) == 1.0
+    assert lr_factor(paper, 3, 100, 10, time_fraction=0.5) == 0.5
+    official = load_config(None, ["optim.schedule=official", "optim.epochs=30"])
+    assert lr_factor(official, 149, 300, 10) == 1.0
+    assert lr_factor(official, 150, 300, 10) == pytest.approx(0.1)
+    assert lr_factor(official, 2, 300, 10, time_fraction=0.5) == pytest.approx(0.1)
+    assert lr_factor(official, 2, 300, 10, time_fraction=0.99) == pytest.approx(0.1)
 
 
 def _train(drive: Path, out: Path, *extra: str) -> int:

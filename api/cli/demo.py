@@ -156,9 +156,11 @@ def train_and_evaluate(drive, out: Path, poses: Path, steps: int, quiet: bool) -
     """Steps 6-7: a small LiDARTouch Monodepth2-L on the drive, its metrics, a depth PNG and the CDR plot."""
     t0 = _step(f"6. train LiDARTouch-Monodepth2-L (PnP poses, photometric + masked 4-beam LiDAR), {steps} steps "
                "at 96x320 on the CPU")
-    # The defaults are configs/lidartouch_monodepth2l.yaml (the paper's LiDARTouch setting).
+    # The defaults are configs/lidartouch_monodepth2l.yaml (the paper's LiDARTouch setting), plus the
+    # paper's dilated LiDAR supervision: in a few hundred steps the network is otherwise metric only on
+    # the LiDAR rows (bench/metric_scale.py).
     settings = [f"optim.max_steps={steps}", "optim.lr=5e-4", "run.checkpoint_every=50", "run.log_every=10",
-                "data.cache_images=true"]
+                "data.cache_images=true", "loss.lidar_dilation=10"]
     cfg = with_resolution(load_config(None, settings), 96, 320)
     dataset = build_dataset(cfg, [drive], poses)
     # The batch size does not shape the samples, so one dataset serves; a tiny drive gets a smaller batch.
