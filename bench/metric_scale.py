@@ -111,7 +111,8 @@ def main() -> None:
         size = dict(width=args.width * 2, height=args.height * 2)
         train = open_drive(write_synthetic_drive(tmp / "train", args.frames, seed=21, lead_vehicles=2, workers=2,
                                                  **size))
-        test = open_drive(write_synthetic_drive(tmp / "test", 20, seed=22, lead_vehicles=2, workers=2, **size))
+        test = open_drive(write_synthetic_drive(tmp / "test", 20, seed=22, lead_vehicles=2, workers=2, drive_id=2,
+                                                **size))
         table("synthetic", train, test, args, tmp)
         if not args.skip_real:
             real = open_drive(real_drive_path())
