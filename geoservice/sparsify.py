@@ -23,7 +23,7 @@ from geoservice.fileio import atomic_write_json
 from geoservice.lidar import motion_compensate, select_rings, sweep_motion
 from geoservice.parallel import run_tasks
 from geoservice.projection import sparse_depth
-from geoservice.types import SparseDepth
+from geoservice.types import Calibration, Scan, SparseDepth
 
 JOURNAL = ".summary.jsonl"
 SUMMARY = "summary.json"
@@ -45,16 +45,41 @@ class SparsifyParams:
         return d
 
 
+def scan_sparse_depth(scan: Scan, calib: Calibration, size: tuple[int, int], beams: int | None = None,
+                      rings: Sequence[int] | None = None, motion: np.ndarray | None = None
+                      ) -> tuple[SparseDepth, dict]:
+    """The kept beams of one scan projected into an image of ``size`` = (W, H), and their counts.
+
+    beams / rings: as :func:`geoservice.lidar.select_rings` (neither: every point); motion: (4, 4)
+    T_0_1 of :func:`geoservice.lidar.motion_compensate` to undo the ego motion within the sweep
+    (None: points as measured). Counts: rings, points, points_kept, points_in_image, pixels,
+    beams_in_image, dropped_nonfinite.
+    """
+    keep = select_rings(scan, beams, rings)
+    pts = scan.points[keep]
+    xyz = pts[:, :3] if motion is None else motion_compensate(pts, motion)
+    sd = sparse_depth(xyz, calib.T_cam_velo, calib.K, size)
+    counts = {
+        "rings": int(scan.num_rings),
+        "points": len(scan.points),
+        "points_kept": int(keep.sum()),
+        "points_in_image": int(sd.in_image),
+        "pixels": len(sd.index),
+        "beams_in_image": len(np.unique(scan.rings[keep][sd.index])),
+        "dropped_nonfinite": int(scan.dropped_nonfinite),
+    }
+    return sd, counts
+
+
 def frame_sparse_depth(drive: Drive, frame: int, params: SparsifyParams,
                        imu_poses: dict[int, np.ndarray] | None = None) -> tuple[SparseDepth, dict]:
-    """Sparse depth of one frame and its summary entry (frame, rings, points_in_image, pixels,
-    beams_in_image, dropped_nonfinite). DataError on a broken scan or calibration."""
+    """Sparse depth of one frame and its summary entry (frame and the counts of
+    :func:`scan_sparse_depth`). DataError on a broken scan or calibration."""
     calib = drive.calibration
     if calib.image_size is None:
         raise DataError(drive.path, "image size unknown: no S_rect_02 in the calibration and no image")
     scan = drive.scan(frame)
-    keep = select_rings(scan, params.beams, params.rings)
-    pts = scan.points[keep]
+    motion = None
     if params.motion_compensation:
         if imu_poses is None or calib.T_velo_imu is None:
             raise DataError(drive.path, "motion compensation needs OXTS records and calib_imu_to_velo.txt")
@@ -62,20 +87,8 @@ def frame_sparse_depth(drive: Drive, frame: int, params: SparsifyParams,
             motion = sweep_motion(imu_poses, frame, calib.T_velo_imu)
         except KeyError:
             raise DataError(drive.path, f"no OXTS record for frame {frame} or its neighbours") from None
-        xyz = motion_compensate(pts, motion)
-    else:
-        xyz = pts[:, :3]
-    sd = sparse_depth(xyz, calib.T_cam_velo, calib.K, calib.image_size)
-    ring_of_kept = scan.rings[keep][sd.index]
-    entry = {
-        "frame": int(frame),
-        "rings": int(scan.num_rings),
-        "points_in_image": int(sd.in_image),
-        "pixels": len(sd.index),
-        "beams_in_image": len(np.unique(ring_of_kept)),
-        "dropped_nonfinite": int(scan.dropped_nonfinite),
-    }
-    return sd, entry
+    sd, counts = scan_sparse_depth(scan, calib, calib.image_size, params.beams, params.rings, motion)
+    return sd, {"frame": int(frame), **counts}
 
 
 @dataclass

@@ -17,8 +17,8 @@ from geoservice.calibration import parse_kv, parse_odometry_calibration, parse_r
 from geoservice.depth_png import decode_depth_png
 from geoservice.errors import DataError
 from geoservice.fileio import decode_image
-from geoservice.lidar import parse_scan, select_rings
-from geoservice.projection import sparse_depth
+from geoservice.lidar import parse_scan
+from geoservice.sparsify import scan_sparse_depth
 from geoservice.types import Calibration, Scan, SparseDepth
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -128,19 +128,8 @@ class LidarDepth:
 
 def lidar_depth(s: Scan, calib: Calibration, beams: int | None, size: tuple[int, int]) -> LidarDepth:
     """Keep ``beams`` beams of the scan (None: all) and project them into an image of ``size`` = (W, H),
-    as :func:`geoservice.sparsify.frame_sparse_depth` does for a frame of a drive."""
-    keep = select_rings(s, beams)
-    sd = sparse_depth(s.points[keep][:, :3], calib.T_cam_velo, calib.K, size)
-    counts = {
-        "rings": int(s.num_rings),
-        "points": len(s.points),
-        "points_kept": int(keep.sum()),
-        "points_in_image": int(sd.in_image),
-        "pixels": len(sd.index),
-        "beams_in_image": len(np.unique(s.rings[keep][sd.index])),
-        "dropped_nonfinite": int(s.dropped_nonfinite),
-    }
-    return LidarDepth(sd, counts)
+    as a frame of a drive is (:func:`geoservice.sparsify.scan_sparse_depth`)."""
+    return LidarDepth(*scan_sparse_depth(s, calib, size, beams))
 
 
 @dataclass(frozen=True)
