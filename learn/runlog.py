@@ -5,24 +5,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 import torch
 
-
-def colourise_depth(depth: np.ndarray, max_depth: float | None = None) -> np.ndarray:
-    """(H, W, 3) uint8 RGB rendering of an (H, W) depth map (metres): near = warm, far = dark;
-    0 (no depth) stays black. Inverse depth is coloured so that near structure gets the contrast."""
-    import cv2
-
-    valid = depth > 0
-    inv = np.zeros_like(depth, dtype=np.float32)
-    inv[valid] = 1.0 / depth[valid]
-    hi = float(np.percentile(inv[valid], 95)) if valid.any() else 1.0
-    lo = 1.0 / max_depth if max_depth else 0.0
-    norm = np.clip((inv - lo) / max(hi - lo, 1e-6), 0, 1)
-    bgr = cv2.applyColorMap((norm * 255).astype(np.uint8), cv2.COLORMAP_MAGMA)
-    bgr[~valid] = 0
-    return bgr[..., ::-1].copy()
+from geoservice.preview import colourise_depth
 
 
 class RunLogger:

@@ -18,13 +18,13 @@ from geoservice.drive import open_drive
 from geoservice.fileio import write_png
 from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
 from geoservice.posecache import PoseCache
+from geoservice.preview import colourise_depth
 from geoservice.sparsify import SparsifyParams, frame_sparse_depth, run_sparsify
 from geoservice.synth.writer import drive_path, write_synthetic_drive
 from learn.config import load_config
 from learn.evaluate import evaluate_drive, predict_frame
 from learn.evaluation.cdr import plot_cdr, write_cdr_csv
 from learn.inference import DepthPredictor
-from learn.runlog import colourise_depth
 from learn.trainer import Training, build_dataset, with_resolution
 
 

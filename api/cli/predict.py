@@ -11,10 +11,10 @@ from api.cli.common import CommandError
 from geoservice.calibration import load_calibration
 from geoservice.depth_png import write_depth_png
 from geoservice.fileio import read_image, write_png
-from geoservice.lidar import load_scan, select_rings
-from geoservice.projection import sparse_depth
+from geoservice.lidar import load_scan
+from geoservice.preview import colourise_depth
+from geoservice.sparsify import scan_sparse_depth
 from learn.inference import DepthPredictor
-from learn.runlog import colourise_depth
 
 
 def add_parser(sub) -> None:
@@ -47,8 +47,7 @@ def run(args: argparse.Namespace) -> int:
             raise CommandError(f"the image is {w}x{h} but the calibration is for {calib.image_size[0]}x"
                                f"{calib.image_size[1]}")
         scan = load_scan(args.scan)
-        keep = select_rings(scan, predictor.spec["beams"])
-        sparse = sparse_depth(scan.points[keep, :3], calib.T_cam_velo, calib.K, (w, h)).depth
+        sparse = scan_sparse_depth(scan, calib, (w, h), predictor.spec["beams"])[0].depth
         K = calib.K
     elif predictor.needs_lidar:
         raise CommandError(f"this {predictor.spec['arch']} checkpoint needs the LiDAR: give --scan and --calib")

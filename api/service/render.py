@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 
 from geoservice.depth_png import encode_depth_png
+from geoservice.preview import colourise_depth
 
 NPY_MEDIA_TYPE = "application/x-npy"
 
@@ -24,19 +25,10 @@ def npy(depth: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def preview_png(depth: np.ndarray) -> bytes:
-    """A colour PNG of the inverse depth (near = bright), scaled to its 2nd-98th percentiles; black = no depth."""
-    valid = np.isfinite(depth) & (depth > 0)
-    inv = np.zeros(depth.shape, dtype=np.float32)
-    inv[valid] = 1.0 / depth[valid]
-    if valid.any():
-        lo, hi = np.percentile(inv[valid], [2, 98])
-        scaled = np.clip((inv - lo) / max(hi - lo, 1e-6), 0, 1)
-    else:
-        scaled = inv
-    colour = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_MAGMA)
-    colour[~valid] = 0
-    ok, buf = cv2.imencode(".png", colour)
+def preview_png(depth: np.ndarray, max_depth: float | None = None) -> bytes:
+    """A colour PNG of the depth map, as ``lidartouch predict --preview`` writes it
+    (:func:`geoservice.preview.colourise_depth`); black = no depth."""
+    ok, buf = cv2.imencode(".png", colourise_depth(depth, max_depth)[..., ::-1])
     if not ok:
         raise ValueError("PNG encoding failed")
     return buf.tobytes()

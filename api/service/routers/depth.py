@@ -49,7 +49,7 @@ def _predict(state: ServiceState, image_bytes: bytes, geo: GeometryUploads, beam
         raise HTTPException(422, "this model needs LiDAR: send scan with calib, or sparse_depth")
     depth, model_s, waited_s = model.predict(rgb, lidar.sparse, lidar.K)
     if preview:
-        return _Answer(render.preview_png(depth), "image/png", model_s, waited_s)
+        return _Answer(render.preview_png(depth, model.info.get("max_depth")), "image/png", model_s, waited_s)
     if fmt == "npy":
         return _Answer(render.npy(depth), render.NPY_MEDIA_TYPE, model_s, waited_s)
     if fmt == "json":
