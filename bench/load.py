@@ -27,6 +27,8 @@ import numpy as np
 from common import REPO, real_drive_path
 
 from api.cli.common import print_table
+from api.service.client_demo import image_upload, lidar_uploads
+from geoservice.drive import open_drive
 
 
 @dataclass
@@ -47,18 +49,14 @@ class Endpoint:
     params: dict = field(default_factory=dict)
 
 
-def inputs() -> dict[str, tuple]:
-    d = real_drive_path()
-    date = d.parent
-    return {"image_10": ("10.png", (d / "image_02/data/0000000010.png").read_bytes(), "image/png"),
-            "image_11": ("11.png", (d / "image_02/data/0000000011.png").read_bytes(), "image/png"),
-            "scan_10": ("10.bin", (d / "velodyne_points/data/0000000010.bin").read_bytes(), "application/octet-stream"),
-            "calib": ("calib_cam_to_cam.txt", (date / "calib_cam_to_cam.txt").read_bytes(), "text/plain"),
-            "calib_velo": ("calib_velo_to_cam.txt", (date / "calib_velo_to_cam.txt").read_bytes(), "text/plain")}
+def inputs() -> dict:
+    """Frames 10 and 11 of the real drive, and frame 10's scan and calibration."""
+    d = open_drive(real_drive_path())
+    return {"image_10": image_upload(d, 10), "image_11": image_upload(d, 11), "geo": lidar_uploads(d, 10)}
 
 
 def endpoints(f: dict, with_depth: bool) -> list[Endpoint]:
-    geo = {"scan": f["scan_10"], "calib": f["calib"], "calib_velo": f["calib_velo"]}
+    geo = f["geo"]
     out = []
     if with_depth:
         out.append(Endpoint("depth", "POST", "/v1/depth", {"image": f["image_10"], **geo}))

@@ -11,7 +11,7 @@ import httpx
 import numpy as np
 import pytest
 
-from api.service.client_demo import serve_in_background
+from api.service.client_demo import image_upload, lidar_uploads, serve_in_background
 from api.service.settings import Settings
 from geoservice.depth_png import decode_depth_png, encode_depth_png
 from geoservice.sparsify import SparsifyParams, frame_sparse_depth
@@ -25,12 +25,8 @@ def client(trained_checkpoint: Path):
 
 
 @pytest.fixture(scope="module")
-def frame(real_drive_path: Path) -> dict:
-    d, date = real_drive_path, real_drive_path.parent
-    return {"image": ("10.png", (d / "image_02/data/0000000010.png").read_bytes(), "image/png"),
-            "scan": ("10.bin", (d / "velodyne_points/data/0000000010.bin").read_bytes(), "application/octet-stream"),
-            "calib": ("calib_cam_to_cam.txt", (date / "calib_cam_to_cam.txt").read_bytes(), "text/plain"),
-            "calib_velo": ("calib_velo_to_cam.txt", (date / "calib_velo_to_cam.txt").read_bytes(), "text/plain")}
+def frame(real_drive) -> dict:
+    return {"image": image_upload(real_drive, 10), **lidar_uploads(real_drive, 10)}
 
 
 @pytest.fixture(scope="module")

@@ -115,34 +115,26 @@ def run(args: argparse.Namespace) -> int:
     return 0 if ok else 1
 
 
-def _files(drive, frame: int) -> dict:
-    raw = drive.path.parent
-    return {"scan": ("scan.bin", drive.scan_path(frame).read_bytes(), "application/octet-stream"),
-            "calib": ("calib_cam_to_cam.txt", (raw / "calib_cam_to_cam.txt").read_bytes(), "text/plain"),
-            "calib_velo": ("calib_velo_to_cam.txt", (raw / "calib_velo_to_cam.txt").read_bytes(), "text/plain")}
-
-
 def call_service(drive, out: Path, checkpoint: Path | None) -> bool:
     """Step 8: the HTTP service on loopback, asked once for depth and once for a pose, then stopped."""
     import httpx
 
-    from api.service.client_demo import serve_in_background
+    from api.service.client_demo import image_upload, lidar_uploads, serve_in_background
     from api.service.settings import Settings
 
     t0 = _step("8. the HTTP service: POST /v1/depth and POST /v1/pose on 127.0.0.1, then stop it")
     frame = drive.frames[len(drive.frames) // 2]
-    image = ("image.png", drive.image_path(frame).read_bytes(), "image/png")
-    source = ("source.png", drive.image_path(frame + 1).read_bytes(), "image/png")
+    image, source, geo = image_upload(drive, frame), image_upload(drive, frame + 1), lidar_uploads(drive, frame)
     settings = Settings(checkpoint=checkpoint, data_root=out / "data", pose_cache=out / "poses.sqlite",
                         compute_threads=2)
     ok = True
     with serve_in_background(settings) as url, httpx.Client(base_url=url, timeout=120) as client:
         print(f"serving on {url}")
         if checkpoint is not None:
-            r = client.post("/v1/depth", params={"format": "json"}, files={"image": image, **_files(drive, frame)})
+            r = client.post("/v1/depth", params={"format": "json"}, files={"image": image, **geo})
             ok &= r.status_code == 200
             print(f"POST /v1/depth?format=json (frame {frame}) -> {r.status_code}: {r.text[:400]}")
-        r = client.post("/v1/pose", files={"image_target": image, "image_source": source, **_files(drive, frame)})
+        r = client.post("/v1/pose", files={"image_target": image, "image_source": source, **geo})
         ok &= r.status_code == 200
         body = r.json()
         T = body.get("T")

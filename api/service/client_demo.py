@@ -1,4 +1,5 @@
-"""Run a service in a background thread on a free loopback port (for the demo and the tests)."""
+"""The client side of the demo, the load bench and the tests: a service in a background thread on a
+free loopback port, and the multipart fields of a frame of a drive on disk."""
 
 from __future__ import annotations
 
@@ -12,6 +13,27 @@ import uvicorn
 
 from api.service.app import create_app
 from api.service.settings import Settings
+from geoservice.calibration import ODOMETRY_CALIB, RAW_CAM_TO_CAM, RAW_VELO_TO_CAM
+from geoservice.drive import Drive
+
+Upload = tuple[str, bytes, str]  # (file name, content, media type), as httpx takes a file field
+
+
+def image_upload(drive: Drive, frame: int) -> Upload:
+    """The PNG of ``frame`` as a file field (``image``, ``image_target`` or ``image_source``)."""
+    return (f"{frame:010d}.png", drive.image_path(frame).read_bytes(), "image/png")
+
+
+def lidar_uploads(drive: Drive, frame: int) -> dict[str, Upload]:
+    """The ``scan`` of ``frame`` with the drive's calibration: ``calib`` + ``calib_velo`` (the KITTI raw
+    pair of the date folder) or ``calib`` alone (an odometry ``calib.txt``)."""
+    fields = {"scan": (f"{frame:010d}.bin", drive.scan_path(frame).read_bytes(), "application/octet-stream")}
+    if drive.layout == "raw":
+        for field, name in (("calib", RAW_CAM_TO_CAM), ("calib_velo", RAW_VELO_TO_CAM)):
+            fields[field] = (name, (drive.path.parent / name).read_bytes(), "text/plain")
+    else:
+        fields["calib"] = (ODOMETRY_CALIB, (drive.path / ODOMETRY_CALIB).read_bytes(), "text/plain")
+    return fields
 
 
 @contextlib.contextmanager
