@@ -12,7 +12,7 @@ on the vehicle masks.
 2. Real: trained on the real drive of ../shared/data and evaluated on the same frames against its
    64-beam scans projected into the image (the excerpt has no separate test drive and no masks).
 
-    python bench/metric_scale.py [--budget 400] [--height 96 --width 320]
+    python bench/metric_scale.py [--budget 400] [--height 96 --width 320] [--skip-real] [--steps N]
 
 Settings for short CPU runs (both models unless said): batch 4, lr 5e-4 with the official step
 schedule (x0.1 when half the budget is spent, so the checkpoint is not a noisy high-lr step), and for
@@ -49,9 +49,10 @@ MODELS = {LIDARTOUCH: ("lidartouch_monodepth2l.yaml", ["loss.lidar_dilation=10"]
 
 def _config(name: str, extra: list[str], args):
     # A time budget instead of a step count: the schedule's halfway is half the budget.
-    sets = [f"data.batch_size={args.batch}", "run.log_every=10", f"optim.lr={args.lr}", "optim.max_steps=1000000",
-            "optim.schedule=official", "run.checkpoint_every=1000000", f"run.time_budget_s={args.budget}",
-            "data.cache_images=true", *extra]
+    budget = ([f"optim.max_steps={args.steps}"] if args.steps else
+              ["optim.max_steps=1000000", f"run.time_budget_s={args.budget}"])
+    sets = [f"data.batch_size={args.batch}", "run.log_every=10", f"optim.lr={args.lr}", *budget,
+            "optim.schedule=official", "run.checkpoint_every=1000000", "data.cache_images=true", *extra]
     return with_resolution(load_config(CONFIGS / name, sets), args.height, args.width)
 
 
@@ -59,7 +60,7 @@ def train_for(name: str, extra: list[str], drive, cache: Path | None, out: Path,
     """Train config ``name`` (with overrides ``extra``) for ``args.budget`` seconds; its last checkpoint
     and the steps taken."""
     cfg = _config(name, extra, args)
-    result = Training(cfg, build_dataset(cfg, [drive], cache), out).run()
+    result = Training.create(cfg, build_dataset(cfg, [drive], cache), out).run()
     return result.last, result.steps
 
 
@@ -73,7 +74,8 @@ def pose_cache(drive, path: Path) -> Path:
 def table(title: str, train_drive, test_drive, args, tmp: Path) -> None:
     cache = pose_cache(train_drive, tmp / f"{title}.sqlite")
     print(f"\n{title}: train {train_drive.name} ({len(train_drive.frames)} frames), "
-          f"test {test_drive.name}, {args.height}x{args.width}, {args.budget:.0f} s of training each")
+          f"test {test_drive.name}, {args.height}x{args.width}, "
+          + (f"{args.steps} steps" if args.steps else f"{args.budget:.0f} s") + " of training each")
     print(f"{'model':40s} {'steps':>6s} {'AbsRel':>7s} {'RMSE m':>7s} {'d<1.25':>7s} {'scale':>6s} "
           f"{'CDR(0.5)':>9s} {'masks':>6s}")
     results = {}
@@ -105,6 +107,7 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=5e-4)
     ap.add_argument("--frames", type=int, default=40, help="frames of the synthetic training drive")
     ap.add_argument("--skip-real", action="store_true")
+    ap.add_argument("--steps", type=int, help="train this many steps instead of --budget seconds (bit-reproducible)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)

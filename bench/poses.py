@@ -26,11 +26,11 @@ from common import data_root, real_drive_path
 from geoservice.drive import open_drive, read_poses_file
 from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
 from geoservice.posecache import PoseCache
+from geoservice.poseeval import ErrorSummary, pair_errors, reference_poses, summarize
 from geoservice.se3 import invert, make_T, so3_exp
 from geoservice.smoothing import smooth
 from geoservice.sparsify import SparsifyParams, frame_sparse_depth
-from geoservice.trajectory import pair_errors, summarize
-from geoservice.types import PoseStatus, RelativePose
+from geoservice.types import POSE_METHODS, PoseStatus, RelativePose
 
 ROUNDS = 3
 
@@ -63,10 +63,9 @@ def official_pair(drive, t: int, s: int, depth_t: np.ndarray, K: np.ndarray) -> 
     return make_T(cv2.Rodrigues(rvec)[0], tvec.ravel())
 
 
-def fmt_row(name, s, per_pair):
-    t = "" if per_pair is None else f"{1000 * per_pair:8.0f}"
-    return (f"{name:34s} {s['usable']:3d}/{s['pairs']:<3d} {s['t_median_m']:8.3f} {s['t_p90_m']:7.3f} "
-            f"{s['t_max_m']:8.3f} {s['t_above_0.5m']:5d} {s['r_median_deg']:8.3f} {t:>8s}")
+def fmt_row(name: str, s: ErrorSummary) -> str:
+    return (f"{name:34s} {s.usable:3d}/{s.pairs:<3d} {s.t_median_m:8.3f} {s.t_p90_m:7.3f} "
+            f"{s.t_max_m:8.3f} {s.t_above_threshold:5d} {s.r_median_deg:8.3f}")
 
 
 def real_drive_table() -> None:
@@ -74,7 +73,7 @@ def real_drive_table() -> None:
     K = drive.calibration.K
     params = PoseBuildParams()
     plan = plan_drive(drive, params)
-    reference = {drive.name: drive.oxts().camera_poses(drive.calibration.T_cam_imu)}
+    reference = {drive.name: reference_poses(drive, "oxts").poses}
     depth = {t: frame_sparse_depth(drive, t, SparsifyParams(beams=4))[0].depth for t in {p[0] for p in plan.requested}}
 
     # Other load on the machine slows whichever recipe runs at that moment: the recipes take turns,
@@ -96,17 +95,15 @@ def real_drive_table() -> None:
                 build_poses([plan], cache, params, workers=workers)
                 timings[workers].append((time.perf_counter() - t0) / len(plan.requested))
                 if workers == 1 and rnd == 0:
-                    rows.append(fmt_row("official recipe (P_rect_02)", summarize(*pair_errors(official, reference)),
-                                        None))
-                    for method in ("pnp", "filtered", "smoothed"):
+                    rows.append(fmt_row("official recipe (P_rect_02)", summarize(*pair_errors(official, reference))))
+                    for method in POSE_METHODS:
                         rows.append(fmt_row(f"lidartouch {method}",
-                                            summarize(*pair_errors(cache.poses(drive.name, method), reference)), None))
+                                            summarize(*pair_errors(cache.poses(drive.name, method), reference))))
                 cache.close()
     t_official = min(official_times)
     timings = {w: min(v) for w, v in timings.items()}
     print(f"real drive {drive.name}: {len(plan.requested)} pairs (offsets -1,+1), 4 beams, reference OXTS")
-    print(f"{'recipe':34s} {'usable':7s} {'t med m':>8s} {'p90':>7s} {'max':>8s} {'>0.5m':>5s} "
-          f"{'rot deg':>8s} {'ms/pair':>8s}")
+    print(f"{'recipe':34s} {'usable':7s} {'t med m':>8s} {'p90':>7s} {'max':>8s} {'>0.5m':>5s} {'rot deg':>8s}")
     print("\n".join(rows))
     print(f"\ntime per pair (fastest of {ROUNDS} alternating rounds; each round: official, then lidartouch):")
     print(f"{'recipe':48s} {'ms/pair':>8s} {'speed-up':>8s}")

@@ -22,12 +22,12 @@ from common import real_drive_path
 from geoservice.drive import open_drive
 from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
 from geoservice.posecache import PoseCache
-from learn.checkpoint import save_checkpoint
+from learn.checkpoint import Checkpoint, save_checkpoint
 from learn.config import load_config
-from learn.data.dataset import collate
+from learn.data.batch import collate
 from learn.evaluate import predict_frame
 from learn.inference import DepthPredictor
-from learn.trainer import Training, _to, build_dataset, with_resolution
+from learn.trainer import Training, build_dataset, with_resolution
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "lidartouch_monodepth2l.yaml"
 
@@ -36,19 +36,19 @@ def measure(device: str, amp: bool, args, dataset, batches, tmp: Path) -> tuple[
     cfg = with_resolution(load_config(CONFIG, [f"data.batch_size={args.batch}", f"run.device={device}",
                                                f"run.amp={str(amp).lower()}", "optim.max_steps=1000"]),
                           args.height, args.width)
-    training = Training(cfg, dataset, tmp / f"run-{device}-{amp}")
+    training = Training.create(cfg, dataset, tmp / f"run-{device}-{amp}")
     dev = training.device
-    training._train_step(_to(batches[0], dev))   # warm-up (allocations, kernels)
+    training.train_step(batches[0].to(dev))   # warm-up (allocations, kernels)
     if dev.type == "cuda":
         torch.cuda.synchronize()
     t0 = time.perf_counter()
     for b in batches[1:]:
-        training._train_step(_to(b, dev))
+        training.train_step(b.to(dev))
     if dev.type == "cuda":
         torch.cuda.synchronize()
     train_sps = (len(batches) - 1) * args.batch / (time.perf_counter() - t0)
     ckpt = tmp / f"m-{device}.pt"
-    save_checkpoint(ckpt, {"spec": training.spec, "model": training.model.state_dict(), "config": cfg.model_dump()})
+    save_checkpoint(ckpt, Checkpoint(training.spec, cfg.model_dump(), training.model.state_dict()))
     predictor = DepthPredictor.load(ckpt, device)
     drive = dataset.drives[0]
     predict_frame(predictor, drive, 10)

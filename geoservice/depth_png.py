@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 
 from geoservice.errors import DataError
-from geoservice.fileio import atomic_write_bytes
+from geoservice.fileio import atomic_write_bytes, read_file_bytes
 
 DEPTH_SCALE = 256.0
 MAX_DEPTH_M = 65535 / DEPTH_SCALE
@@ -55,12 +55,7 @@ def decode_depth_png(data: bytes, name: str = "<upload>") -> np.ndarray:
 
 def read_depth_png(path: str | Path) -> np.ndarray:
     """(H, W) float32 metres from a KITTI depth PNG file, 0 = no depth."""
-    path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise DataError(path, "depth PNG not found") from None
-    return decode_depth_png(data, str(path))
+    return decode_depth_png(read_file_bytes(path, "depth PNG"), str(path))
 
 
 def write_depth_png(path: str | Path, depth: np.ndarray) -> None:

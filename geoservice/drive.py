@@ -18,7 +18,6 @@ from __future__ import annotations
 import datetime as dt
 import functools
 import math
-import struct
 from pathlib import Path
 
 import cv2
@@ -32,7 +31,7 @@ from geoservice.calibration import (
 )
 from geoservice.depth_png import read_depth_png
 from geoservice.errors import DataError
-from geoservice.fileio import read_image
+from geoservice.fileio import image_header_size, read_file_bytes, read_image
 from geoservice.lidar import load_scan
 from geoservice.oxts import OxtsSequence, read_oxts_folder
 from geoservice.se3 import invert
@@ -48,7 +47,7 @@ def _frames_in(folder: Path, suffix: str) -> list[int]:
 def parse_kitti_timestamp(text: str) -> float:
     """Seconds since the epoch (UTC) of ``YYYY-MM-DD HH:MM:SS.fffffffff``, nanoseconds kept to ~0.1 us."""
     date_part, _, frac = text.strip().partition(".")
-    base = dt.datetime.strptime(date_part, "%Y-%m-%d %H:%M:%S").replace(tzinfo=dt.timezone.utc)
+    base = dt.datetime.strptime(date_part, "%Y-%m-%d %H:%M:%S").replace(tzinfo=dt.UTC)
     return base.timestamp() + (float("0." + frac) if frac else 0.0)
 
 
@@ -57,7 +56,7 @@ def format_kitti_timestamp(seconds: float) -> str:
     nanos = round((seconds - whole) * 1e9)
     if nanos == 1_000_000_000:
         whole, nanos = whole + 1, 0
-    base = dt.datetime.fromtimestamp(whole, tz=dt.timezone.utc)
+    base = dt.datetime.fromtimestamp(whole, tz=dt.UTC)
     return base.strftime("%Y-%m-%d %H:%M:%S") + f".{nanos:09d}"
 
 
@@ -65,9 +64,9 @@ def read_poses_file(path: str | Path) -> np.ndarray:
     """(N, 4, 4) float64 poses from a KITTI poses file (12 numbers per line, row-major 3x4)."""
     path = Path(path)
     try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise DataError(path, "poses file not found") from None
+        text = read_file_bytes(path, "poses").decode("utf-8")
+    except UnicodeDecodeError:
+        raise DataError(path, "poses file is not text") from None
     rows = []
     for lineno, line in enumerate(text.splitlines(), 1):
         if not line.strip():
@@ -91,18 +90,18 @@ def format_poses(poses: np.ndarray) -> str:
     return "".join(" ".join(f"{v:.9e}" for v in T[:3, :].ravel()) + "\n" for T in poses)
 
 
-def _png_size(path: Path) -> tuple[int, int] | None:
-    """(width, height) from a PNG header without decoding the image."""
+def _image_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) of an image file from its header (decoded only when the header says nothing)."""
     try:
         with open(path, "rb") as f:
-            head = f.read(24)
+            head = f.read(64 * 1024)  # a JPEG frame header comes after its other segments
     except OSError:
         return None
-    if len(head) == 24 and head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
-        w, h = struct.unpack(">II", head[16:24])
-        return int(w), int(h)
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    return None if img is None else (img.shape[1], img.shape[0])
+    try:
+        return image_header_size(head, str(path))
+    except DataError:
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        return None if img is None else (img.shape[1], img.shape[0])
 
 
 class Drive:
@@ -156,7 +155,7 @@ class Drive:
     def calibration(self) -> Calibration:
         calib = self._load_calibration()
         if calib.image_size is None and self.image_frames:
-            size = _png_size(self.image_path(self.image_frames[0]))
+            size = _image_size(self.image_path(self.image_frames[0]))
             if size is not None:
                 calib = calib.with_image_size(size)
         return calib
@@ -177,21 +176,20 @@ class Drive:
     def ground_truth_poses(self) -> dict[int, np.ndarray] | None:
         """T_world_cam of the colour camera per frame from a KITTI poses file (cam0 poses), or None."""
         p = self._poses_path()
-        if not p.exists():
-            return None
-        T_w_cam0 = read_poses_file(p)
-        T_cam0_cam = invert(self.calibration.T_cam_cam0)
-        return {i: T @ T_cam0_cam for i, T in enumerate(T_w_cam0)}
+        return self.colour_camera_poses(read_poses_file(p)) if p.exists() else None
 
-    def reference_poses(self) -> tuple[dict[int, np.ndarray], str] | None:
-        """T_world_cam per frame from ground truth when present, else from OXTS; with its name."""
-        gt = self.ground_truth_poses()
-        if gt is not None:
-            return gt, "ground truth"
+    def colour_camera_poses(self, T_world_cam0: np.ndarray) -> dict[int, np.ndarray]:
+        """T_world_cam of the colour camera per frame from (N, 4, 4) poses of rectified cam0 (KITTI
+        poses files hold cam0 poses), frame i = line i."""
+        T_cam0_cam = invert(self.calibration.T_cam_cam0)
+        return {i: T @ T_cam0_cam for i, T in enumerate(T_world_cam0)}
+
+    def oxts_camera_poses(self) -> dict[int, np.ndarray] | None:
+        """T_world_cam of the colour camera per frame from OXTS (world = the OXTS local frame), or None
+        without OXTS records or IMU calibration."""
         ox = self.oxts()
-        if ox is not None and self.calibration.T_cam_imu is not None:
-            return ox.camera_poses(self.calibration.T_cam_imu), "oxts"
-        return None
+        T_cam_imu = self.calibration.T_cam_imu
+        return None if ox is None or T_cam_imu is None else ox.camera_poses(T_cam_imu)
 
     # --- ground truth images ---------------------------------------------------------------------
     def depth_gt_path(self, frame: int) -> Path:
@@ -230,9 +228,6 @@ class RawDrive(Drive):
 
     def scan_path(self, frame: int) -> Path:
         return self.path / "velodyne_points" / "data" / f"{frame:010d}.bin"
-
-    def oxts_path(self, frame: int) -> Path:
-        return self.path / "oxts" / "data" / f"{frame:010d}.txt"
 
     def _load_calibration(self) -> Calibration:
         return load_raw_calibration(self.path.parent)

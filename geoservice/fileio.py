@@ -1,30 +1,44 @@
-"""Atomic file writes and image reading with clear errors."""
+"""Atomic file writes, reading files and images with clear errors, image sizes from their headers."""
 
 from __future__ import annotations
 
 import contextlib
-import json
 import os
-import tempfile
+import secrets
+import struct
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
+from geoservice import jsonio
 from geoservice.errors import DataError
 
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# JPEG start-of-frame markers (they hold the image size); C4, C8 and CC are other segments.
+_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that readers see the old file or the whole new one, never a part."""
+
+def atomic_write_bytes(path: str | Path, data: bytes, durable: bool = True) -> None:
+    """Write ``data`` to ``path`` so that readers see the old file or the whole new one, never a part.
+
+    The file gets the mode a plain ``open(path, "w")`` would give (0666 less the umask). ``durable``:
+    fsync before the rename, so the new content also survives a crash of the machine; without it
+    a killed process still never leaves a partial file, and the caller syncs later (see
+    :func:`sync_files`).
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
+    # os.open with 0o666 lets the kernel apply the umask (mkstemp would force 0600).
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
+            if durable:
+                f.flush()
+                os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -32,12 +46,70 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
         raise
 
 
+def sync_files(paths: list[Path]) -> None:
+    """fsync files written with ``durable=False`` and the folders holding them (their renames)."""
+    for p in paths:
+        fd = os.open(p, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    for folder in {p.parent for p in paths}:
+        fd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
 def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def atomic_write_json(path: str | Path, obj: Any) -> None:
-    atomic_write_text(path, json.dumps(obj, indent=1) + "\n")
+    """Strict JSON (non-finite numbers as null), indented, atomically."""
+    atomic_write_text(path, jsonio.dumps(obj, indent=1) + "\n")
+
+
+def read_file_bytes(path: str | Path, what: str) -> bytes:
+    """The bytes of a file; DataError naming it when it is missing or unreadable (``what``: "scan",
+    "image", ... for the message)."""
+    path = Path(path)
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise DataError(path, f"{what} file not found") from None
+    except OSError as exc:
+        raise DataError(path, f"cannot read {what}: {exc.strerror}") from None
+
+
+def image_header_size(data: bytes, name: str) -> tuple[int, int]:
+    """(width, height) from the first bytes of a PNG or JPEG, without decoding; DataError naming
+    ``name`` for other bytes."""
+    if data.startswith(PNG_SIGNATURE):
+        if len(data) < 24 or data[12:16] != b"IHDR":
+            raise DataError(name, "truncated PNG (no IHDR header)")
+        w, h = struct.unpack(">II", data[16:24])
+        return int(w), int(h)
+    if data.startswith(b"\xff\xd8"):
+        i = 2
+        while i + 4 <= len(data):
+            if data[i] != 0xFF:
+                break
+            marker = data[i + 1]
+            if marker == 0xFF:  # fill byte
+                i += 1
+                continue
+            if marker in (0x01, *range(0xD0, 0xD9)):  # markers without a length
+                i += 2
+                continue
+            (length,) = struct.unpack(">H", data[i + 2:i + 4])
+            if marker in _SOF and i + 9 <= len(data):
+                h, w = struct.unpack(">HH", data[i + 5:i + 9])
+                return int(w), int(h)
+            i += 2 + length
+        raise DataError(name, "not a decodable JPEG (no frame header)")
+    raise DataError(name, f"not a PNG or JPEG image (it starts with {data[:8]!r})")
 
 
 def encode_png(image: np.ndarray) -> bytes:
@@ -68,12 +140,7 @@ def decode_image(data: bytes, name: str = "<upload>", grey: bool = False) -> np.
 def read_image(path: str | Path, grey: bool = False) -> np.ndarray:
     """(H, W, 3) uint8 RGB (or (H, W) grey) image from a file; DataError when missing or unreadable."""
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise DataError(path, "image file not found") from None
-    except OSError as exc:
-        raise DataError(path, f"cannot read image: {exc.strerror}") from None
+    data = read_file_bytes(path, "image")
     if not data:
         raise DataError(path, "image file is empty")
     return decode_image(data, str(path), grey)

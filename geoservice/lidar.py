@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from geoservice.errors import DataError
+from geoservice.fileio import read_file_bytes
 from geoservice.se3 import invert
 from geoservice.types import Scan
 
@@ -26,15 +27,22 @@ def azimuth_deg(points: np.ndarray) -> np.ndarray:
     return np.where(phi < 0, phi + 360.0, phi)
 
 
+def ring_starts(points: np.ndarray) -> np.ndarray:
+    """(R - 1,) int64 indices of the points that start a ring after the first: where the azimuth
+    decreases by more than 180 degrees from one point to the next."""
+    return np.flatnonzero(np.diff(azimuth_deg(points)) < -180.0) + 1
+
+
+def ring_ids_from_starts(starts: np.ndarray, n: int) -> np.ndarray:
+    """(n,) int16 ring id of each point in file order, from :func:`ring_starts`."""
+    bounds = np.concatenate(([0], starts, [n]))
+    return np.repeat(np.arange(len(bounds) - 1, dtype=np.int16), np.diff(bounds))
+
+
 def ring_ids(points: np.ndarray) -> np.ndarray:
     """(N,) int16 ring id of each point in file order: a new ring starts where the azimuth
     decreases by more than 180 degrees from one point to the next."""
-    if len(points) == 0:
-        return np.zeros(0, dtype=np.int16)
-    step = np.diff(azimuth_deg(points))
-    starts = np.zeros(len(points), dtype=np.int32)
-    starts[1:] = step < -180.0
-    return np.cumsum(starts, dtype=np.int32).astype(np.int16)
+    return ring_ids_from_starts(ring_starts(points), len(points))
 
 
 def parse_scan(data: bytes, source: str) -> Scan:
@@ -55,24 +63,17 @@ def parse_scan(data: bytes, source: str) -> Scan:
         pts = pts[finite]
     if len(pts) == 0:
         raise DataError(source, f"empty scan: all {dropped} points are non-finite")
-    rings = ring_ids(pts)
-    num_rings = int(rings[-1]) + 1
+    starts = ring_starts(pts)
+    num_rings = len(starts) + 1
     if num_rings > MAX_RINGS:
         raise DataError(source, f"not a LiDAR sweep: the azimuth wraps {num_rings - 1} times")
-    return Scan(points=np.ascontiguousarray(pts), rings=rings, num_rings=num_rings,
+    return Scan(points=np.ascontiguousarray(pts), rings=ring_ids_from_starts(starts, len(pts)), num_rings=num_rings,
                 dropped_nonfinite=dropped, path=source)
 
 
 def load_scan(path: str | Path) -> Scan:
     """Read and validate a KITTI ``.bin`` sweep."""
-    path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise DataError(path, "scan file not found") from None
-    except OSError as exc:
-        raise DataError(path, f"cannot read scan: {exc.strerror}") from None
-    return parse_scan(data, str(path))
+    return parse_scan(read_file_bytes(path, "scan"), str(path))
 
 
 def official_rings(num_rings: int, beams: int) -> list[int]:
@@ -100,7 +101,11 @@ def select_rings(scan: Scan, beams: int | None = None, rings: Sequence[int] | No
             rings = official_rings(scan.num_rings, int(beams))
         except ValueError as exc:
             raise DataError(scan.path, str(exc)) from None
-    return np.isin(scan.rings, np.asarray(list(rings), dtype=np.int16))
+    # A lookup table over ring ids: one gather instead of a set-membership test per point.
+    table = np.zeros(MAX_RINGS + 1, dtype=bool)
+    wanted = np.asarray(list(rings), dtype=np.int64)
+    table[wanted[(wanted >= 0) & (wanted <= MAX_RINGS)]] = True
+    return table[scan.rings]
 
 
 def yaw_translation(T: np.ndarray) -> tuple[float, np.ndarray]:

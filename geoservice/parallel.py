@@ -21,6 +21,12 @@ def _spawn_possible() -> bool:
     return path is None or os.path.exists(path)
 
 
+def auto_workers(tasks: int, per_worker: int, most: int = 4) -> int:
+    """Worker processes for ``tasks`` tasks: one per ``per_worker`` tasks (a spawned worker costs its
+    interpreter's start-up, which small jobs do not earn back), at most ``most`` and the CPU count."""
+    return max(1, min(most, os.cpu_count() or 1, tasks // per_worker))
+
+
 def run_tasks(fn: Callable, tasks: Iterable, workers: int, ordered: bool = True) -> Iterator:
     """Yield fn(task) for every task: in task order, or as they finish when not ``ordered``."""
     tasks = list(tasks)

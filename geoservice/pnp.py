@@ -7,7 +7,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from geoservice.se3 import make_T
+from geoservice.projection import project
+from geoservice.se3 import make_T, transform_points
 from geoservice.types import PoseStatus, RelativePose
 
 SOLVERS = {"epnp": cv2.SOLVEPNP_EPNP, "p3p": cv2.SOLVEPNP_P3P, "ap3p": cv2.SOLVEPNP_AP3P,
@@ -30,13 +31,12 @@ class PnPParams:
 
 
 def reprojection_residuals(T: np.ndarray, obj: np.ndarray, img: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """(N,) pixel distances between img and obj mapped by T and projected with K."""
-    X = obj @ T[:3, :3].T + T[:3, 3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = K[0, 0] * X[:, 0] / X[:, 2] + K[0, 2]
-        v = K[1, 1] * X[:, 1] / X[:, 2] + K[1, 2]
-    r = np.hypot(u - img[:, 0], v - img[:, 1])
-    return np.where(X[:, 2] > 0, r, np.inf)
+    """(N,) pixel distances between (N, 2) ``img`` and the (N, 3) points ``obj`` (metres) mapped by T and
+    projected with K (skew included); inf for points that land behind the camera."""
+    uv, z = project(K, transform_points(T, obj))
+    with np.errstate(invalid="ignore"):
+        r = np.hypot(uv[:, 0] - img[:, 0], uv[:, 1] - img[:, 1])
+    return np.where(z > 0, r, np.inf)
 
 
 def pnp_covariance(T: np.ndarray, obj: np.ndarray, img: np.ndarray, K: np.ndarray) -> np.ndarray | None:

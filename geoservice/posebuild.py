@@ -17,6 +17,7 @@ import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
+from typing import Literal, get_args
 
 import cv2
 import numpy as np
@@ -32,6 +33,10 @@ from geoservice.rejection import RejectionParams, reject_by_translation_median
 from geoservice.smoothing import SmoothingParams, smooth
 from geoservice.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.types import PoseStatus, RelativePose
+
+# What the pose graph is smoothed with, as the command line and the service name it.
+Smoother = Literal["gtsam", "none"]
+SMOOTHERS: tuple[Smoother, ...] = get_args(Smoother)
 
 
 @dataclass(frozen=True)
@@ -61,6 +66,17 @@ class PoseBuildParams:
         d["offsets"] = list(self.offsets)
         d["graph_offsets"] = list(self.graph_offsets)
         return d
+
+    @classmethod
+    def from_options(cls, beams: int = 4, offsets: Sequence[int] = (-1, 1), graph_offsets: Sequence[int] = (),
+                     smooth: Smoother = "gtsam", oxts_priors: bool = False) -> PoseBuildParams:
+        """The parameters of a build as ``lidartouch poses build`` and a pose job state them; the rest at
+        their defaults."""
+        if smooth not in SMOOTHERS:
+            raise ValueError(f"smooth must be one of {SMOOTHERS}, not {smooth!r}")
+        return cls(beams=int(beams), offsets=tuple(int(o) for o in offsets),
+                   graph_offsets=tuple(int(o) for o in graph_offsets), smooth=None if smooth == "none" else smooth,
+                   oxts_priors=bool(oxts_priors))
 
     @classmethod
     def from_dict(cls, d: dict) -> PoseBuildParams:
@@ -222,12 +238,7 @@ def finalize_drive(cache: PoseCache, plan: DrivePlan, params: PoseBuildParams) -
     smoothed: list[RelativePose] = []
     trajectory = None
     if params.smooth == "gtsam":
-        priors = None
-        if params.oxts_priors:
-            ox = drive.oxts()
-            T_cam_imu = drive.calibration.T_cam_imu
-            if ox is not None and T_cam_imu is not None:
-                priors = ox.camera_poses(T_cam_imu)
+        priors = drive.oxts_camera_poses() if params.oxts_priors else None
         result = smooth(plan.frames, filtered, plan.pairs, priors, params.smoothing)
         trajectory = result.poses
         by_pair = {(p.target, p.source): p for p in filtered}

@@ -13,15 +13,16 @@ import json
 import sqlite3
 import time
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from geoservice import jsonio
 from geoservice.errors import DataError
-from geoservice.types import RelativePose
+from geoservice.types import POSE_METHODS, PoseMethod, PoseStatus, RelativePose
 
 FORMAT_VERSION = 1
-METHODS = ("pnp", "filtered", "smoothed")
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -39,11 +40,35 @@ CREATE TABLE IF NOT EXISTS trajectories (
 
 
 def _enc(a: np.ndarray | None) -> str | None:
-    return None if a is None else json.dumps([float(v) for v in np.asarray(a).ravel()])
+    """Strict JSON of a matrix, row-major; a non-finite entry is stored as null."""
+    return None if a is None else jsonio.dumps(np.asarray(a, dtype=np.float64).ravel())
 
 
 def _dec(s: str | None, shape: tuple[int, int]) -> np.ndarray | None:
-    return None if s is None else np.array(json.loads(s), dtype=np.float64).reshape(shape)
+    if s is None:
+        return None
+    values = [np.nan if v is None else v for v in json.loads(s)]
+    return np.array(values, dtype=np.float64).reshape(shape)
+
+
+def settings_difference(recorded: dict, wanted: dict) -> str | None:
+    """Why a cache built with the ``recorded`` parameters cannot take poses built with ``wanted``: its
+    first differing keys ("beams: 4 there, 8 asked"); None when they are the same."""
+    wanted = jsonio.jsonable(wanted)
+    diff = sorted(k for k in set(recorded) | set(wanted) if recorded.get(k) != wanted.get(k))
+    return ", ".join(f"{k}: {recorded.get(k)} there, {wanted.get(k)} asked" for k in diff[:4]) or None
+
+
+@dataclass(frozen=True)
+class DriveRecord:
+    """A drive of the cache: its name (``date/drive`` or ``sequences/NN``), folder, KITTI layout,
+    build state ("building" or "complete") and number of frames in its pairs."""
+
+    drive: str
+    path: str
+    layout: str
+    state: str
+    frames: int
 
 
 class PoseCache:
@@ -73,18 +98,17 @@ class PoseCache:
         if readonly:
             if "params" not in meta:
                 raise DataError(self.path, "pose cache has no build parameters (empty or not a pose cache)")
+            self.params = json.loads(meta["params"])
         else:
             self._check_params(meta, params, overwrite)
-        self.params = json.loads(meta.get("params", json.dumps(params)))
+            self.params = jsonio.jsonable(params)
 
     def _check_params(self, meta: dict, params: dict, overwrite: bool) -> None:
-        wanted = json.dumps(params, sort_keys=True)
+        wanted = jsonio.dumps(params, sort_keys=True)
         if "params" in meta and meta["params"] != wanted and not overwrite:
-            old = json.loads(meta["params"])
-            diff = sorted(k for k in set(old) | set(params) if old.get(k) != params.get(k))
-            raise DataError(self.path, "was built with other settings (" + ", ".join(
-                f"{k}: {old.get(k)} vs {params.get(k)}" for k in diff[:4]) + "); use another cache file "
-                "or rebuild it (poses build --rebuild)")
+            difference = settings_difference(json.loads(meta["params"]), params)
+            raise DataError(self.path, f"was built with other settings ({difference}); use another cache file "
+                                       "or rebuild it (poses build --rebuild)")
         with self.db:
             if "params" in meta and meta["params"] != wanted:
                 for table in ("poses", "trajectories", "drives"):
@@ -108,16 +132,22 @@ class PoseCache:
                             "SET path = excluded.path, frames = excluded.frames", (drive, path, layout, frames,
                                                                                     time.time()))
 
-    def drives(self) -> list[dict]:
+    def drives(self) -> list[DriveRecord]:
         rows = self.db.execute("SELECT drive, path, layout, state, frames FROM drives ORDER BY drive").fetchall()
-        return [dict(zip(("drive", "path", "layout", "state", "frames"), r, strict=True)) for r in rows]
+        return [DriveRecord(*r) for r in rows]
 
-    def drive_state(self, drive: str) -> str | None:
-        r = self.db.execute("SELECT state FROM drives WHERE drive = ?", (drive,)).fetchone()
-        return None if r is None else r[0]
+    def drive(self, name: str) -> DriveRecord | None:
+        """The drive called ``name`` in the cache, or None."""
+        r = self.db.execute("SELECT drive, path, layout, state, frames FROM drives WHERE drive = ?",
+                            (name,)).fetchone()
+        return None if r is None else DriveRecord(*r)
+
+    def count(self) -> int:
+        """Pose rows in the cache (every method); reading it proves the file is a readable cache."""
+        return int(self.db.execute("SELECT COUNT(*) FROM poses").fetchone()[0])
 
     # --- poses -------------------------------------------------------------------------------------
-    def done_pairs(self, drive: str, method: str = "pnp") -> set[tuple[int, int]]:
+    def done_pairs(self, drive: str, method: PoseMethod = "pnp") -> set[tuple[int, int]]:
         rows = self.db.execute("SELECT target, source FROM poses WHERE drive = ? AND method = ?", (drive, method))
         return {(int(t), int(s)) for t, s in rows}
 
@@ -147,11 +177,11 @@ class PoseCache:
                                     [(drive, int(f), _enc(T)) for f, T in sorted(trajectory.items())])
             self.db.execute("UPDATE drives SET state = 'complete', updated = ? WHERE drive = ?", (time.time(), drive))
 
-    def poses(self, drive: str | None = None, method: str = "smoothed", requested_only: bool = True
+    def poses(self, drive: str | None = None, method: PoseMethod = "smoothed", requested_only: bool = True
               ) -> list[tuple[str, RelativePose]]:
         """(drive, pose) rows of one method, ordered by drive, target, source."""
-        if method not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}")
+        if method not in POSE_METHODS:
+            raise ValueError(f"method must be one of {POSE_METHODS}")
         q = ("SELECT drive, target, source, method, status, T, inliers, inlier_ratio, rmse_px, correspondences, "
              "covariance, reason FROM poses WHERE method = ?")
         args: list = [method]
@@ -166,10 +196,10 @@ class PoseCache:
     @staticmethod
     def _pose(r) -> RelativePose:
         t, s, method, status, T, inl, ratio, rmse, n, cov, reason = r
-        return RelativePose(int(t), int(s), _dec(T, (4, 4)), status, method, int(inl), float(ratio),
+        return RelativePose(int(t), int(s), _dec(T, (4, 4)), PoseStatus(status), method, int(inl), float(ratio),
                             float("nan") if rmse is None else float(rmse), int(n), _dec(cov, (6, 6)), reason)
 
-    def get(self, drive: str, target: int, source: int, method: str = "smoothed") -> RelativePose | None:
+    def get(self, drive: str, target: int, source: int, method: PoseMethod = "smoothed") -> RelativePose | None:
         r = self.db.execute("SELECT target, source, method, status, T, inliers, inlier_ratio, rmse_px, "
                             "correspondences, covariance, reason FROM poses WHERE drive = ? AND target = ? AND "
                             "source = ? AND method = ?", (drive, int(target), int(source), method)).fetchone()

@@ -1,12 +1,12 @@
-"""Pinhole projection with a z-buffer, back-projection and depth-map dilation.
+"""Pinhole projection with a z-buffer, back-projection, and the geometry of resizing an image.
 
 Pixel convention (OpenCV): the centre of pixel (col, row) is at image coordinates (col, row); a point
-at (u, v) falls in pixel (floor(u + 0.5), floor(v + 0.5)).
+at (u, v) falls in pixel (floor(u + 0.5), floor(v + 0.5)). Resizing an image from width w to w'
+(``cv2.resize``) maps a coordinate u to (u + 0.5) w' / w - 0.5, and likewise for v.
 """
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 from geoservice.se3 import transform_points
@@ -42,14 +42,32 @@ def pixel_indices(uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.floor(uv[:, 0] + 0.5).astype(np.int64), np.floor(uv[:, 1] + 0.5).astype(np.int64)
 
 
-def sparse_depth_from_camera_points(X_cam: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> SparseDepth:
-    """Z-buffered depth map of (N, 3) camera-frame points in an image of ``size`` = (width, height).
+def resize_pixels(uv: np.ndarray, size: tuple[int, int], new_size: tuple[int, int]) -> np.ndarray:
+    """(N, 2) float64 coordinates in the image resized from ``size`` to ``new_size`` (both (width,
+    height)) of (N, 2) coordinates in the original."""
+    s = np.array([new_size[0] / size[0], new_size[1] / size[1]])
+    return (np.asarray(uv, dtype=np.float64) + 0.5) * s - 0.5
 
-    Points behind the camera (z <= 0) or outside the image are dropped; where several points fall in
-    one pixel the nearest is kept.
-    """
+
+def scale_intrinsics(K: np.ndarray, size: tuple[int, int], new_size: tuple[int, int]) -> np.ndarray:
+    """(3, 3) intrinsics of the image resized from ``size`` to ``new_size`` (both (width, height)):
+    fx' = sx fx, s' = sx s, cx' = (cx + 0.5) sx - 0.5, and likewise for y."""
+    sx = new_size[0] / size[0]
+    sy = new_size[1] / size[1]
+    out = np.array(K, dtype=np.float64)
+    out[0, 0] *= sx
+    out[0, 1] *= sx
+    out[1, 1] *= sy
+    out[0, 2] = (out[0, 2] + 0.5) * sx - 0.5
+    out[1, 2] = (out[1, 2] + 0.5) * sy - 0.5
+    return out
+
+
+def zbuffer(uv: np.ndarray, z: np.ndarray, size: tuple[int, int]) -> SparseDepth:
+    """Depth map of points at (N, 2) image coordinates with (N,) depths (metres) in an image of ``size``
+    = (width, height): points with z <= 0 or outside the image are dropped; where several fall in one
+    pixel the nearest is kept. ``index`` refers to the input points."""
     w, h = size
-    uv, z = project(K, X_cam)
     front = z > 0
     cols, rows = pixel_indices(np.where(front[:, None], uv, -1.0))
     inside = front & (cols >= 0) & (cols < w) & (rows >= 0) & (rows < h)
@@ -67,6 +85,12 @@ def sparse_depth_from_camera_points(X_cam: np.ndarray, K: np.ndarray, size: tupl
                        in_image=len(idx))
 
 
+def sparse_depth_from_camera_points(X_cam: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> SparseDepth:
+    """Z-buffered depth map (:func:`zbuffer`) of (N, 3) camera-frame points projected with K into an
+    image of ``size`` = (width, height)."""
+    return zbuffer(*project(K, X_cam), size)
+
+
 def sparse_depth(points_velo: np.ndarray, T_cam_velo: np.ndarray, K: np.ndarray,
                  size: tuple[int, int]) -> SparseDepth:
     """Project (N, 3) velodyne points (metres) into the rectified image: see
@@ -74,21 +98,3 @@ def sparse_depth(points_velo: np.ndarray, T_cam_velo: np.ndarray, K: np.ndarray,
     # float64: float32 arithmetic moves points by ~1e-4 px, enough to flip pixel assignments.
     X = np.asarray(points_velo, dtype=np.float64)
     return sparse_depth_from_camera_points(transform_points(T_cam_velo, X), K, size)
-
-
-def dilate_depth(depth: np.ndarray, kernel: int = 10, iterations: int = 2) -> np.ndarray:
-    """Spread each valid depth (> 0) over a ``kernel`` x ``kernel`` square, ``iterations`` times.
-
-    Where spread values meet, the NEAREST depth wins (dilation of inverse depth), so foreground
-    objects are not eaten by the background behind them. (H, W) float32 metres, 0 = none.
-    """
-    if kernel <= 1 or iterations <= 0:
-        return depth.copy()
-    inv = np.zeros_like(depth, dtype=np.float32)
-    valid = depth > 0
-    inv[valid] = 1.0 / depth[valid]
-    inv = cv2.dilate(inv, np.ones((kernel, kernel), np.uint8), iterations=iterations)
-    out = np.zeros_like(inv)
-    nz = inv > 0
-    out[nz] = 1.0 / inv[nz]
-    return out

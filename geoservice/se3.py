@@ -89,20 +89,6 @@ def so3_exp(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(theta) * Kx + (1 - np.cos(theta)) * (Kx @ Kx)
 
 
-def so3_log(R: np.ndarray) -> np.ndarray:
-    """Axis-angle vector (3,) of a rotation matrix."""
-    theta = float(rotation_angle(R))
-    if theta < 1e-12:
-        return np.zeros(3)
-    if np.pi - theta < 1e-6:
-        # Near pi the antisymmetric part vanishes; take the axis from R + I.
-        M = (R + np.eye(3)) / 2.0
-        axis = M[:, int(np.argmax(np.diag(M)))]
-        return axis / np.linalg.norm(axis) * theta
-    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    return v * (theta / (2.0 * np.sin(theta)))
-
-
 def is_rotation(R: np.ndarray, tol: float = 1e-3) -> bool:
     """True when R is a proper rotation within ``tol`` (orthonormal, determinant +1)."""
     R = np.asarray(R, dtype=np.float64)
@@ -139,11 +125,3 @@ def R_to_quat(R: np.ndarray) -> np.ndarray:
         q[3] = (R[k, j] - R[j, k]) / s
     q /= np.linalg.norm(q)
     return -q if q[3] < 0 else q
-
-
-def quat_to_R(q: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a quaternion (x, y, z, w)."""
-    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])

@@ -64,56 +64,45 @@ def _noise(cov: np.ndarray | None, p: SmoothingParams):
     return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(p.huber_k), base)
 
 
-def smooth(frames: list[int], measurements: list[RelativePose], wanted: list[tuple[int, int]],
-           priors: dict[int, np.ndarray] | None = None, params: SmoothingParams = SmoothingParams(),
-           covariances: bool = True) -> SmoothingResult:
-    """Optimise the trajectory of ``frames`` from the usable ``measurements``; poses and marginal
-    covariances for the ``wanted`` (target, source) pairs. ``priors``: T_world_cam per frame from
-    OXTS (world = OXTS local frame); without them the first frame is the world origin."""
-    frames = sorted(set(int(f) for f in frames))
-    meas = {(m.target, m.source): m.T for m in measurements if m.usable and m.T is not None}
-    covs = {(m.target, m.source): m.covariance for m in measurements if m.usable and m.T is not None}
-
-    # initial values: OXTS, or the chain of consecutive measurements (constant velocity over gaps)
+def _initial_values(frames: list[int], chain: dict[int, np.ndarray], priors: dict[int, np.ndarray] | None
+                    ) -> gtsam.Values:
+    """OXTS poses where there are priors, else the chain of consecutive measurements."""
     initial = gtsam.Values()
-    walk = chain_poses(meas, frames)
-    chain, gaps, step_of = walk.poses, walk.gaps, walk.steps
     start = priors if priors is not None else chain
     for f in frames:
         initial.insert(_key(f), gtsam.Pose3(start[f] if f in start else chain[f]))
+    return initial
 
-    graph = gtsam.NonlinearFactorGraph()
-    for (t, s), T in meas.items():
-        if t in chain and s in chain:
-            graph.add(gtsam.BetweenFactorPose3(_key(s), _key(t), gtsam.Pose3(T), _noise(covs[(t, s)], params)))
-    # weak links over gaps: the forward motion of the nearest consecutive pair that has one
+
+def _gap_links(graph: gtsam.NonlinearFactorGraph, gaps: list[tuple[int, int]],
+               step_of: dict[tuple[int, int], np.ndarray], params: SmoothingParams) -> None:
+    """Weak links over gaps: the forward motion of the nearest consecutive pair that has one."""
     measured = sorted(step_of)
-    gap_noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([params.gap_sigma_rot] * 3 + [params.gap_sigma_trans] * 3))
+    noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([params.gap_sigma_rot] * 3 + [params.gap_sigma_trans] * 3))
     for a, b in gaps:
-        if measured:
-            nearest = min(measured, key=lambda ab: abs(ab[0] - a))
-            step = step_of[nearest]
-        else:
-            step = np.eye(4)
-        graph.add(gtsam.BetweenFactorPose3(_key(a), _key(b), gtsam.Pose3(step), gap_noise))
-    if priors is not None:
-        # camera axes: x right (pitch), y down (~yaw, left free), z forward (roll)
-        sig = np.array([params.oxts_sigma_rp, params.oxts_sigma_yaw, params.oxts_sigma_rp]
-                       + [params.oxts_sigma_pos] * 3)
-        prior_noise = gtsam.noiseModel.Diagonal.Sigmas(sig)
-        for f in frames:
-            if f in priors:
-                graph.add(gtsam.PriorFactorPose3(_key(f), gtsam.Pose3(priors[f]), prior_noise))
-    else:
+        step = step_of[min(measured, key=lambda ab: abs(ab[0] - a))] if measured else np.eye(4)
+        graph.add(gtsam.BetweenFactorPose3(_key(a), _key(b), gtsam.Pose3(step), noise))
+
+
+def _anchor(graph: gtsam.NonlinearFactorGraph, frames: list[int], priors: dict[int, np.ndarray] | None,
+            params: SmoothingParams) -> None:
+    """OXTS priors on every frame that has one, or the first frame fixed at the origin."""
+    if priors is None:
         graph.add(gtsam.PriorFactorPose3(_key(frames[0]), gtsam.Pose3(np.eye(4)),
                                          gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+        return
+    # camera axes: x right (pitch), y down (~yaw, left free), z forward (roll)
+    sig = np.array([params.oxts_sigma_rp, params.oxts_sigma_yaw, params.oxts_sigma_rp] + [params.oxts_sigma_pos] * 3)
+    prior_noise = gtsam.noiseModel.Diagonal.Sigmas(sig)
+    for f in frames:
+        if f in priors:
+            graph.add(gtsam.PriorFactorPose3(_key(f), gtsam.Pose3(priors[f]), prior_noise))
 
-    lm_params = gtsam.LevenbergMarquardtParams()
-    lm_params.setMaxIterations(params.max_iterations)
-    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, initial, lm_params)
-    result = optimizer.optimize()
-    poses = {f: result.atPose3(_key(f)).matrix() for f in frames}
 
+def _pair_poses(graph: gtsam.NonlinearFactorGraph, result: gtsam.Values, poses: dict[int, np.ndarray],
+                wanted: list[tuple[int, int]], covariances: bool
+                ) -> dict[tuple[int, int], tuple[np.ndarray, np.ndarray | None]]:
+    """T target->source of every wanted pair of the optimised trajectory, with its marginal covariance."""
     marginals = gtsam.Marginals(graph, result) if covariances else None
     pairs = {}
     for t, s in wanted:
@@ -122,10 +111,37 @@ def smooth(frames: list[int], measurements: list[RelativePose], wanted: list[tup
         T_rel = invert(poses[s]) @ poses[t]
         cov = None
         if marginals is not None:
-            keys = gtsam.KeyVector([_key(s), _key(t)])
-            joint = marginals.jointMarginalCovariance(keys).fullMatrix()
+            joint = marginals.jointMarginalCovariance(gtsam.KeyVector([_key(s), _key(t)])).fullMatrix()
             J = np.hstack([-gtsam.Pose3(invert(T_rel)).AdjointMap(), np.eye(6)])
             cov = J @ joint @ J.T
         pairs[(t, s)] = (T_rel, cov)
-    return SmoothingResult(poses=poses, pairs=pairs, gap_links=gaps, error_before=float(graph.error(initial)),
+    return pairs
+
+
+def smooth(frames: list[int], measurements: list[RelativePose], wanted: list[tuple[int, int]],
+           priors: dict[int, np.ndarray] | None = None, params: SmoothingParams = SmoothingParams(),
+           covariances: bool = True) -> SmoothingResult:
+    """Optimise the trajectory of ``frames`` from the usable ``measurements``; poses and marginal
+    covariances for the ``wanted`` (target, source) pairs. ``priors``: T_world_cam per frame from
+    OXTS (world = OXTS local frame); without them the first frame is the world origin."""
+    frames = sorted(set(int(f) for f in frames))
+    usable = [m for m in measurements if m.usable and m.T is not None]
+    meas = {(m.target, m.source): m.T for m in usable}
+    covs = {(m.target, m.source): m.covariance for m in usable}
+    walk = chain_poses(meas, frames)
+    initial = _initial_values(frames, walk.poses, priors)
+
+    graph = gtsam.NonlinearFactorGraph()
+    for (t, s), T in meas.items():
+        if t in walk.poses and s in walk.poses:
+            graph.add(gtsam.BetweenFactorPose3(_key(s), _key(t), gtsam.Pose3(T), _noise(covs[(t, s)], params)))
+    _gap_links(graph, walk.gaps, walk.steps, params)
+    _anchor(graph, frames, priors, params)
+
+    lm_params = gtsam.LevenbergMarquardtParams()
+    lm_params.setMaxIterations(params.max_iterations)
+    result = gtsam.LevenbergMarquardtOptimizer(graph, initial, lm_params).optimize()
+    poses = {f: result.atPose3(_key(f)).matrix() for f in frames}
+    return SmoothingResult(poses=poses, pairs=_pair_poses(graph, result, poses, wanted, covariances),
+                           gap_links=walk.gaps, error_before=float(graph.error(initial)),
                            error_after=float(graph.error(result)))

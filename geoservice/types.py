@@ -1,4 +1,4 @@
-"""Plain data types that cross the layers: calibration, scans, sparse depth maps.
+"""Plain data types that cross the layers: calibration, scans, sparse depth maps, relative poses.
 
 They hold NumPy arrays only, so the learning module and the HTTP service use them without
 knowing where they came from (KITTI raw, KITTI odometry, a synthetic drive, an upload).
@@ -7,6 +7,8 @@ knowing where they came from (KITTI raw, KITTI odometry, a synthetic drive, an u
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -97,8 +99,9 @@ class SparseDepth:
     extra: dict = field(default_factory=dict)
 
 
-class PoseStatus:
-    """Status of a relative pose. ``ok`` and ``smoothed`` carry a usable transform."""
+class PoseStatus(StrEnum):
+    """Status of a relative pose (stored and answered as its value). ``ok`` and ``smoothed`` carry a
+    usable transform."""
 
     OK = "ok"
     TOO_FEW_POINTS = "too_few_points"
@@ -107,8 +110,14 @@ class PoseStatus:
     SMOOTHED = "smoothed"
     INPUT_ERROR = "input_error"
 
-    ALL = (OK, TOO_FEW_POINTS, RANSAC_FAILED, REJECTED_BY_MEDIAN, SMOOTHED, INPUT_ERROR)
-    USABLE = (OK, SMOOTHED)
+    @property
+    def usable(self) -> bool:
+        return self in (PoseStatus.OK, PoseStatus.SMOOTHED)
+
+
+# Which pose of a pair: raw RANSAC PnP, after translation-median rejection, or from the GTSAM pose graph.
+PoseMethod = Literal["pnp", "filtered", "smoothed"]
+POSE_METHODS: tuple[PoseMethod, ...] = get_args(PoseMethod)
 
 
 @dataclass(frozen=True)
@@ -117,9 +126,9 @@ class RelativePose:
 
     T:            (4, 4) float64, maps points of the TARGET camera frame into the SOURCE camera frame
                   (metres); None when no pose could be computed.
-    method:       "pnp" (raw RANSAC PnP), "filtered" (after translation-median rejection) or
-                  "smoothed" (GTSAM pose graph).
-    status:       one of :class:`PoseStatus`.
+    method:       :data:`PoseMethod`: "pnp" (raw RANSAC PnP), "filtered" (after translation-median
+                  rejection) or "smoothed" (GTSAM pose graph).
+    status:       :class:`PoseStatus`.
     inliers, inlier_ratio, rmse_px, correspondences: RANSAC quality (PnP); carried along by filtering.
     covariance:   (6, 6) marginal covariance in the GTSAM Pose3 tangent (rotation rad, translation m),
                   right perturbation; None when not computed.
@@ -129,8 +138,8 @@ class RelativePose:
     target: int
     source: int
     T: np.ndarray | None
-    status: str
-    method: str = "pnp"
+    status: PoseStatus
+    method: PoseMethod = "pnp"
     inliers: int = 0
     inlier_ratio: float = 0.0
     rmse_px: float = float("nan")
@@ -140,7 +149,7 @@ class RelativePose:
 
     @property
     def usable(self) -> bool:
-        return self.T is not None and self.status in PoseStatus.USABLE
+        return self.T is not None and PoseStatus(self.status).usable
 
     @property
     def translation_norm(self) -> float:

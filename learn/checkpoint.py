@@ -1,14 +1,16 @@
 """Checkpoints that carry everything needed to run them: weights, architecture, resolution, depth range.
 
 A checkpoint is one ``torch.save`` file written atomically (temporary file, fsync, rename), so a
-crash leaves the previous one intact. ``spec`` describes the network (see :func:`model_spec`);
-``config`` is the full training config; ``state`` holds what resuming needs (optimizer, scheduler,
-step, best loss).
+crash leaves the previous one intact. It holds a :class:`Checkpoint`: the :class:`ModelSpec` of the
+network, the full training config, the weights, and what resuming needs (:class:`TrainState`). On
+disk it is a plain dict (``format``, ``spec``, ``config``, ``model``, ``pose_net``, ``state``), so
+other tools can read it without this module.
 """
 
 from __future__ import annotations
 
 import io
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -18,40 +20,88 @@ from torch import nn
 from geoservice.errors import DataError
 from geoservice.fileio import atomic_write_bytes
 from learn.config import TrainConfig
-from learn.networks.depth_net import build_depth_net
+from learn.networks.depth_net import LIDAR_ARCHS, build_depth_net
 
 FORMAT = "lidartouch-checkpoint/1"
 
 
-def model_spec(cfg: TrainConfig) -> dict:
-    """What inference needs to rebuild and feed the depth network of ``cfg``."""
-    return {
-        "arch": cfg.model.arch,
-        "num_layers": cfg.model.num_layers,
-        "min_depth": cfg.model.min_depth,
-        "max_depth": cfg.model.max_depth,
-        "height": cfg.data.height,
-        "width": cfg.data.width,
-        "beams": cfg.data.beams,
-        "needs_lidar": cfg.model.arch == "monodepth2l",
+@dataclass(frozen=True)
+class ModelSpec:
+    """What inference needs to rebuild and feed a depth network.
+
+    arch, num_layers: the network; min_depth, max_depth: its depth range, metres; height, width: the
+    resolution it was trained at, px; beams: the LiDAR beams it was trained with; depth_scale: the
+    factor its depth is multiplied by at inference (10 for the PnP scale trick, else 1).
+    """
+
+    arch: str
+    num_layers: int
+    min_depth: float
+    max_depth: float
+    height: int
+    width: int
+    beams: int
+    depth_scale: float = 1.0
+
+    @property
+    def needs_lidar(self) -> bool:
+        return self.arch in LIDAR_ARCHS
+
+    @classmethod
+    def of(cls, cfg: TrainConfig) -> ModelSpec:
         # The PnP scale trick trains on translations / 10, so the network's depth is / 10 too.
-        "depth_scale": 1.0 / cfg.pose.translation_scale,
-    }
+        return cls(arch=cfg.model.arch, num_layers=cfg.model.num_layers, min_depth=cfg.model.min_depth,
+                   max_depth=cfg.model.max_depth, height=cfg.data.height, width=cfg.data.width, beams=cfg.data.beams,
+                   depth_scale=1.0 / cfg.pose.translation_scale)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "needs_lidar": self.needs_lidar}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ModelSpec:
+        return cls(arch=str(d["arch"]), num_layers=int(d["num_layers"]), min_depth=float(d["min_depth"]),
+                   max_depth=float(d["max_depth"]), height=int(d["height"]), width=int(d["width"]),
+                   beams=int(d["beams"]), depth_scale=float(d.get("depth_scale", 1.0)))
+
+    def build(self) -> nn.Module:
+        """A freshly initialised network of this spec."""
+        return build_depth_net(self.arch, self.num_layers, self.min_depth, self.max_depth)
 
 
-def build_from_spec(spec: dict) -> nn.Module:
-    return build_depth_net(spec["arch"], spec["num_layers"], spec["min_depth"], spec["max_depth"])
+@dataclass
+class TrainState:
+    """What resuming a run needs besides the weights: the step, the optimiser and scheduler states,
+    the best mean loss so far and the last loss."""
+
+    step: int
+    optimizer: dict
+    scheduler: dict
+    best_loss: float
+    loss: float
 
 
-def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
-    """Write ``payload`` (with the format tag added) atomically to ``path``."""
+@dataclass
+class Checkpoint:
+    """spec: the network; config: the full training config (``TrainConfig.model_dump()``); model and
+    pose_net: state dicts; state: what resuming needs (None in a checkpoint made for inference only)."""
+
+    spec: ModelSpec
+    config: dict
+    model: dict
+    pose_net: dict | None = None
+    state: TrainState | None = None
+
+
+def save_checkpoint(path: str | Path, ckpt: Checkpoint) -> None:
+    """Write ``ckpt`` atomically to ``path``."""
     buf = io.BytesIO()
-    torch.save({"format": FORMAT, **payload}, buf)
+    torch.save({"format": FORMAT, "spec": ckpt.spec.as_dict(), "config": ckpt.config, "model": ckpt.model,
+                "pose_net": ckpt.pose_net, "state": None if ckpt.state is None else asdict(ckpt.state)}, buf)
     atomic_write_bytes(path, buf.getvalue())
 
 
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """The payload of a checkpoint; DataError naming the file when it is missing or not a checkpoint."""
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> Checkpoint:
+    """The checkpoint in ``path``; DataError naming the file when it is missing or not a checkpoint."""
     path = Path(path)
     if not path.is_file():
         raise DataError(path, "checkpoint file not found")
@@ -64,4 +114,10 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     for key in ("spec", "model", "config"):
         if key not in payload:
             raise DataError(path, f"checkpoint lacks {key!r}")
-    return payload
+    try:
+        spec = ModelSpec.from_dict(payload["spec"])
+        state = payload.get("state")
+        return Checkpoint(spec, payload["config"], payload["model"], payload.get("pose_net"),
+                          None if state is None else TrainState(**state))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise DataError(path, f"checkpoint has an unreadable {exc.__class__.__name__} in its spec or state") from None

@@ -13,6 +13,14 @@ from typing import Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from geoservice.types import PoseMethod
+
+# The vocabulary of the configs, spelled once: the depth networks of learn.networks, the LiDAR loss
+# modes and spaces of learn.losses.lidar.
+Arch = Literal["monodepth2", "monodepth2l"]
+LidarMode = Literal["naive", "masked", "hinted"]
+LidarSpace = Literal["depth", "inverse_depth"]
+
 
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid")
@@ -45,7 +53,7 @@ class DataConfig(_Section):
 
 
 class ModelConfig(_Section):
-    arch: Literal["monodepth2", "monodepth2l"] = "monodepth2l"
+    arch: Arch = "monodepth2l"
     num_layers: Literal[18, 34] = 18
     min_depth: float = Field(0.1, gt=0)
     max_depth: float = Field(100.0, gt=0)
@@ -57,7 +65,7 @@ class PoseConfig(_Section):
     ground-truth supervision only)."""
 
     source: Literal["pnp", "service", "posenet", "none"] = "pnp"
-    method: Literal["pnp", "filtered", "smoothed"] = "smoothed"
+    method: PoseMethod = "smoothed"
     service_url: str | None = None
     service_api_key: str | None = None
     output_scale: float = Field(0.01, gt=0, description="pose network output scale (0.1 official)")
@@ -69,8 +77,8 @@ class LossConfig(_Section):
     photometric: bool = True
     ssim_alpha: float = Field(0.85, ge=0, le=1)
     automask: bool = True
-    lidar: Literal["none", "naive", "masked", "hinted"] = "masked"
-    lidar_space: Literal["depth", "inverse_depth"] = "depth"
+    lidar: Literal["none", LidarMode] = "masked"
+    lidar_space: LidarSpace = "depth"
     lidar_weight: float = Field(1.0, ge=0)
     lidar_dilation: int = Field(0, ge=0, description="dilate the LiDAR supervision with this square kernel (0 = off; "
                                                      "the paper uses 10)")
@@ -115,8 +123,6 @@ class TrainConfig(_Section):
 
     @model_validator(mode="after")
     def _consistent(self) -> TrainConfig:
-        if self.model.arch == "monodepth2l" and self.data.beams <= 0:
-            raise ValueError("monodepth2l needs LiDAR beams")
         if self.pose.source == "service" and not self.pose.service_url:
             raise ValueError("pose.source service needs pose.service_url")
         if not (self.loss.photometric or self.loss.lidar != "none" or self.loss.supervised_gt):

@@ -40,9 +40,9 @@ def predict_frame(predictor: DepthPredictor, drive: Drive, frame: int) -> np.nda
     """(H, W) float32 metres of one frame of a drive, with its LiDAR when the model needs it."""
     sparse = None
     if predictor.needs_lidar:
-        sd, _ = frame_sparse_depth(drive, frame, SparsifyParams(beams=predictor.spec["beams"]))
+        sd, _ = frame_sparse_depth(drive, frame, SparsifyParams(beams=predictor.spec.beams))
         sparse = sd.depth
-    return predictor.predict(drive.image(frame), sparse, drive.calibration.K)
+    return predictor.predict(drive.image(frame), sparse)
 
 
 def evaluate_drive(predictor: DepthPredictor, drive: Drive, frames: Sequence[int] | None = None,

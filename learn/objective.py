@@ -1,20 +1,32 @@
-"""The LiDARTouch training objective of one batch: multi-scale photometric + LiDAR + smoothness (+ IMU).
+"""The LiDARTouch training objective, assembled once from the loss config: one function per term.
 
-Every decoder scale is upsampled to the training resolution before the losses (Monodepth2), the
-photometric error is the per-pixel minimum over the sources with auto-masking, and the LiDAR term is
-naive, masked or hinted (paper eqs. 4-6). Sources without a usable pose are left out of the minimum
-(their error is set above any real one); a pixel with no usable source at all drops out.
+Per decoder scale (each disparity upsampled to the training resolution first, as Monodepth2 does),
+the loss is a data term plus the edge-aware smoothness; the IMU term of a pose network is added
+once per batch:
+
+- data term, one of: :func:`supervised_term` (|D - ground truth|, the Lgt upper bound),
+  :func:`photometric_term` (camera only), :func:`lidar_term` (the LiDAR naive / masked / hinted
+  modes of paper eqs. 4-6, which decide where the photometric error counts);
+- :func:`smoothness_term`, weighted and divided by 2^scale;
+- :func:`imu_term` on the pose network's translations.
+
+The photometric error map (minimum over the sources, auto-masked) is computed once per scale and
+shared by the terms that read it. Sources without a usable pose are left out of the minimum (their
+error is set above any real one); a pixel with no usable source at all drops out.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
 from learn.config import LossConfig
+from learn.data.batch import Batch
 from learn.losses.imu import imu_loss
 from learn.losses.lidar import dilate_sparse, lidar_loss, masked_mean
 from learn.losses.photometric import automask, min_over_sources, photometric_error
@@ -24,102 +36,193 @@ from learn.warping import warp
 # Larger than any photometric error (which lies in [0, 1]): a source without a pose never wins the minimum.
 NO_SOURCE = 10.0
 
+Parts = dict[str, Tensor]
+
+
+@dataclass(frozen=True)
+class PoseInputs:
+    """The poses of a batch as the losses use them.
+
+    T: (B, S, 4, 4) target camera -> source camera, metres, for warping (None: no photometric term);
+    valid: (B, S) bool, the sources that have a usable pose; translation: (B, S, 3) the pose
+    network's translations, which the IMU term supervises (None without a pose network).
+    """
+
+    T: Tensor | None
+    valid: Tensor
+    translation: Tensor | None = None
+
 
 @dataclass
-class Objective:
+class ObjectiveResult:
     loss: Tensor
     parts: dict[str, float] = field(default_factory=dict)
     depth: Tensor | None = None          # (B, 1, H, W) full-resolution depth of scale 0, metres
+
+
+@dataclass(frozen=True)
+class PhotoMap:
+    """error: (B, 1, H, W) minimum photometric error over the sources (0 outside ``mask``); mask:
+    (B, 1, H, W) bool, the pixels with a usable source that warping explains (auto-masking)."""
+
+    error: Tensor
+    mask: Tensor
+
+
+def unless_posed(error: Tensor, valid: Tensor) -> Tensor:
+    """A (B, 1, H, W) error map of one source, set to :data:`NO_SOURCE` in the samples where that
+    source has no usable pose ((B,) ``valid`` False), so it never wins a minimum."""
+    return torch.where(valid.view(-1, 1, 1, 1), error, torch.full_like(error, NO_SOURCE))
+
+
+def warped_errors(depth: Tensor, batch: Batch, poses: PoseInputs, alpha: float) -> Tensor:
+    """(B, S, H, W) photometric error of every source warped into the target with ``depth``."""
+    errors = []
+    for j in range(poses.T.shape[1]):
+        warped, _ = warp(batch.sources[:, j], depth, poses.T[:, j], batch.K)
+        errors.append(unless_posed(photometric_error(warped, batch.image, alpha), poses.valid[:, j]))
+    return torch.cat(errors, dim=1)
+
+
+@dataclass
+class ScaleInputs:
+    """What the terms of one scale read: the batch, its poses, the LiDAR supervision, the auto-mask's
+    identity error, and this scale's disparity and depth."""
+
+    cfg: LossConfig
+    batch: Batch
+    poses: PoseInputs
+    supervision: Tensor            # (B, 1, H, W) LiDAR depth, dilated when the config says so
+    identity: Tensor | None        # (B, 1, H, W) minimum error of the unwarped sources (auto-masking)
+    scale: int
+    disp: Tensor                   # (B, 1, H / 2^s, W / 2^s) sigmoid disparity of this scale
+    depth: Tensor                  # (B, 1, H, W) metres, upsampled
+
+    @property
+    def uses_photometric(self) -> bool:
+        return self.cfg.photometric and self.poses.T is not None and not self.cfg.supervised_gt
+
+    @cached_property
+    def photo(self) -> PhotoMap:
+        """The photometric error map of this scale (all zero, no pixel, without a photometric term)."""
+        if not self.uses_photometric:
+            return PhotoMap(torch.zeros_like(self.depth), torch.zeros_like(self.depth, dtype=torch.bool))
+        error = warped_errors(self.depth, self.batch, self.poses, self.cfg.ssim_alpha).min(dim=1, keepdim=True).values
+        mask = error < NO_SOURCE
+        if self.identity is not None:
+            mask &= automask(error, self.identity)
+        return PhotoMap(torch.where(mask, error, torch.zeros_like(error)), mask)
+
+
+Term = Callable[[ScaleInputs], tuple[Tensor, Parts]]
+
+
+def supervised_term(x: ScaleInputs) -> tuple[Tensor, Parts]:
+    """Mean |D - ground truth| over the pixels with ground truth (Lgt)."""
+    gt = x.batch.gt_train
+    term = masked_mean((x.depth - gt).abs(), gt > 0)
+    return term, {"supervised": term.detach()}
+
+
+def photometric_term(x: ScaleInputs) -> tuple[Tensor, Parts]:
+    """Mean photometric error over the auto-masked pixels (no LiDAR term)."""
+    photo = x.photo
+    term = masked_mean(photo.error, photo.mask)
+    return term, {"photometric": term.detach(), "automask_fraction": photo.mask.float().mean()}
+
+
+def lidar_term(x: ScaleInputs) -> tuple[Tensor, Parts]:
+    """The LiDAR term in ``cfg.lidar`` mode (naive, masked, hinted) with the photometric term it
+    combines with (paper eqs. 4-6)."""
+    cfg, photo = x.cfg, x.photo
+    hint = None
+    if cfg.lidar == "hinted":
+        # The photometric error with the LiDAR depth in place of the prediction where there is one.
+        hinted_depth = torch.where(x.supervision > 0, x.supervision, x.depth.detach())
+        hint = warped_errors(hinted_depth, x.batch, x.poses, cfg.ssim_alpha).min(dim=1, keepdim=True).values
+    term, parts = lidar_loss(cfg.lidar, x.depth, x.supervision, photo.error, photo.mask, hint, cfg.lidar_space,
+                             cfg.lidar_weight)
+    return term, {**parts, "automask_fraction": photo.mask.float().mean()}
+
+
+def smoothness_term(x: ScaleInputs) -> tuple[Tensor, Parts]:
+    """Edge-aware smoothness of this scale's disparity, weighted by ``cfg.smoothness`` / 2^scale."""
+    image = x.batch.image
+    if x.scale:
+        image = F.interpolate(image, size=x.disp.shape[-2:], mode="area")
+    smooth = smoothness_loss(x.disp, image)
+    return x.cfg.smoothness * smooth / (2 ** x.scale), {"smoothness": smooth.detach()}
+
+
+def imu_term(cfg: LossConfig, batch: Batch, poses: PoseInputs) -> tuple[Tensor, dict[str, float]]:
+    """| |t_pose network| - |t_OXTS| | over the sources with OXTS, weighted by ``cfg.imu``."""
+    t = poses.translation
+    imu = imu_loss(t.reshape(-1, 3), batch.imu_translation.reshape(-1), batch.imu_valid.reshape(-1))
+    return cfg.imu * imu, {"imu": float(imu.detach()),
+                           "pose_translation": float(t.detach().norm(dim=-1).mean()) if t.shape[1] else 0.0}
+
+
+def data_term(cfg: LossConfig) -> Term:
+    """The data term the config asks for."""
+    if cfg.supervised_gt:
+        return supervised_term
+    if cfg.lidar == "none":
+        return photometric_term
+    return lidar_term
 
 
 def _upsample(disp: Tensor, size: tuple[int, int]) -> Tensor:
     return disp if disp.shape[-2:] == size else F.interpolate(disp, size=size, mode="bilinear", align_corners=False)
 
 
-def _photo_errors(depth: Tensor, batch: dict, T: Tensor, pose_valid: Tensor, alpha: float) -> Tensor:
-    """(B, S, H, W) photometric error of every source warped with ``depth``."""
-    errors = []
-    for j in range(T.shape[1]):
-        warped, _ = warp(batch["sources"][:, j], depth, T[:, j], batch["K"])
-        e = photometric_error(warped, batch["image"], alpha)
-        errors.append(torch.where(pose_valid[:, j].view(-1, 1, 1, 1), e, torch.full_like(e, NO_SOURCE)))
-    return torch.cat(errors, dim=1)
-
-
-def compute_objective(disps: list[Tensor], depth_of, batch: dict, T: Tensor | None, pose_valid: Tensor,
-                      cfg: LossConfig, translation_pred: Tensor | None = None) -> Objective:
-    """The loss of one batch.
+class Objective:
+    """The loss of a batch for one :class:`LossConfig`: ``Objective(cfg)(disps, depth_of, batch, poses)``.
 
     disps: the network's sigmoid disparities per scale, (B, 1, H/2^s, W/2^s); depth_of: disparity ->
-    metres (the network's ``depth``); batch: a collated sample dict (see learn.data.dataset);
-    T: (B, S, 4, 4) target -> source poses used for warping (None: no photometric term possible);
-    pose_valid: (B, S) bool; translation_pred: (B, S, 3) pose-network translations for the IMU loss.
+    metres (the network's ``depth``); batch: a collated :class:`Batch`; poses: :class:`PoseInputs`.
     """
-    size = tuple(batch["image"].shape[-2:])
-    sparse = batch["sparse_depth"]
-    supervision = (dilate_sparse(sparse, cfg.lidar_dilation, cfg.lidar_dilation_iterations)
-                   if cfg.lidar_dilation > 0 else sparse)
-    use_photo = cfg.photometric and T is not None and not cfg.supervised_gt
-    identity = None
-    if use_photo and cfg.automask:
-        idents = [photometric_error(batch["sources"][:, j], batch["image"], cfg.ssim_alpha)
-                  for j in range(T.shape[1])]
-        identity = min_over_sources([torch.where(pose_valid[:, j].view(-1, 1, 1, 1), e, torch.full_like(e, NO_SOURCE))
-                                     for j, e in enumerate(idents)])
-    total = torch.zeros((), device=sparse.device)
-    sums: dict[str, float] = {}
-    depth0 = None
-    for s in range(min(cfg.scales, len(disps))):
-        disp = _upsample(disps[s], size)
-        depth = depth_of(disp)
-        if s == 0:
-            depth0 = depth
-        parts: dict[str, Tensor] = {}
-        if cfg.supervised_gt:
-            gt = batch["gt_train"]
-            term = masked_mean((depth - gt).abs(), gt > 0)
-            parts["supervised"] = term.detach()
-        else:
-            if use_photo:
-                errors = _photo_errors(depth, batch, T, pose_valid, cfg.ssim_alpha)
-                photo = errors.min(dim=1, keepdim=True).values
-                mask = photo < NO_SOURCE
-                if identity is not None:
-                    mask &= automask(photo, identity)
-                photo = torch.where(mask, photo, torch.zeros_like(photo))
-            else:
-                photo = torch.zeros_like(depth)
-                mask = torch.zeros_like(depth, dtype=torch.bool)
-            if cfg.lidar == "none":
-                term = masked_mean(photo, mask)
-                parts["photometric"] = term.detach()
-            else:
-                hint = None
-                if cfg.lidar == "hinted":
-                    hinted_depth = torch.where(supervision > 0, supervision, depth.detach())
-                    hint = _photo_errors(hinted_depth, batch, T, pose_valid, cfg.ssim_alpha)
-                    hint = hint.min(dim=1, keepdim=True).values
-                term, lparts = lidar_loss(cfg.lidar, depth, supervision, photo, mask, hint, cfg.lidar_space,
-                                          cfg.lidar_weight)
-                parts.update(lparts)
-            parts["automask_fraction"] = mask.float().mean()
-        if cfg.smoothness > 0:
-            image_s = F.interpolate(batch["image"], size=disps[s].shape[-2:], mode="area") if s else batch["image"]
-            smooth = smoothness_loss(disps[s], image_s)
-            term = term + cfg.smoothness * smooth / (2 ** s)
-            parts["smoothness"] = smooth.detach()
-        total = total + term
-        for k, v in parts.items():
-            sums[k] = sums.get(k, 0.0) + float(v)
-    n = min(cfg.scales, len(disps))
-    total = total / n
-    out = {k: v / n for k, v in sums.items()}
-    if cfg.imu > 0 and translation_pred is not None:
-        S = translation_pred.shape[1]
-        imu = imu_loss(translation_pred.reshape(-1, 3), batch["imu_translation"].reshape(-1),
-                       batch["imu_valid"].reshape(-1))
-        total = total + cfg.imu * imu
-        out["imu"] = float(imu.detach())
-        out["pose_translation"] = float(translation_pred.detach().norm(dim=-1).mean()) if S else 0.0
-    out["loss"] = float(total.detach())
-    return Objective(total, out, depth0)
+
+    def __init__(self, cfg: LossConfig) -> None:
+        self.cfg = cfg
+        self.terms: list[Term] = [data_term(cfg)] + ([smoothness_term] if cfg.smoothness > 0 else [])
+
+    def _context(self, batch: Batch, poses: PoseInputs) -> tuple[Tensor, Tensor | None]:
+        """The LiDAR supervision and the auto-mask's identity error, the same at every scale."""
+        cfg, sparse = self.cfg, batch.sparse_depth
+        supervision = (dilate_sparse(sparse, cfg.lidar_dilation, cfg.lidar_dilation_iterations)
+                       if cfg.lidar_dilation > 0 else sparse)
+        identity = None
+        if cfg.photometric and poses.T is not None and not cfg.supervised_gt and cfg.automask:
+            errors = [photometric_error(batch.sources[:, j], batch.image, cfg.ssim_alpha)
+                      for j in range(poses.T.shape[1])]
+            identity = min_over_sources([unless_posed(e, poses.valid[:, j]) for j, e in enumerate(errors)])
+        return supervision, identity
+
+    def __call__(self, disps: list[Tensor], depth_of: Callable[[Tensor], Tensor], batch: Batch,
+                 poses: PoseInputs) -> ObjectiveResult:
+        cfg = self.cfg
+        size = tuple(batch.image.shape[-2:])
+        supervision, identity = self._context(batch, poses)
+        n = min(cfg.scales, len(disps))
+        total = torch.zeros((), device=batch.sparse_depth.device)
+        sums: dict[str, float] = {}
+        depth0 = None
+        for s in range(n):
+            depth = depth_of(_upsample(disps[s], size))
+            depth0 = depth if s == 0 else depth0
+            x = ScaleInputs(cfg, batch, poses, supervision, identity, s, disps[s], depth)
+            term = None
+            for fn in self.terms:
+                value, parts = fn(x)
+                term = value if term is None else term + value
+                for k, v in parts.items():
+                    sums[k] = sums.get(k, 0.0) + float(v)
+            total = total + term
+        total = total / n
+        out = {k: v / n for k, v in sums.items()}
+        if cfg.imu > 0 and poses.translation is not None:
+            imu, parts = imu_term(cfg, batch, poses)
+            total = total + imu
+            out.update(parts)
+        out["loss"] = float(total.detach())
+        return ObjectiveResult(total, out, depth0)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import torch
 
+from geoservice import jsonio
 from geoservice.preview import colourise_depth
 
 
@@ -31,7 +32,7 @@ class RunLogger:
         if not self.enabled:
             return
         with self.path.open("a") as f:
-            f.write(json.dumps({"step": step, **values}) + "\n")
+            f.write(jsonio.dumps({"step": step, **values}) + "\n")
         if self._tb is not None:
             for k, v in values.items():
                 self._tb.add_scalar(k, v, step)

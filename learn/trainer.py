@@ -13,41 +13,28 @@ averaged over processes, and only rank 0 writes.
 from __future__ import annotations
 
 import math
-import os
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import torch
-import torch.distributed as dist
 from torch import nn
-from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset
 
 from geoservice.errors import DataError
 from geoservice.fileio import atomic_write_text
 from geoservice.sparsify import SparsifyParams
-from learn.checkpoint import build_from_spec, load_checkpoint, model_spec, save_checkpoint
+from learn.checkpoint import Checkpoint, ModelSpec, TrainState, load_checkpoint, save_checkpoint
 from learn.config import TrainConfig
 from learn.data.augment import JitterParams
-from learn.data.dataset import DatasetConfig, DepthDataset, collate
+from learn.data.batch import Batch, collate
+from learn.data.dataset import DatasetConfig, DepthDataset
+from learn.distributed import DistEnv, max_over_processes, mean_over_processes, setup_distributed, wrap_ddp
 from learn.networks.pose_net import PoseNet
-from learn.objective import compute_objective
+from learn.objective import Objective, PoseInputs
 from learn.runlog import RunLogger
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        device = torch.device(name)
-    except RuntimeError:
-        raise ValueError(f"unknown device {name!r} (use auto, cpu, cuda or cuda:N)") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError("run.device is cuda but no CUDA device is available")
-    return device
 
 
 def dataset_config(cfg: TrainConfig, train: bool = True) -> DatasetConfig:
@@ -123,19 +110,13 @@ class TrainResult:
     samples_per_second: float
 
 
-def _dist_info() -> tuple[int, int]:
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
-    return rank, world
+BATCH_NORMS = (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d, nn.SyncBatchNorm)
 
 
-def _seed_everything(seed: int) -> None:
+def seed_everything(seed: int) -> None:
+    """Seed torch and NumPy: the initial weights of a run depend on its seed alone."""
     torch.manual_seed(seed)
     np.random.seed(seed % (2 ** 32))
-
-
-def _to(batch: dict, device: torch.device) -> dict:
-    return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
 
 def _diagnostics(disp0: torch.Tensor, sparse: torch.Tensor, T: torch.Tensor | None,
@@ -152,73 +133,87 @@ def _diagnostics(disp0: torch.Tensor, sparse: torch.Tensor, T: torch.Tensor | No
     return out
 
 
-class Training:
-    """One training run: ``Training(cfg, dataset, out).run()``. Resumes from ``out/checkpoints/last.pt``."""
+@dataclass
+class StepResult:
+    """What one optimisation step reports: the loss parts, diagnostics and learning rate, and the
+    full-resolution depth of the batch's scale 0 (B, 1, H, W), metres."""
 
-    def __init__(self, cfg: TrainConfig, dataset: DepthDataset, out: str | Path,
+    values: dict[str, float]
+    depth: torch.Tensor | None
+
+
+class Training:
+    """One training run: ``Training.create(cfg, dataset, out).run()``, which resumes from
+    ``out/checkpoints/last.pt`` when there is one.
+
+    The constructor takes its parts ready-made (the process's :class:`DistEnv`, the initialised
+    networks, the checkpoint to resume from) and builds the optimiser and the schedule around them;
+    :meth:`create` makes those parts.
+    """
+
+    def __init__(self, cfg: TrainConfig, dataset: DepthDataset, out: str | Path, env: DistEnv, model: nn.Module,
+                 pose_net: nn.Module | None = None, resume: Checkpoint | None = None,
                  progress: Callable[[int, int], None] | None = None) -> None:
-        self.cfg, self.dataset, self.out = cfg, dataset, Path(out)
-        self.progress = progress
-        self.rank, self.world = _dist_info()
-        self.device = resolve_device(cfg.run.device)
-        if self.world > 1 and not dist.is_initialized():
-            backend = "nccl" if self.device.type == "cuda" else "gloo"
-            dist.init_process_group(backend)
-            if self.device.type == "cuda":
-                self.device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
-                torch.cuda.set_device(self.device)
-        if cfg.data.batch_size % self.world:
-            raise ValueError(f"data.batch_size {cfg.data.batch_size} is not divisible by {self.world} processes")
+        if cfg.data.batch_size % env.world:
+            raise ValueError(f"data.batch_size {cfg.data.batch_size} is not divisible by {env.world} processes")
         n = len(dataset)
         if n < cfg.data.batch_size:
             raise ValueError(f"{n} training samples, fewer than data.batch_size {cfg.data.batch_size}")
+        self.cfg, self.dataset, self.out, self.env = cfg, dataset, Path(out), env
+        self.progress = progress
+        self.device = env.device
         self.steps_per_epoch = n // cfg.data.batch_size
         self.total_steps = cfg.optim.max_steps or cfg.optim.epochs * self.steps_per_epoch
-        _seed_everything(cfg.run.seed)
-        self.spec = model_spec(cfg)
-        self.model = build_from_spec(self.spec).to(self.device)
-        self.pose_net = (PoseNet(18, cfg.pose.output_scale).to(self.device)
-                         if cfg.pose.source == "posenet" else None)
+        self.spec = ModelSpec.of(cfg)
+        self.model = model.to(self.device)
+        self.pose_net = None if pose_net is None else pose_net.to(self.device)
         params = list(self.model.parameters()) + ([] if self.pose_net is None else list(self.pose_net.parameters()))
         self.optimizer = torch.optim.Adam(params, lr=cfg.optim.lr, betas=(0.9, 0.999),
                                           weight_decay=cfg.optim.weight_decay)
-        self._time_fraction = 0.0  # of run.time_budget_s, the same on every process (see _agree_max)
+        self._time_fraction = 0.0  # of run.time_budget_s, the same on every process (see max_over_processes)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, lambda s: lr_factor(cfg, s, self.total_steps, self.steps_per_epoch, self._time_fraction))
         self.step = 0
         self.best_loss = math.inf
         self.ckpt_dir = self.out / "checkpoints"
-        self._resume()
-        self.train_model: nn.Module = self.model
-        self.train_pose: nn.Module | None = self.pose_net
-        if self.world > 1:
-            ids = [self.device.index] if self.device.type == "cuda" else None
-            self.train_model = DistributedDataParallel(self.model, device_ids=ids)
-            if self.pose_net is not None:
-                self.train_pose = DistributedDataParallel(self.pose_net, device_ids=ids)
-        amp = cfg.run.amp
+        if resume is not None:
+            self._restore(resume, self.ckpt_dir / "last.pt")
+        self.train_model = wrap_ddp(self.model, env)
+        self.train_pose = None if self.pose_net is None else wrap_ddp(self.pose_net, env)
+        self.objective = Objective(cfg.loss)
+        self.use_amp = cfg.run.amp
         self.autocast_dtype = torch.float16 if self.device.type == "cuda" else torch.bfloat16
-        self.use_amp = amp
-        self.scaler = torch.amp.GradScaler("cuda", enabled=amp and self.device.type == "cuda")
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp and self.device.type == "cuda")
+
+    @classmethod
+    def create(cls, cfg: TrainConfig, dataset: DepthDataset, out: str | Path, env: DistEnv | None = None,
+               progress: Callable[[int, int], None] | None = None) -> Training:
+        """A run of ``cfg`` on ``dataset`` into ``out``: this process's place in a ``torchrun`` launch
+        (:func:`learn.distributed.setup_distributed`, unless ``env`` is given), networks initialised
+        from ``run.seed``, and the run's last checkpoint to resume from, if any."""
+        env = env if env is not None else setup_distributed(cfg.run.device)
+        seed_everything(cfg.run.seed)
+        model = ModelSpec.of(cfg).build()
+        pose_net = PoseNet(18, cfg.pose.output_scale) if cfg.pose.source == "posenet" else None
+        last = Path(out) / "checkpoints" / "last.pt"
+        resume = load_checkpoint(last, map_location=env.device) if last.exists() else None
+        return cls(cfg, dataset, out, env, model, pose_net, resume, progress)
 
     # --- checkpoints ---------------------------------------------------------------------------
-    def _resume(self) -> None:
-        last = self.ckpt_dir / "last.pt"
-        if not last.exists():
-            return
-        payload = load_checkpoint(last, map_location=self.device)
-        if payload["spec"] != self.spec:
-            raise DataError(last, "was written for another network or resolution; use another --out")
-        self.model.load_state_dict(payload["model"])
+    def _restore(self, ckpt: Checkpoint, path: Path) -> None:
+        if ckpt.spec != self.spec:
+            raise DataError(path, "was written for another network or resolution; use another --out")
+        self.model.load_state_dict(ckpt.model)
         if self.pose_net is not None:
-            if payload.get("pose_net") is None:
-                raise DataError(last, "has no pose network but the config trains one")
-            self.pose_net.load_state_dict(payload["pose_net"])
-        state = payload["state"]
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.scheduler.load_state_dict(state["scheduler"])
-        self.step = int(state["step"])
-        self.best_loss = float(state["best_loss"])
+            if ckpt.pose_net is None:
+                raise DataError(path, "has no pose network but the config trains one")
+            self.pose_net.load_state_dict(ckpt.pose_net)
+        if ckpt.state is None:
+            raise DataError(path, "holds no training state to resume from")
+        self.optimizer.load_state_dict(ckpt.state.optimizer)
+        self.scheduler.load_state_dict(ckpt.state.scheduler)
+        self.step = ckpt.state.step
+        self.best_loss = ckpt.state.best_loss
 
     def _recalibrate_batchnorm(self) -> None:
         """Population statistics for the batch norms, from a fixed set of batches, before a checkpoint.
@@ -228,7 +223,7 @@ class Training:
         against 10 % in train mode. Training itself never reads these statistics.
         """
         n = self.cfg.run.bn_recalibration_batches
-        norms = [m for m in self.model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+        norms = [m for m in self.model.modules() if isinstance(m, BATCH_NORMS)]
         if n == 0 or not norms:
             return
         saved = [m.momentum for m in norms]
@@ -240,87 +235,69 @@ class Training:
         bs = self.cfg.data.batch_size
         with torch.no_grad():
             for k in range(min(n, len(self.dataset) // bs)):
-                batch = _to(collate([self.dataset[i] for i in range(k * bs, (k + 1) * bs)]), self.device)
-                self.model(batch["image"], batch["sparse_depth"] if self.spec["needs_lidar"] else None)
+                batch = collate([self.dataset[i] for i in range(k * bs, (k + 1) * bs)]).to(self.device)
+                self.model(batch.image, batch.sparse_depth if self.spec.needs_lidar else None)
         for m, mom in zip(norms, saved, strict=True):
             m.momentum = mom
         self.model.train(was_training)
 
     def _save(self, name: str, loss: float) -> Path:
         path = self.ckpt_dir / name
-        if self.rank == 0:
-            save_checkpoint(path, {
-                "spec": self.spec, "config": self.cfg.model_dump(), "model": self.model.state_dict(),
-                "pose_net": None if self.pose_net is None else self.pose_net.state_dict(),
-                "state": {"step": self.step, "optimizer": self.optimizer.state_dict(),
-                          "scheduler": self.scheduler.state_dict(), "best_loss": self.best_loss, "loss": loss},
-            })
+        if self.env.is_main:
+            state = TrainState(step=self.step, optimizer=self.optimizer.state_dict(),
+                               scheduler=self.scheduler.state_dict(), best_loss=self.best_loss, loss=loss)
+            save_checkpoint(path, Checkpoint(
+                spec=self.spec, config=self.cfg.model_dump(), model=self.model.state_dict(),
+                pose_net=None if self.pose_net is None else self.pose_net.state_dict(), state=state))
         return path
 
     # --- one step -----------------------------------------------------------------------------------
-    def _poses(self, batch: dict) -> tuple[torch.Tensor | None, torch.Tensor, torch.Tensor | None]:
-        """(T (B, S, 4, 4) or None, valid (B, S), pose-network translations (B, S, 3) or None)."""
+    def _poses(self, batch: Batch) -> PoseInputs:
+        """The poses the losses warp with: the pose source's (with the PnP scale trick applied), or the
+        pose network's predictions."""
         if self.train_pose is None:
-            if "T" not in batch:
-                return None, batch["pose_valid"], None
-            T = batch["T"].clone()
+            if batch.T is None:
+                return PoseInputs(None, batch.pose_valid)
+            T = batch.T.clone()
             T[..., :3, 3] *= self.cfg.pose.translation_scale
-            return T, batch["pose_valid"], None
-        T = torch.stack([self.train_pose(batch["image_aug"], batch["sources_aug"][:, j])
-                         for j in range(batch["sources_aug"].shape[1])], dim=1)
+            return PoseInputs(T, batch.pose_valid)
+        T = torch.stack([self.train_pose(batch.image_aug, batch.sources_aug[:, j])
+                         for j in range(batch.sources_aug.shape[1])], dim=1)
         # The translation of T is the network's translation (T = [R | t]), which the IMU loss supervises.
-        ts = T[..., :3, 3]
-        return T, torch.ones(T.shape[:2], dtype=torch.bool, device=T.device), ts
+        return PoseInputs(T, torch.ones(T.shape[:2], dtype=torch.bool, device=T.device), T[..., :3, 3])
 
-    def _train_step(self, batch: dict) -> dict[str, float]:
+    def train_step(self, batch: Batch) -> StepResult:
+        """One optimisation step on ``batch`` (already on :attr:`device`); the caller counts steps."""
         self.train_model.train()
         if self.train_pose is not None:
             self.train_pose.train()
-        lidar = batch["sparse_depth"] if self.spec["needs_lidar"] else None
+        lidar = batch.sparse_depth if self.spec.needs_lidar else None
         with torch.autocast(self.device.type, dtype=self.autocast_dtype, enabled=self.use_amp):
-            disps = self.train_model(batch["image_aug"], lidar)
-            T, valid, trans = self._poses(batch)
+            disps = self.train_model(batch.image_aug, lidar)
+            poses = self._poses(batch)
         disps = [d.float() for d in disps]
-        if T is not None:
-            T = T.float()
-        obj = compute_objective(disps, self.model.depth, batch, T, valid, self.cfg.loss, trans)
+        if poses.T is not None:
+            poses = replace(poses, T=poses.T.float())
+        result = self.objective(disps, self.model.depth, batch, poses)
         self.optimizer.zero_grad(set_to_none=True)
-        self.scaler.scale(obj.loss).backward()
+        self.scaler.scale(result.loss).backward()
         self.scaler.step(self.optimizer)
         self.scaler.update()
         self.scheduler.step()
-        parts = dict(obj.parts)
-        parts.update(_diagnostics(disps[0], batch["sparse_depth"], T, valid))
-        parts["lr"] = self.optimizer.param_groups[0]["lr"]
-        self._last_depth = obj.depth
-        return parts
-
-    def _reduce(self, values: dict[str, float]) -> dict[str, float]:
-        if self.world == 1:
-            return values
-        keys = sorted(values)
-        t = torch.tensor([values[k] for k in keys], dtype=torch.float64)
-        dist.all_reduce(t)
-        return {k: float(v) / self.world for k, v in zip(keys, t.tolist(), strict=True)}
-
-    def _agree_max(self, value: float) -> float:
-        """The largest ``value`` over the processes, so that all of them stop (and change the learning
-        rate) at the same step."""
-        if self.world == 1:
-            return value
-        t = torch.tensor([value], dtype=torch.float64)
-        dist.all_reduce(t, op=dist.ReduceOp.MAX)
-        return float(t.item())
+        values = dict(result.parts)
+        values.update(_diagnostics(disps[0], batch.sparse_depth, poses.T, poses.valid))
+        values["lr"] = self.optimizer.param_groups[0]["lr"]
+        return StepResult(values, result.depth)
 
     # --- the loop --------------------------------------------------------------------------------------
     def run(self) -> TrainResult:
         cfg = self.cfg
-        if self.rank == 0:
+        if self.env.is_main:
             self.out.mkdir(parents=True, exist_ok=True)
             atomic_write_text(self.out / "config.yaml", cfg.to_yaml())
-        logger = RunLogger(self.out, enabled=self.rank == 0)
+        logger = RunLogger(self.out, enabled=self.env.is_main)
         sampler = _Batches(len(self.dataset), cfg.data.batch_size, cfg.run.seed, self.step, self.total_steps,
-                           self.rank, self.world)
+                           self.env.rank, self.env.world)
         loader = DataLoader(_EpochIndexed(self.dataset), batch_sampler=sampler, collate_fn=collate,
                             num_workers=cfg.data.num_workers, persistent_workers=False)
         t0 = time.perf_counter()
@@ -329,28 +306,23 @@ class Training:
         last_loss = float("nan")
         try:
             for batch in loader:
-                parts = self._reduce(self._train_step(_to(batch, self.device)))
+                step = self.train_step(batch.to(self.device))
+                values = mean_over_processes(step.values, self.env)
                 self.step += 1
-                last_loss = parts["loss"]
+                last_loss = values["loss"]
                 window.append(last_loss)
                 if self.progress:
                     self.progress(self.step, self.total_steps)
                 if self.step % cfg.run.log_every == 0 or self.step == self.total_steps:
-                    logger.scalars(self.step, {f"train/{k}" if "/" not in k else k: v for k, v in parts.items()})
-                if self.step % cfg.run.image_every == 0 and self._last_depth is not None:
-                    logger.depth_image(self.step, "train/depth", self._last_depth[0, 0], cfg.model.max_depth)
+                    logger.scalars(self.step, {f"train/{k}" if "/" not in k else k: v for k, v in values.items()})
+                if self.step % cfg.run.image_every == 0 and step.depth is not None:
+                    logger.depth_image(self.step, "train/depth", step.depth[0, 0], cfg.model.max_depth)
                 if cfg.run.time_budget_s is not None:
-                    self._time_fraction = self._agree_max((time.perf_counter() - t0) / cfg.run.time_budget_s)
+                    self._time_fraction = max_over_processes((time.perf_counter() - t0) / cfg.run.time_budget_s,
+                                                             self.env)
                 out_of_time = self._time_fraction >= 1.0
                 if self.step % cfg.run.checkpoint_every == 0 or self.step == self.total_steps or out_of_time:
-                    self._recalibrate_batchnorm()
-                    # "best" is the lowest mean training loss over a checkpoint interval (lower is better).
-                    mean = float(np.mean(window)) if window else math.inf
-                    window = []
-                    if mean < self.best_loss:
-                        self.best_loss = mean
-                        self._save("best.pt", mean)
-                    self._save("last.pt", last_loss)
+                    window = self._checkpoint(window, last_loss)
                 if out_of_time:
                     break
         finally:
@@ -360,6 +332,17 @@ class Training:
         best = self.ckpt_dir / "best.pt"
         return TrainResult(self.step, last_loss, self.ckpt_dir / "last.pt", best if best.exists() else None, seconds,
                            done * cfg.data.batch_size / seconds if seconds > 0 and done else 0.0)
+
+    def _checkpoint(self, window: list[float], last_loss: float) -> list[float]:
+        """Write last.pt (and best.pt when the interval's mean loss is the lowest so far); a new window."""
+        self._recalibrate_batchnorm()
+        # "best" is the lowest mean training loss over a checkpoint interval (lower is better).
+        mean = float(np.mean(window)) if window else math.inf
+        if mean < self.best_loss:
+            self.best_loss = mean
+            self._save("best.pt", mean)
+        self._save("last.pt", last_loss)
+        return []
 
 
 def build_dataset(cfg: TrainConfig, drives: list[str | Path], pose_source=None, train: bool = True) -> DepthDataset:

@@ -120,14 +120,3 @@ def pose_vec_to_matrix(axisangle: Tensor, translation: Tensor) -> Tensor:
     T[:, :3, 3] = translation
     T[:, 3, 3] = 1.0
     return T
-
-
-def scale_intrinsics(K: Tensor, sx: float, sy: float) -> Tensor:
-    """Intrinsics (..., 3, 3) of the image resized by sx horizontally and sy vertically.
-
-    With pixel centres at integers, a resize maps u to (u + 0.5) sx - 0.5 (as cv2.resize does), so
-    fx' = sx fx and cx' = sx (cx + 0.5) - 0.5 (likewise for y).
-    """
-    S = torch.tensor([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]],
-                     dtype=K.dtype, device=K.device)
-    return S @ K

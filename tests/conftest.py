@@ -84,5 +84,5 @@ def trained_checkpoint(real_drive_path: Path, tmp_path_factory) -> Path:
     cfg = with_resolution(load_config(REPO / "configs" / "lidartouch_monodepth2l.yaml",
                                       ["optim.max_steps=100", "optim.lr=2e-4", "data.batch_size=4",
                                        "run.checkpoint_every=50", "data.cache_images=true"]), 96, 320)
-    result = Training(cfg, build_dataset(cfg, [drive], out / "poses.sqlite"), out / "run").run()
+    result = Training.create(cfg, build_dataset(cfg, [drive], out / "poses.sqlite"), out / "run").run()
     return result.last

@@ -18,7 +18,7 @@ import pytest
 
 from api.cli.main import main
 from api.service.client_demo import serve_in_background
-from api.service.jobs import QUEUED, JobStore
+from api.service.jobs import JobState, JobStore
 from api.service.settings import Settings
 from geoservice.depth_png import decode_depth_png, depth_to_uint16, encode_depth_png
 from geoservice.posebuild import PoseBuildParams, compute_chunk
@@ -324,7 +324,7 @@ def test_pose_job_survives_a_restart_and_its_poses_are_served(data_root, tmp_pat
     store = JobStore(settings.jobs_path)
     stopped = store.get(job["id"])
     store.close()
-    assert stopped.state == QUEUED and "shutdown" in stopped.note and 0 < stopped.done < 98
+    assert stopped.state == JobState.QUEUED and "shutdown" in stopped.note and 0 < stopped.done < 98
     with serve_in_background(settings) as url, httpx.Client(base_url=url, timeout=60) as c:
         done, seen = _wait_job(c, job["id"], lambda j: j["state"] in ("succeeded", "failed"))
         assert done["state"] == "succeeded", done

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import struct
 import zlib
 from pathlib import Path
@@ -9,11 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from api.service.inputs import field_problem, image_header_size
-from api.service.jobs import FAILED, QUEUED, RUNNING, SUCCEEDED, JobStore, job_params
+from api.service.inputs import field_problem
+from api.service.jobs import JobState, JobStore, job_params
 from api.service.security import PathError, confine, key_problem
-from api.service.settings import SettingsError, load_settings
+from api.service.settings import Settings, SettingsError, load_settings
 from geoservice.errors import DataError
+from geoservice.fileio import image_header_size
 from geoservice.posebuild import PoseBuildParams
 from learn.pose_client import HttpPoseSource, pose_from_json
 
@@ -25,6 +27,21 @@ def _png_header(w: int, h: int) -> bytes:
 
 # --- settings ----------------------------------------------------------------------------------------
 
+@pytest.fixture
+def environ(monkeypatch, tmp_path):
+    """A process environment without LIDARTOUCH_* service variables, in a folder without .env; returns a
+    function that sets variables."""
+    for k in list(os.environ):
+        if k.startswith("LIDARTOUCH_") and k != "LIDARTOUCH_TEST_DATA":
+            monkeypatch.delenv(k)
+    monkeypatch.chdir(tmp_path)
+
+    def set_env(values: dict[str, str]) -> None:
+        for k, v in values.items():
+            monkeypatch.setenv(k, v)
+    return set_env
+
+
 @pytest.mark.parametrize(("env", "message"), [
     ({"LIDARTOUCH_MAX_UPLOAD_MB": "lots"}, "LIDARTOUCH_MAX_UPLOAD_MB: Input should be a valid number"),
     ({"LIDARTOUCH_MAX_UPLOAD_MB": "0"}, "LIDARTOUCH_MAX_UPLOAD_MB: Input should be greater than 0"),
@@ -35,25 +52,46 @@ def _png_header(w: int, h: int) -> bytes:
     ({"LIDARTOUCH_JOB_WORKERS": "0"}, "LIDARTOUCH_JOB_WORKERS: Input should be greater than or equal to 1"),
     ({"LIDARTOUCH_API_KEYS": "a b"}, "LIDARTOUCH_API_KEYS: an API key holds white space"),
 ])
-def test_a_wrong_setting_is_one_line_naming_the_variable(env, message) -> None:
+def test_a_wrong_setting_is_one_line_naming_the_variable(environ, env, message) -> None:
+    environ(env)
     with pytest.raises(SettingsError) as err:
-        load_settings(env)
+        load_settings()
     assert str(err.value).startswith(message) and "\n" not in str(err.value)
 
 
-def test_settings_from_the_environment(tmp_path) -> None:
-    s = load_settings({"LIDARTOUCH_DATA_ROOT": str(tmp_path), "LIDARTOUCH_POSE_CACHE": str(tmp_path / "p.sqlite"),
-                       "LIDARTOUCH_API_KEYS": "k1, k2,", "LIDARTOUCH_MAX_UPLOAD_MB": "2.5", "LIDARTOUCH_OTHER": "x"})
+def test_settings_from_the_environment(environ, tmp_path, caplog) -> None:
+    environ({"LIDARTOUCH_DATA_ROOT": str(tmp_path), "LIDARTOUCH_POSE_CACHE": str(tmp_path / "p.sqlite"),
+             "LIDARTOUCH_API_KEYS": "k1, k2,", "LIDARTOUCH_MAX_UPLOAD_MB": "2.5", "LIDARTOUCH_OTHER": "x",
+             "LIDARTOUCH_JOBS_DB": ""})
+    s = load_settings()
     assert s.api_keys == ("k1", "k2") and s.max_upload_bytes == int(2.5 * 2 ** 20) and s.jobs_enabled
-    assert s.jobs_path == tmp_path / "p.sqlite.jobs.sqlite"
+    assert s.jobs_path == tmp_path / "p.sqlite.jobs.sqlite"      # an empty variable is unset
     assert s.public()["api_keys"] == "2 configured"
+    assert "LIDARTOUCH_OTHER" in caplog.text                     # a typo is reported, not fatal
 
 
-def test_a_file_that_is_not_a_pose_cache_is_refused(tmp_path) -> None:
+def test_settings_from_a_dotenv_file_under_the_environment(environ, tmp_path) -> None:
+    (tmp_path / ".env").write_text("LIDARTOUCH_MAX_UPLOAD_MB=3\nLIDARTOUCH_POSE_MEMORY=7\n")
+    environ({"LIDARTOUCH_POSE_MEMORY": "9"})
+    s = load_settings()
+    assert s.max_upload_mb == 3.0 and s.pose_memory == 9
+    (tmp_path / ".env").write_text("LIDARTOUCH_MAX_UPLOAD_MB=plenty\n")
+    with pytest.raises(SettingsError, match="LIDARTOUCH_MAX_UPLOAD_MB: Input should be a valid number"):
+        load_settings()
+
+
+def test_settings_made_in_code_ignore_the_environment(environ, tmp_path) -> None:
+    environ({"LIDARTOUCH_API_KEYS": "secret-key", "LIDARTOUCH_MAX_UPLOAD_MB": "1"})
+    s = Settings(data_root=tmp_path)
+    assert s.api_keys == () and s.max_upload_mb == 32.0 and s.data_root == tmp_path.resolve()
+
+
+def test_a_file_that_is_not_a_pose_cache_is_refused(environ, tmp_path) -> None:
     bad = tmp_path / "p.sqlite"
     bad.write_bytes(b"not a database at all" * 100)
+    environ({"LIDARTOUCH_POSE_CACHE": str(bad)})
     with pytest.raises(SettingsError, match=r"LIDARTOUCH_POSE_CACHE: .*not a pose cache"):
-        load_settings({"LIDARTOUCH_POSE_CACHE": str(bad)})
+        load_settings()
 
 
 # --- security -----------------------------------------------------------------------------------------
@@ -120,19 +158,19 @@ def test_jobs_are_claimed_once_and_kept_across_reopening(tmp_path) -> None:
     store = JobStore(db)
     a = store.create(_request(), "date/drive", "raw/date/drive", 10)
     b = store.create(_request(), "date/drive2", "raw/date/drive2", 4)
-    assert a.state == QUEUED and store.counts()[QUEUED] == 2
+    assert a.state == JobState.QUEUED and store.counts()[JobState.QUEUED] == 2
     got = store.claim("runner-1")
-    assert got.id == a.id and got.state == RUNNING and got.owner == "runner-1"
+    assert got.id == a.id and got.state == JobState.RUNNING and got.owner == "runner-1"
     assert store.claim("runner-2").id == b.id and store.claim("runner-3") is None
     assert store.progress(a.id, "runner-1", 5, 10)
     assert not store.progress(a.id, "runner-2", 9, 10)  # not its job
-    assert store.finish(a.id, "runner-1", SUCCEEDED, result={"ok": 10})
-    assert not store.finish(a.id, "runner-1", FAILED)  # finished once
+    assert store.finish(a.id, "runner-1", JobState.SUCCEEDED, result={"ok": 10})
+    assert not store.finish(a.id, "runner-1", JobState.FAILED)  # finished once
     store.close()
     again = JobStore(db)
     j = again.get(a.id)
-    assert (j.state, j.done, j.result) == (SUCCEEDED, 5, {"ok": 10})
-    assert again.get(b.id).state == RUNNING
+    assert (j.state, j.done, j.result) == (JobState.SUCCEEDED, 5, {"ok": 10})
+    assert again.get(b.id).state == JobState.RUNNING
     assert [x.id for x in again.list()] == [b.id, a.id]
     again.close()
 
@@ -146,17 +184,17 @@ def test_running_jobs_of_a_dead_server_are_resumed_then_failed(tmp_path) -> None
         resumed, failed = store.recover(stale_s=10, max_interruptions=2, now=store.get(job.id).heartbeat + 11)
         assert resumed == [job.id] and not failed
         j = store.get(job.id)
-        assert j.state == QUEUED and j.interruptions == n and j.owner is None and "resumed" in j.note
+        assert j.state == JobState.QUEUED and j.interruptions == n and j.owner is None and "resumed" in j.note
     store.claim("dead-3")
     resumed, failed = store.recover(stale_s=10, max_interruptions=2, now=store.get(job.id).heartbeat + 11)
     assert failed == [job.id]
     j = store.get(job.id)
-    assert j.state == FAILED and "stopped 3 times" in j.error
+    assert j.state == JobState.FAILED and "stopped 3 times" in j.error
     # a graceful shutdown gives the job back without counting an interruption
     other = store.create(_request(), "date/drive", "raw/date/drive", 10)
     store.claim("live")
     assert store.requeue(other.id, "live", "interrupted by a server shutdown")
-    assert store.get(other.id).state == QUEUED and store.get(other.id).interruptions == 0
+    assert store.get(other.id).state == JobState.QUEUED and store.get(other.id).interruptions == 0
     store.close()
 
 
@@ -190,7 +228,7 @@ def test_the_job_worker_module_runs(tmp_path: Path) -> None:
     store.claim("me")
     assert run_job(store, job.id, "me", tmp_path / "p.sqlite", tmp_path, 1, 8) == 1
     j = store.get(job.id)
-    assert j.state == FAILED and "drive folder not found" in j.error
+    assert j.state == JobState.FAILED and "drive folder not found" in j.error
     store.close()
 
 

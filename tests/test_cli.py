@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import shutil
@@ -12,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from api.cli.main import build_parser, main
+from api.cli.main import COMMANDS, main, parse_args
 from geoservice.depth_png import read_depth_png
 
 
@@ -21,25 +20,20 @@ def run_cli(*args) -> subprocess.CompletedProcess:
     return subprocess.run([exe, *map(str, args)], capture_output=True, text=True, timeout=600)
 
 
-def test_console_script_help_lists_every_command():
+def test_console_script_help_lists_every_command(capsys):
     r = run_cli("--help")
     assert r.returncode == 0
-    for cmd in ("info", "sparsify", "poses", "synth", "demo"):
+    for cmd in COMMANDS:
         assert cmd in r.stdout
-
-    def leaves(parser, path):
-        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
-        if not subs:
-            yield path, parser
-        for sub in subs:
-            for name, p in sub.choices.items():
-                assert p.description, " ".join([*path, name])
-                yield from leaves(p, [*path, name])
-
-    found = dict((" ".join(path), p) for path, p in leaves(build_parser(), []))
-    assert {"poses build", "poses export", "poses eval", "sparsify", "demo"} <= set(found)
-    for name, p in found.items():
-        assert p.format_help().count("--") >= 2, name
+    leaves = [[c] for c in COMMANDS if c != "poses"] + [["poses", a] for a in ("build", "export", "eval")]
+    for path in leaves:
+        with pytest.raises(SystemExit) as done:
+            parse_args([*path, "--help"])
+        assert done.value.code == 0
+        text = capsys.readouterr().out
+        usage, _, rest = text.partition("\n\n")
+        assert usage.startswith(f"usage: lidartouch {' '.join(path)}") and rest.strip(), path   # a description
+        assert text.count("--") >= 2, path
 
 
 def test_info_json_on_the_real_drive(real_drive_path, capsys):

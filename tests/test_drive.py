@@ -9,6 +9,7 @@ import pytest
 
 from geoservice.drive import open_drive
 from geoservice.errors import DataError
+from geoservice.poseeval import reference_poses
 
 
 def test_real_raw_drive(real_drive, data_root):
@@ -19,8 +20,8 @@ def test_real_raw_drive(real_drive, data_root):
     img = real_drive.image(0)
     assert img.shape == (375, 1242, 3) and img.dtype == np.uint8
     assert real_drive.ground_truth_poses() is None
-    poses, kind = real_drive.reference_poses()
-    assert kind == "oxts" and len(poses) == 51
+    ref = reference_poses(real_drive)
+    assert ref.name == "oxts" and len(ref.poses) == 51
     # the kitti_raw root holds exactly one drive: it opens too
     assert open_drive(data_root / "kitti_raw").path == real_drive.path
 
@@ -99,4 +100,4 @@ def test_odometry_sequence_reads_like_the_raw_drive(synth_drive, synth_odometry)
     for f in a:
         np.testing.assert_allclose(a[f], b[f], atol=1e-6)
     assert synth_odometry.oxts() is None
-    assert synth_odometry.reference_poses()[1] == "ground truth"
+    assert reference_poses(synth_odometry).name == "ground truth"

@@ -4,6 +4,7 @@ a pose cache, jitter shared by target and sources, reproducibility."""
 from __future__ import annotations
 
 import pickle
+from dataclasses import fields, replace
 
 import cv2
 import numpy as np
@@ -13,19 +14,19 @@ import torch
 from geoservice.drive import open_drive
 from geoservice.errors import DataError
 from geoservice.posecache import PoseCache
-from geoservice.projection import backproject, pixel_indices, project, sparse_depth_from_camera_points
+from geoservice.projection import backproject, pixel_indices, project, scale_intrinsics, sparse_depth_from_camera_points
 from geoservice.se3 import make_T, relative, rot_y, transform_points
 from geoservice.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.synth.writer import write_synthetic_drive
 from geoservice.types import PoseStatus, RelativePose
 from learn.data import (
+    Batch,
     DatasetConfig,
     DepthDataset,
     apply_jitter,
     collate,
     resize_image,
     samples_from_split,
-    scale_intrinsics,
 )
 from learn.data.augment import MIRROR, Jitter, hsv_to_rgb, rgb_to_hsv
 
@@ -75,20 +76,20 @@ def test_shapes_and_eval_sample(drive):
     ds = DepthDataset([drive], CFG, train=False)
     assert ds.samples == [(0, 1), (0, 2)]
     s = ds[0]
-    assert s["image"].shape == (3, 48, 160) and s["image"].dtype == torch.float32
-    assert s["sources"].shape == s["sources_aug"].shape == (2, 3, 48, 160)
-    assert s["sparse_depth"].shape == (1, 48, 160)
-    assert s["K"].shape == (3, 3) and s["pose_valid"].shape == (2,) and not s["pose_valid"].any()
-    assert "T" not in s and not s["flipped"]
-    assert torch.equal(s["image"], s["image_aug"])  # no jitter in evaluation
-    assert s["image"].min() >= 0.0 and s["image"].max() <= 1.0
-    np.testing.assert_array_equal(s["gt_depth"][0].numpy(), drive.depth_gt(1))
+    assert s.image.shape == (3, 48, 160) and s.image.dtype == torch.float32
+    assert s.sources.shape == s.sources_aug.shape == (2, 3, 48, 160)
+    assert s.sparse_depth.shape == (1, 48, 160)
+    assert s.K.shape == (3, 3) and s.pose_valid.shape == (2,) and not s.pose_valid.any()
+    assert s.T is None and s.gt_train is None and not s.flipped
+    assert torch.equal(s.image, s.image_aug)  # no jitter in evaluation
+    assert s.image.min() >= 0.0 and s.image.max() <= 1.0
+    np.testing.assert_array_equal(s.gt_depth[0].numpy(), drive.depth_gt(1))
     expected = resize_image(drive.image(1), SIZE).astype(np.float32) / 255.0
-    np.testing.assert_allclose(s["image"].permute(1, 2, 0).numpy(), expected, atol=1e-6)
-    assert int(s["frame"]) == 1 and int(s["drive"]) == 0
-    assert "gt_depth" not in DepthDataset([drive], CFG)[0]
+    np.testing.assert_allclose(s.image.permute(1, 2, 0).numpy(), expected, atol=1e-6)
+    assert int(s.frame) == 1 and int(s.drive) == 0
+    assert DepthDataset([drive], CFG)[0].gt_depth is None
     b = collate([ds[0], ds[1]])
-    assert b["image"].shape == (2, 3, 48, 160) and b["frame"].tolist() == [1, 2]
+    assert b.image.shape == (2, 3, 48, 160) and b.frame.tolist() == [1, 2]
 
 
 def test_intrinsics_follow_the_image_resize():
@@ -115,8 +116,8 @@ def test_sparse_depth_resize_invents_nothing(drive, size):
     c = drive.calibration
     sd, _ = frame_sparse_depth(drive, 1, SparsifyParams(beams=4))
     K_new = scale_intrinsics(c.K, c.image_size, size)
-    np.testing.assert_allclose(s["K"].numpy(), K_new, rtol=1e-6)
-    check_sparse_resize(sd, c.K, K_new, size, s["sparse_depth"][0].numpy())
+    np.testing.assert_allclose(s.K.numpy(), K_new, rtol=1e-6)
+    check_sparse_resize(sd, c.K, K_new, size, s.sparse_depth[0].numpy())
 
 
 def test_flip_is_consistent(drive, pose_cache):
@@ -124,12 +125,12 @@ def test_flip_is_consistent(drive, pose_cache):
     cfg = DatasetConfig(height=48, width=160, flip_prob=1.0, jitter=None)
     plain = DepthDataset([drive], cfg, pose_cache=path, train=False)[0]
     flipped = DepthDataset([drive], cfg, pose_cache=path)[0]
-    assert bool(flipped["flipped"])
-    assert torch.equal(flipped["image"], plain["image"].flip(-1))
-    assert torch.equal(flipped["sources"], plain["sources"].flip(-1))
-    assert torch.equal(flipped["sparse_depth"], plain["sparse_depth"].flip(-1))
-    K_f = flipped["K"].double().numpy()
-    assert K_f[0, 2] == pytest.approx(159 - plain["K"][0, 2].item(), abs=1e-4)
+    assert bool(flipped.flipped)
+    assert torch.equal(flipped.image, plain.image.flip(-1))
+    assert torch.equal(flipped.sources, plain.sources.flip(-1))
+    assert torch.equal(flipped.sparse_depth, plain.sparse_depth.flip(-1))
+    K_f = flipped.K.double().numpy()
+    assert K_f[0, 2] == pytest.approx(159 - plain.K[0, 2].item(), abs=1e-4)
     # The flipped depth map is the mirrored points projected with the flipped K.
     c = drive.calibration
     sd, _ = frame_sparse_depth(drive, 1, SparsifyParams(beams=4))
@@ -137,36 +138,36 @@ def test_flip_is_consistent(drive, pose_cache):
     K_new = scale_intrinsics(c.K, c.image_size, SIZE)
     K_new[0, 2] = 159 - K_new[0, 2]
     mirrored = sparse_depth_from_camera_points(X, K_new, SIZE).depth
-    np.testing.assert_array_equal(flipped["sparse_depth"][0].numpy(), mirrored)
+    np.testing.assert_array_equal(flipped.sparse_depth[0].numpy(), mirrored)
     # The mirrored pose maps mirrored target points onto the mirrored source points.
-    T_f = flipped["T"][0].double().numpy()
+    T_f = flipped.T[0].double().numpy()
     P = np.random.default_rng(0).uniform(-5, 5, (20, 3)) + np.array([0.0, 0.0, 10.0])
     np.testing.assert_allclose(transform_points(T_f, P @ MIRROR[:3, :3]),
                                transform_points(T, P) @ MIRROR[:3, :3], atol=1e-5)
-    assert flipped["imu_translation"].tolist() == plain["imu_translation"].tolist()
+    assert flipped.imu_translation.tolist() == plain.imu_translation.tolist()
 
 
 def test_poses_from_cache(drive, pose_cache):
     path, T = pose_cache
     ds = DepthDataset([drive], CFG, pose_cache=path, train=False)
     s1, s2 = ds[0], ds[1]
-    np.testing.assert_allclose(s1["T"][0].numpy(), T, atol=1e-6)
-    assert s1["pose_valid"].tolist() == [True, False]  # (1, 2) failed
-    assert torch.equal(s1["T"][1], torch.eye(4))
-    assert s2["pose_valid"].tolist() == [False, False]  # not in the cache
+    np.testing.assert_allclose(s1.T[0].numpy(), T, atol=1e-6)
+    assert s1.pose_valid.tolist() == [True, False]  # (1, 2) failed
+    assert torch.equal(s1.T[1], torch.eye(4))
+    assert s2.pose_valid.tolist() == [False, False]  # not in the cache
     other = DepthDataset([drive], DatasetConfig(height=48, width=160, pose_method="pnp"), pose_cache=path,
                          train=False)
-    assert not other[0]["pose_valid"].any()
+    assert not other[0].pose_valid.any()
     copy = pickle.loads(pickle.dumps(ds))  # what a DataLoader worker gets
-    assert torch.equal(copy[0]["T"], s1["T"])
+    assert torch.equal(copy[0].T, s1.T)
 
 
 def test_imu_translation_matches_the_trajectory(drive):
     s = DepthDataset([drive], CFG, train=False)[0]
     gt = drive.ground_truth_poses()
     expected = [np.linalg.norm(relative(gt[1], gt[f])[:3, 3]) for f in (0, 2)]
-    assert s["imu_valid"].all()
-    np.testing.assert_allclose(s["imu_translation"].numpy(), expected, rtol=1e-3)
+    assert s.imu_valid.all()
+    np.testing.assert_allclose(s.imu_translation.numpy(), expected, rtol=1e-3)
 
 
 def test_jitter_shared_by_target_and_sources(drive):
@@ -174,12 +175,12 @@ def test_jitter_shared_by_target_and_sources(drive):
     s = ds[0]
     aug = ds.augmentation(0)
     assert aug.jitter is not None and not aug.flip
-    assert not torch.equal(s["image"], s["image_aug"])
-    torch.testing.assert_close(apply_jitter(s["image"], aug.jitter), s["image_aug"])
-    torch.testing.assert_close(apply_jitter(s["sources"], aug.jitter), s["sources_aug"])
+    assert not torch.equal(s.image, s.image_aug)
+    torch.testing.assert_close(apply_jitter(s.image, aug.jitter), s.image_aug)
+    torch.testing.assert_close(apply_jitter(s.sources, aug.jitter), s.sources_aug)
     # The loss side stays un-jittered.
     plain = DepthDataset([drive], CFG, train=False)[0]
-    assert torch.equal(s["image"], plain["image"]) and torch.equal(s["sources"], plain["sources"])
+    assert torch.equal(s.image, plain.image) and torch.equal(s.sources, plain.sources)
 
 
 def test_jitter_operations():
@@ -193,14 +194,16 @@ def test_jitter_operations():
 
 
 def test_reproducible_with_a_seed(drive):
-    def run(seed: int, epoch: int = 0) -> list[dict]:
+    def run(seed: int, epoch: int = 0) -> list[Batch]:
         ds = DepthDataset([drive], DatasetConfig(height=48, width=160, seed=seed))
         ds.set_epoch(epoch)
         return [ds[i] for i in range(len(ds))]
 
     a, b = run(3), run(3)
     for x, y in zip(a, b, strict=True):
-        assert all(torch.equal(x[k], y[k]) for k in x)
+        for f in fields(Batch):
+            u, v = getattr(x, f.name), getattr(y, f.name)
+            assert (u is None and v is None) or torch.equal(u, v), f.name
     ds = DepthDataset([drive], DatasetConfig(height=48, width=160, seed=3))
     draws = {(seed, epoch, i) for seed in range(3) for epoch in range(3) for i in range(2)}
     jitters = set()
@@ -211,13 +214,17 @@ def test_reproducible_with_a_seed(drive):
     assert len(jitters) == len(draws)
 
 
-def test_collate_keeps_differently_sized_ground_truth_as_list():
-    a = {"x": torch.zeros(2), "gt_depth": torch.zeros(1, 4, 5)}
-    b = {"x": torch.ones(2), "gt_depth": torch.zeros(1, 4, 6)}
+def test_collate_keeps_differently_sized_ground_truth_as_list(drive):
+    a = DepthDataset([drive], CFG, train=False)[0]
+    b = replace(DepthDataset([drive], CFG, train=False)[1], gt_depth=torch.zeros(1, 4, 6))
     out = collate([a, b])
-    assert out["x"].shape == (2, 2) and isinstance(out["gt_depth"], list)
-    with pytest.raises(ValueError):
-        collate([a, {"x": torch.ones(2)}])
+    assert out.image.shape == (2, 3, 48, 160) and out.frame.tolist() == [1, 2]
+    assert isinstance(out.gt_depth, list) and [g.shape for g in out.gt_depth] == [a.gt_depth.shape, (1, 4, 6)]
+    assert out.T is None and out.gt_train is None
+    with pytest.raises(ValueError, match="gt_depth"):
+        collate([a, replace(b, gt_depth=None)])
+    moved = out.to("cpu")
+    assert torch.equal(moved.image, out.image) and isinstance(moved.gt_depth, list)
 
 
 def test_real_drive_sample_and_split(data_root, real_drive):
@@ -229,11 +236,11 @@ def test_real_drive_sample_and_split(data_root, real_drive):
         DepthDataset(found.drives, DatasetConfig(), samples=[(0, 0)], train=False)  # frame -1 is missing
     ds = DepthDataset(found.drives, DatasetConfig(source_offsets=()), samples=found.samples[:1], train=False)
     s = ds[0]
-    assert s["image"].shape == (3, 192, 640) and s["gt_depth"].shape == (1, 375, 1242)
+    assert s.image.shape == (3, 192, 640) and s.gt_depth.shape == (1, 375, 1242)
     c = real_drive.calibration
     t = found.samples[0][1]
     sd, _ = frame_sparse_depth(real_drive, t, SparsifyParams(beams=4))
     K_new = scale_intrinsics(c.K, c.image_size, (640, 192))
-    np.testing.assert_allclose(s["K"].numpy(), K_new, rtol=1e-6)
-    check_sparse_resize(sd, c.K, K_new, (640, 192), s["sparse_depth"][0].numpy())
-    assert s["sources"].shape == (0, 3, 192, 640) and s["imu_translation"].shape == (0,)
+    np.testing.assert_allclose(s.K.numpy(), K_new, rtol=1e-6)
+    check_sparse_resize(sd, c.K, K_new, (640, 192), s.sparse_depth[0].numpy())
+    assert s.sources.shape == (0, 3, 192, 640) and s.imu_translation.shape == (0,)

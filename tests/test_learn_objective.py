@@ -2,22 +2,31 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import torch
 
 from learn.config import LossConfig
+from learn.data.batch import Batch
 from learn.networks.depth_net import disp_to_depth
-from learn.objective import compute_objective
+from learn.objective import Objective, ObjectiveResult, PoseInputs
 
 
-def _batch(b: int = 2, h: int = 16, w: int = 24, seed: int = 0) -> dict:
+def _batch(b: int = 2, h: int = 16, w: int = 24, seed: int = 0) -> Batch:
     g = torch.Generator().manual_seed(seed)
     image = torch.rand(b, 3, h, w, generator=g)
     sources = torch.stack([image.roll(1, dims=-1), image.roll(-1, dims=-1)], dim=1)
     sparse = torch.zeros(b, 1, h, w)
     sparse[:, :, 5, ::3] = 8.0
     K = torch.tensor([[20.0, 0, (w - 1) / 2], [0, 20.0, (h - 1) / 2], [0, 0, 1]]).expand(b, 3, 3)
-    return {"image": image, "sources": sources, "sparse_depth": sparse, "K": K.clone(),
-            "imu_translation": torch.ones(b, 2), "imu_valid": torch.ones(b, 2, dtype=torch.bool)}
+    return Batch(image=image, image_aug=image, sources=sources, sources_aug=sources, sparse_depth=sparse, K=K.clone(),
+                 pose_valid=torch.ones(b, 2, dtype=torch.bool), imu_translation=torch.ones(b, 2),
+                 imu_valid=torch.ones(b, 2, dtype=torch.bool), frame=torch.arange(b), drive=torch.zeros(b),
+                 flipped=torch.zeros(b, dtype=torch.bool))
+
+
+def compute_objective(disps, depth_of, batch: Batch, T, valid, cfg: LossConfig, translation=None) -> ObjectiveResult:
+    return Objective(cfg)(disps, depth_of, batch, PoseInputs(T, valid, translation))
 
 
 def _depth(d):
@@ -35,12 +44,10 @@ def test_a_source_without_pose_never_counts() -> None:
     cfg = LossConfig(lidar="none", smoothness=0.0, automask=False, scales=1)
     one_valid = torch.tensor([[True, False], [True, False]])
     ref = compute_objective(_disps(), _depth, batch, T, one_valid, cfg).loss
-    garbage = dict(batch)
-    garbage["sources"] = batch["sources"].clone()
-    garbage["sources"][:, 1] = torch.rand_like(garbage["sources"][:, 1])
+    garbage = replace(batch, sources=batch.sources.clone())
+    garbage.sources[:, 1] = torch.rand_like(garbage.sources[:, 1])
     assert torch.allclose(compute_objective(_disps(), _depth, garbage, T, one_valid, cfg).loss, ref)
-    only_first = dict(batch)
-    only_first["sources"] = batch["sources"][:, :1]
+    only_first = replace(batch, sources=batch.sources[:, :1])
     alone = compute_objective(_disps(), _depth, only_first, T[:, :1], one_valid[:, :1], cfg).loss
     assert torch.allclose(alone, ref)
     none_valid = torch.zeros(2, 2, dtype=torch.bool)
@@ -61,7 +68,7 @@ def test_supervised_ground_truth_loss() -> None:
     batch = _batch()
     gt = torch.zeros(2, 1, 16, 24)
     gt[:, :, 10:, :] = 5.0
-    batch["gt_train"] = gt
+    batch.gt_train = gt
     cfg = LossConfig(supervised_gt=True, photometric=False, lidar="none", smoothness=0.0, scales=1)
     obj = compute_objective(_disps(value=0.5), _depth, batch, None, torch.zeros(2, 2, dtype=torch.bool), cfg)
     assert torch.allclose(obj.loss, (_depth(torch.tensor(0.5)) - 5.0).abs(), rtol=1e-5)
@@ -86,7 +93,7 @@ def test_photometric_objective_is_lowest_at_the_true_depth_with_cached_pnp_poses
     from geoservice.posecache import PoseCache
     from geoservice.synth.writer import write_synthetic_drive
     from learn.config import load_config
-    from learn.data.dataset import collate
+    from learn.data.batch import collate
     from learn.trainer import build_dataset, with_resolution
 
     root = write_synthetic_drive(tmp_path / "d", frames=4, seed=5, width=320, height=96, lead_vehicles=0, workers=1)
@@ -97,14 +104,14 @@ def test_photometric_objective_is_lowest_at_the_true_depth_with_cached_pnp_poses
     cfg = with_resolution(load_config(None), 96, 320)
     ds = build_dataset(cfg, [root], tmp_path / "p.sqlite", train=False)
     batch = collate([ds[i] for i in range(len(ds))])
-    assert batch["pose_valid"].all()
-    gt = torch.where(batch["gt_depth"] > 0, batch["gt_depth"], torch.full_like(batch["gt_depth"], 100.0))
+    assert batch.pose_valid.all()
+    gt = torch.where(batch.gt_depth > 0, batch.gt_depth, torch.full_like(batch.gt_depth, 100.0))
     cfg_loss = LossConfig(lidar="none", smoothness=0.0, scales=1, automask=False)
     errors = {}
     for scale in (0.8, 0.9, 1.0, 1.1, 1.25):
         d = (gt * scale).clamp(0.1, 100.0)
         disp = (1 / d - 1 / 100.0) / (1 / 0.1 - 1 / 100.0)
-        obj = compute_objective([disp], _depth, batch, batch["T"], batch["pose_valid"], cfg_loss)
+        obj = compute_objective([disp], _depth, batch, batch.T, batch.pose_valid, cfg_loss)
         errors[scale] = obj.parts["photometric"]
     assert min(errors, key=errors.get) == 1.0
     # at 96x320 interpolation blurs the optimum: measured 0.041 at the true depth, 0.050 at x0.9, 0.054 at x1.1

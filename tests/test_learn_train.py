@@ -17,7 +17,7 @@ import torch
 from api.cli.main import main
 from geoservice.depth_png import read_depth_png
 from geoservice.synth.writer import write_synthetic_drive
-from learn.checkpoint import build_from_spec, load_checkpoint
+from learn.checkpoint import load_checkpoint
 from learn.config import ConfigError, load_config
 from learn.runlog import read_metrics
 from learn.trainer import lr_factor
@@ -88,7 +88,7 @@ def test_train_writes_run_folder_and_loss_goes_down(tiny_drive, tmp_path) -> Non
     assert all(0.5 < r["diag/pose_translation_m"] < 2.0 for r in log)   # metric PnP poses reach the loss
     assert {"diag/median_disp_lidar", "diag/median_disp_no_lidar", "train/photometric"} <= set(log[0])
     ckpt = load_checkpoint(out / "checkpoints" / "last.pt")
-    assert ckpt["spec"]["height"] == 64 and ckpt["spec"]["needs_lidar"] and ckpt["state"]["step"] == 8
+    assert ckpt.spec.height == 64 and ckpt.spec.needs_lidar and ckpt.state.step == 8
 
 
 def test_killed_run_resumes_to_the_same_weights(tiny_drive, tmp_path) -> None:
@@ -112,14 +112,14 @@ def test_killed_run_resumes_to_the_same_weights(tiny_drive, tmp_path) -> None:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
     assert proc.returncode == -signal.SIGKILL
-    stopped_at = load_checkpoint(last)["state"]["step"]
+    stopped_at = load_checkpoint(last).state.step
     assert stopped_at < 6, "the run was not killed before its end"
     assert main(args) == 0
     a = load_checkpoint(whole / "checkpoints" / "last.pt")
     b = load_checkpoint(last)
-    assert b["state"]["step"] == 6
-    for k, v in a["model"].items():
-        assert torch.equal(v, b["model"][k]), k
+    assert b.state.step == 6
+    for k, v in a.model.items():
+        assert torch.equal(v, b.model[k]), k
     la = {r["step"]: r["train/loss"] for r in read_metrics(whole)}
     lb = {r["step"]: r["train/loss"] for r in read_metrics(killed)}
     assert all(la[s] == lb[s] for s in range(stopped_at + 1, 7))
@@ -149,10 +149,10 @@ def test_ddp_two_processes_match_one_process(tiny_drive, tmp_path) -> None:
     # Both runs start from the same seeded weights and take the same steps on the same batches.
     assert all(abs(b - a) / a < 0.05 for a, b in zip(l1, l2, strict=True)), (l1, l2)
     ckpt_two = load_checkpoint(two / "checkpoints" / "last.pt")
-    assert ckpt_two["state"]["step"] == 3
+    assert ckpt_two.state.step == 3
     torch.manual_seed(0)
-    init = build_from_spec(ckpt_two["spec"]).state_dict()
-    assert any(not torch.equal(init[k], v) for k, v in ckpt_two["model"].items() if v.dtype.is_floating_point)
+    init = ckpt_two.spec.build().state_dict()
+    assert any(not torch.equal(init[k], v) for k, v in ckpt_two.model.items() if v.dtype.is_floating_point)
 
 
 def test_predict_and_evaluate_cli(tiny_drive, tmp_path, capsys) -> None:

@@ -19,7 +19,6 @@ from learn.warping import (
     pixel_coordinates,
     pose_vec_to_matrix,
     project,
-    scale_intrinsics,
     transform,
     warp,
 )
@@ -105,17 +104,6 @@ def test_transform_by_hand() -> None:
     T = pose_vec_to_matrix(torch.tensor([[0.0, 0.0, math.pi / 2]]), torch.tensor([[1.0, 0.0, 0.0]]))
     out = transform(T, torch.tensor([[[1.0], [0.0], [5.0]]]))
     torch.testing.assert_close(out[0, :, 0], torch.tensor([1.0, 1.0, 5.0]), atol=1e-6, rtol=0)
-
-
-def test_scale_intrinsics_pixel_centres() -> None:
-    K = torch.tensor([[100.0, 0.0, 63.5], [0.0, 80.0, 31.5], [0.0, 0.0, 1.0]])
-    K2 = scale_intrinsics(K, 0.5, 0.25)
-    torch.testing.assert_close(K2, torch.tensor([[50.0, 0.0, 31.5], [0.0, 20.0, 7.5], [0.0, 0.0, 1.0]]))
-    # A point seen at pixel u before the resize is at (u + 0.5) s - 0.5 after it.
-    X = torch.tensor([[[0.3], [-0.2], [2.0]]])
-    u = project(X, K[None])[0, :, 0]
-    u2 = project(X, K2[None])[0, :, 0]
-    torch.testing.assert_close(u2, torch.stack([(u[0] + 0.5) * 0.5 - 0.5, (u[1] + 0.5) * 0.25 - 0.5]))
 
 
 # --- warping -------------------------------------------------------------------------------------------

@@ -85,7 +85,7 @@ def test_real_drive_every_pair_usable_and_accurate_against_oxts(real_cache, caps
     assert m["pnp"]["pairs"] == m["smoothed"]["pairs"] == 98
     s = m["smoothed"]
     assert s["usable"] == 98
-    assert s["t_median_m"] <= 0.08 and s["t_p90_m"] <= 0.20 and s["t_above_0.5m"] == 0
+    assert s["t_median_m"] <= 0.08 and s["t_p90_m"] <= 0.20 and s["t_above_threshold"] == 0 and s["threshold_m"] == 0.5
     assert s["t_max_m"] < 0.5
     # smoothing may not make it worse than raw PnP, and the official recipe (REFERENCE 3) is far behind
     assert s["t_p90_m"] <= m["pnp"]["t_p90_m"] + 1e-9

@@ -1,4 +1,4 @@
-"""Projection, z-buffer, back-projection and dilation against closed forms."""
+"""Projection, z-buffer, back-projection and resizing against closed forms."""
 
 from __future__ import annotations
 
@@ -6,7 +6,6 @@ import numpy as np
 
 from geoservice.projection import (
     backproject,
-    dilate_depth,
     project,
     sparse_depth_from_camera_points,
 )
@@ -38,15 +37,3 @@ def test_pixel_rounding_puts_pixel_centres_at_integers():
     X = np.array([[0.4999 * 10 / 500, 0.0, 10.0], [0.5001 * 10 / 500, 0.0, 10.0]])
     sd = sparse_depth_from_camera_points(X, K, (640, 240))
     assert sd.depth[120, 320] == 10.0 and sd.depth[120, 321] == 10.0
-
-
-def test_dilation_spreads_and_keeps_the_nearest():
-    d = np.zeros((40, 40), np.float32)
-    d[10, 10] = 5.0
-    d[10, 14] = 20.0
-    out = dilate_depth(d, kernel=4, iterations=1)
-    assert out[10, 12] == 5.0       # the two spreads meet: the nearer wins
-    assert out[10, 16] == 20.0
-    assert out[30, 30] == 0.0
-    assert (dilate_depth(d, kernel=10, iterations=2) > 0).sum() > (out > 0).sum()
-    np.testing.assert_array_equal(dilate_depth(d, kernel=1), d)

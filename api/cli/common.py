@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import argparse
 import contextlib
-import json
 import sys
 from collections.abc import Callable, Iterator
 
 from tqdm import tqdm
+
+from geoservice import jsonio
 
 
 class CommandError(Exception):
@@ -26,8 +28,8 @@ def progress_bar(total: int, desc: str, quiet: bool = False) -> Iterator[Callabl
 
 
 def print_json(obj) -> None:
-    json.dump(obj, sys.stdout, indent=1)
-    sys.stdout.write("\n")
+    """Strict JSON on standard output: absent or non-finite numbers are null."""
+    sys.stdout.write(jsonio.dumps(obj, indent=1) + "\n")
 
 
 def print_table(rows: list[list], header: list[str], file=None) -> None:
@@ -50,9 +52,10 @@ def _numeric(s: str) -> bool:
         return False
 
 
-def parse_int_list(text: str) -> list[int]:
-    """``"-1,1"`` -> [-1, 1]; CommandError on anything else."""
+def int_list(text: str) -> tuple[int, ...]:
+    """argparse type of a comma-separated integer list: ``"-1,1"`` -> (-1, 1). On the command line
+    ``--offsets -1,1`` works as well as ``--offsets=-1,1`` (see :func:`api.cli.main.join_negative_lists`)."""
     try:
-        return [int(v) for v in text.split(",") if v.strip()]
+        return tuple(int(v) for v in text.split(",") if v.strip())
     except ValueError:
-        raise CommandError(f"expected comma-separated integers, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None

@@ -11,13 +11,14 @@ import numpy as np
 from api.cli.common import print_table, progress_bar
 from api.cli.evaluate import print_depth_evaluation
 from api.cli.info import drive_info
-from api.cli.poses import evaluate_cache, print_build_reports, print_evaluation
+from api.cli.poses import print_build_reports, print_evaluation
 from geoservice.depth_compare import compare_with_dense
 from geoservice.depth_png import write_depth_png
 from geoservice.drive import open_drive
 from geoservice.fileio import write_png
 from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
 from geoservice.posecache import PoseCache
+from geoservice.poseeval import evaluate_cache
 from geoservice.preview import colourise_depth
 from geoservice.sparsify import SparsifyParams, frame_sparse_depth, run_sparsify
 from geoservice.synth.writer import drive_path, write_synthetic_drive
@@ -28,14 +29,12 @@ from learn.inference import DepthPredictor
 from learn.trainer import Training, build_dataset, with_resolution
 
 
-def add_parser(sub) -> None:
-    p = sub.add_parser(
-        "demo", help="run the whole pipeline on a synthetic drive it renders itself",
-        description="Render a synthetic drive with lead vehicles, describe it, sparsify its LiDAR to 4 beams and "
-                    "check the sparse depth against the exact ground truth, build the pose cache of the drive (SIFT + "
-                    "RANSAC PnP + GTSAM) and evaluate it against the exact poses, train a small LiDARTouch "
-                    "Monodepth2-L on the drive and evaluate it (Eigen metrics, CDR plot, a depth PNG), and call the "
-                    "HTTP service once for depth and once for a pose. Needs no data and no network.")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = ("Render a synthetic drive with lead vehicles, describe it, sparsify its LiDAR to 4 beams and "
+                     "check the sparse depth against the exact ground truth, build the pose cache of the drive (SIFT + "
+                     "RANSAC PnP + GTSAM) and evaluate it against the exact poses, train a small LiDARTouch "
+                     "Monodepth2-L on the drive and evaluate it (Eigen metrics, CDR plot, a depth PNG), and call the "
+                     "HTTP service once for depth and once for a pose. Needs no data and no network.")
     p.add_argument("--out", default="lidartouch-demo", help="working folder (default ./lidartouch-demo)")
     p.add_argument("--frames", type=int, default=30, help="frames of the synthetic drive (default 30)")
     p.add_argument("--seed", type=int, default=7, help="scene seed (default 7)")
@@ -106,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
     with PoseCache(out / "poses.sqlite") as cache:
         evaluation = evaluate_cache(cache, "gt")
     print_evaluation(evaluation)
-    ok &= evaluation["methods"]["smoothed"]["usable"] == len(plan.requested)
+    ok &= evaluation.summaries["smoothed"].usable == len(plan.requested)
     checkpoint = None
     if args.train_steps > 0:
         checkpoint = train_and_evaluate(drive, out, out / "poses.sqlite", args.train_steps, args.quiet)
@@ -157,7 +156,7 @@ def train_and_evaluate(drive, out: Path, poses: Path, steps: int, quiet: bool) -
     dataset = build_dataset(cfg, [drive], poses)
     # The batch size does not shape the samples, so one dataset serves; a tiny drive gets a smaller batch.
     cfg = cfg.model_copy(update={"data": cfg.data.model_copy(update={"batch_size": max(1, min(4, len(dataset)))})})
-    training = Training(cfg, dataset, out / "run")
+    training = Training.create(cfg, dataset, out / "run")
     with progress_bar(training.total_steps, "train", quiet) as advance:
         advance(training.step)
         training.progress = lambda step, total: advance(1)
@@ -174,7 +173,7 @@ def train_and_evaluate(drive, out: Path, poses: Path, steps: int, quiet: bool) -
     frame = frames[len(frames) // 2]
     depth = predict_frame(predictor, drive, frame)
     write_depth_png(out / f"depth_{frame:010d}.png", depth)
-    write_png(out / f"depth_{frame:010d}.preview.png", colourise_depth(depth, predictor.spec["max_depth"]))
+    write_png(out / f"depth_{frame:010d}.preview.png", colourise_depth(depth, predictor.spec.max_depth))
     write_cdr_csv(out / "cdr.csv", {"LiDARTouch-Monodepth2-L": ev.cdr})
     plot_cdr(out / "cdr.png", {"LiDARTouch-Monodepth2-L": ev.cdr})
     print(f"wrote {out / f'depth_{frame:010d}.png'} (+ .preview.png), {out / 'cdr.csv'}, {out / 'cdr.png'} "

@@ -13,13 +13,11 @@ from learn.evaluation.metrics import METRIC_NAMES
 from learn.inference import DepthPredictor
 
 
-def add_parser(sub) -> None:
-    p = sub.add_parser(
-        "evaluate", help="Eigen metrics (metric and median-rescaled) and CDR of a checkpoint on a drive",
-        description="Predict every frame of a drive (with its LiDAR when the model takes it) and compare with the "
-                    "ground truth: KITTI depth PNGs when the drive has them, else its 64-beam scan projected into "
-                    "the image. Garg crop, 1e-3 < gt < 80 m. Prints the Eigen metrics without and with per-image "
-                    "median rescaling, the median scale ratio, and CDR(tau) from the drive's instance masks.")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = ("Predict every frame of a drive (with its LiDAR when the model takes it) and compare with the "
+                     "ground truth: KITTI depth PNGs when the drive has them, else its 64-beam scan projected into "
+                     "the image. Garg crop, 1e-3 < gt < 80 m. Prints the Eigen metrics without and with per-image "
+                     "median rescaling, the median scale ratio, and CDR(tau) from the drive's instance masks.")
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--drive", required=True)
     p.add_argument("--gt", choices=["auto", "png", "scan"], default="auto", help="ground truth (default auto)")

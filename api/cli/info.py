@@ -11,11 +11,10 @@ from geoservice.drive import open_drive
 from geoservice.errors import DataError
 
 
-def add_parser(sub) -> None:
-    p = sub.add_parser("info", help="frames, calibration and rings per scan of a drive",
-                       description="Describe a KITTI raw drive, KITTI odometry sequence or synthetic drive: frame "
-                                   "counts, timestamps, OXTS, calibration summary, rings found in every scan, ground "
-                                   "truth present.")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = ("Describe a KITTI raw drive, KITTI odometry sequence or synthetic drive: frame "
+                     "counts, timestamps, OXTS, calibration summary, rings found in every scan, ground "
+                     "truth present.")
     p.add_argument("--drive", required=True, help="drive folder (or a root holding exactly one drive)")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
     p.add_argument("--check", action="store_true",

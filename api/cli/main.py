@@ -1,42 +1,84 @@
-"""Entry point of the ``lidartouch`` command."""
+"""Entry point of the ``lidartouch`` command.
+
+Sub-command modules are imported when their command is chosen, not all at start-up: the geometry
+commands and ``--help`` never import torch (the learning commands do, when they run).
+"""
 
 from __future__ import annotations
 
 import argparse
+import re
 import sys
+from collections.abc import Iterable, Sequence
 from importlib import import_module
-from importlib.metadata import PackageNotFoundError, version
 
 from api.cli.common import CommandError
+from api.version import package_version
 from geoservice.errors import DataError
 
-# Sub-command modules, in the order --help lists them.
-COMMANDS = ["info", "sparsify", "poses", "synth", "train", "evaluate", "predict", "serve", "demo"]
+# Sub-commands, in the order --help lists them, with their one-line help. Each is a module
+# api.cli.<name> with ``configure(parser)``, which adds its arguments and sets ``func``.
+COMMANDS = {
+    "info": "frames, calibration and rings per scan of a drive",
+    "sparsify": "write N-beam sparse depth PNGs (KITTI format) for every scan of a drive",
+    "poses": "build, export and evaluate a pose cache (SIFT + RANSAC PnP + GTSAM)",
+    "synth": "render a synthetic drive (KITTI raw or odometry layout) with exact ground truth",
+    "train": "train a depth network (Monodepth2 / Monodepth2-L) from camera + few-beam LiDAR",
+    "evaluate": "Eigen metrics (metric and median-rescaled) and CDR of a checkpoint on a drive",
+    "predict": "depth of one image with a trained checkpoint (KITTI depth PNG)",
+    "serve": "run the HTTP API (depth, sparse depth, poses, pose jobs, health, metrics)",
+    "demo": "run the whole pipeline on a synthetic drive it renders itself",
+}
+
+# A comma-separated list that starts with a negative number ("-1,1"). argparse reads such a value as
+# an unknown option; no option of ours starts with a digit, so it is always a value.
+_NEGATIVE_LIST = re.compile(r"-\d[^,]*,.*")
 
 
-def _version() -> str:
-    try:
-        return version("lidartouch")
-    except PackageNotFoundError:
-        return "unknown"
-
-
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(commands: Iterable[str] | None = None) -> argparse.ArgumentParser:
+    """The ``lidartouch`` parser. Only the sub-commands in ``commands`` (default: all) get their
+    arguments, which imports their modules; the others are listed by ``--help`` only."""
     parser = argparse.ArgumentParser(
         prog="lidartouch",
         description="Metric poses, sparse depth and LiDARTouch depth networks from a camera and a few-beam "
                     "LiDAR (KITTI raw / odometry drives, or synthetic ones).",
     )
-    parser.add_argument("--version", action="version", version=f"lidartouch {_version()}")
+    parser.add_argument("--version", action="version", version=f"lidartouch {package_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for name in COMMANDS:
-        import_module(f"api.cli.{name.replace('-', '_')}").add_parser(sub)
+    chosen = set(COMMANDS) if commands is None else set(commands)
+    for name, summary in COMMANDS.items():
+        p = sub.add_parser(name, help=summary, description=summary)
+        if name in chosen:
+            import_module(f"api.cli.{name}").configure(p)
     return parser
 
 
+def chosen_command(argv: Sequence[str]) -> str | None:
+    """The sub-command named in ``argv``: its first word that is not an option (the top-level
+    options take no value)."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
+def join_negative_lists(argv: Sequence[str]) -> list[str]:
+    """``--offsets -1,1`` as ``--offsets=-1,1``, which argparse understands."""
+    out: list[str] = []
+    for arg in argv:
+        if out and _NEGATIVE_LIST.fullmatch(arg) and out[-1].startswith("--") and "=" not in out[-1]:
+            out[-1] = f"{out[-1]}={arg}"
+        else:
+            out.append(arg)
+    return out
+
+
+def parse_args(argv: Sequence[str]) -> argparse.Namespace:
+    """Parse a command line (without the program name) as ``lidartouch`` does."""
+    command = chosen_command(argv)
+    parser = build_parser([command] if command in COMMANDS else [])
+    return parser.parse_args(join_negative_lists(argv))
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parse_args(sys.argv[1:] if argv is None else argv)
     try:
         return int(args.func(args) or 0)
     except (DataError, CommandError) as exc:

@@ -3,35 +3,31 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from api.cli.common import CommandError, parse_int_list, print_json, print_table, progress_bar
-from geoservice.drive import Drive, open_drive, read_poses_file
+from api.cli.common import CommandError, int_list, print_json, print_table, progress_bar
+from geoservice import jsonio
+from geoservice.drive import open_drive
 from geoservice.errors import DataError
 from geoservice.fileio import atomic_write_text
-from geoservice.posebuild import DriveReport, PoseBuildParams, build_poses, plan_drive
-from geoservice.posecache import METHODS, PoseCache
+from geoservice.posebuild import SMOOTHERS, DriveReport, PoseBuildParams, build_poses, plan_drive
+from geoservice.posecache import PoseCache
+from geoservice.poseeval import CacheEvaluation, evaluate_cache
 from geoservice.se3 import invert
 from geoservice.splits import read_split
-from geoservice.trajectory import (
-    chain_trajectory,
-    format_kitti_trajectory,
-    format_tum_trajectory,
-    pair_errors,
-    summarize,
-)
+from geoservice.trajectory import chain_trajectory, format_kitti_trajectory, format_tum_trajectory
+from geoservice.types import POSE_METHODS, PoseMethod
 
 
-def add_parser(sub) -> None:
-    p = sub.add_parser("poses", help="build, export and evaluate a pose cache (SIFT + RANSAC PnP + GTSAM)",
-                       description="Metric relative poses between frames: SIFT once per frame, matches with "
-                                   "Lowe's ratio, 3D-2D correspondences from the target's N-beam LiDAR, RANSAC PnP, "
-                                   "translation-median rejection, GTSAM smoothing, all kept in an SQLite cache.")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = ("Metric relative poses between frames: SIFT once per frame, matches with "
+                     "Lowe's ratio, 3D-2D correspondences from the target's N-beam LiDAR, RANSAC PnP, "
+                     "translation-median rejection, GTSAM smoothing, all kept in an SQLite cache.")
     psub = p.add_subparsers(dest="poses_command", metavar="ACTION", required=True)
 
     b = psub.add_parser("build", help="compute the poses of drives into a cache (resumable)",
@@ -45,10 +41,12 @@ def add_parser(sub) -> None:
     b.add_argument("--split", help="split file (Eigen 'date/drive/image_02/data/N.png' lines): its frames are "
                                    "the targets")
     b.add_argument("--cache", required=True, help="SQLite pose cache file (created if missing)")
-    b.add_argument("--offsets", default="-1,1", help="source offsets of the requested pairs (default -1,1)")
-    b.add_argument("--graph-offsets", default="", help="extra offsets computed for the pose graph only, e.g. -2,2")
+    b.add_argument("--offsets", type=int_list, default=(-1, 1),
+                   help="source offsets of the requested pairs, e.g. --offsets -1,1 (the default) or -2,-1,1,2")
+    b.add_argument("--graph-offsets", type=int_list, default=(),
+                   help="extra offsets computed for the pose graph only, e.g. --graph-offsets -2,2")
     b.add_argument("--beams", type=int, default=4, help="LiDAR beams kept for the 3D points (default 4)")
-    b.add_argument("--smooth", choices=["gtsam", "none"], default="gtsam", help="pose-graph smoothing (default gtsam)")
+    b.add_argument("--smooth", choices=SMOOTHERS, default="gtsam", help="pose-graph smoothing (default gtsam)")
     b.add_argument("--oxts-priors", action="store_true",
                    help="add OXTS GPS position and roll/pitch priors to the graph")
     b.add_argument("--features", type=int, default=PoseBuildParams().features.n_features,
@@ -76,7 +74,7 @@ def add_parser(sub) -> None:
                                     "trajectory of the colour camera, relative to its first frame.")
     e.add_argument("--cache", required=True)
     e.add_argument("--format", choices=["json", "kitti", "tum"], default="json")
-    e.add_argument("--method", choices=list(METHODS), default="smoothed",
+    e.add_argument("--method", choices=POSE_METHODS, default="smoothed",
                    help="raw PnP, after rejection, or smoothed (default smoothed)")
     e.add_argument("--drive", help="drive name (needed for kitti/tum when the cache holds several)")
     e.add_argument("--out", help="output file (default: standard output)")
@@ -97,17 +95,12 @@ def add_parser(sub) -> None:
 # --- build -----------------------------------------------------------------------------------------
 
 def _params(args) -> PoseBuildParams:
-    from dataclasses import replace
-    base = PoseBuildParams()
-    offsets = tuple(parse_int_list(args.offsets))
-    graph = tuple(parse_int_list(args.graph_offsets)) if args.graph_offsets else ()
-    if not offsets or 0 in offsets or 0 in graph:
+    if not args.offsets or 0 in args.offsets or 0 in args.graph_offsets:
         raise CommandError("--offsets must be non-zero integers, e.g. -1,1")
     if args.beams <= 0:
         raise CommandError("--beams must be positive")
-    return replace(base, beams=args.beams, offsets=offsets, graph_offsets=graph,
-                   smooth=None if args.smooth == "none" else "gtsam", oxts_priors=args.oxts_priors,
-                   features=replace(base.features, n_features=args.features),
+    base = PoseBuildParams.from_options(args.beams, args.offsets, args.graph_offsets, args.smooth, args.oxts_priors)
+    return replace(base, features=replace(base.features, n_features=args.features),
                    match=replace(base.match, ratio=args.ratio, mutual=not args.no_mutual, window=args.window),
                    pnp=replace(base.pnp, iterations=args.ransac_iterations,
                                reprojection_error=args.ransac_threshold, solver=args.solver))
@@ -165,7 +158,7 @@ def print_build_reports(reports: list[DriveReport]) -> None:
 # --- export ------------------------------------------------------------------------------------------
 
 def _one_drive(cache: PoseCache, name: str | None) -> str:
-    names = [d["drive"] for d in cache.drives()]
+    names = [d.drive for d in cache.drives()]
     if name is not None:
         if name not in names:
             raise DataError(cache.path, f"holds no drive {name!r} (drives: {', '.join(names) or 'none'})")
@@ -175,7 +168,7 @@ def _one_drive(cache: PoseCache, name: str | None) -> str:
     return names[0]
 
 
-def _trajectory(cache: PoseCache, drive: str, method: str) -> dict[int, np.ndarray]:
+def _trajectory(cache: PoseCache, drive: str, method: PoseMethod) -> dict[int, np.ndarray]:
     if method == "smoothed":
         traj = cache.trajectory(drive)
         if not traj:
@@ -191,25 +184,25 @@ def _trajectory(cache: PoseCache, drive: str, method: str) -> dict[int, np.ndarr
     return traj
 
 
-def run_export(args: argparse.Namespace) -> int:
-    cache = PoseCache(args.cache)
+def _export_text(cache: PoseCache, args: argparse.Namespace) -> str:
     if args.format == "json":
-        rows = [{"drive": d, "target": p.target, "source": p.source,
-                 "T": None if p.T is None else p.T.tolist(), "status": p.status, "method": p.method,
+        rows = [{"drive": d, "target": p.target, "source": p.source, "T": p.T, "status": p.status, "method": p.method,
                  "inliers": p.inliers} for d, p in cache.poses(args.drive, args.method)]
-        text = json.dumps(rows, indent=1) + "\n"
-    else:
-        drive = _one_drive(cache, args.drive)
-        traj = _trajectory(cache, drive, args.method)
-        if args.format == "kitti":
-            text = format_kitti_trajectory(traj)
-        else:
-            path = next(d["path"] for d in cache.drives() if d["drive"] == drive)
-            try:
-                stamps = open_drive(path).timestamps()
-            except DataError:
-                stamps = None
-            text = format_tum_trajectory(traj, stamps)
+        return jsonio.dumps(rows, indent=1) + "\n"
+    drive = _one_drive(cache, args.drive)
+    traj = _trajectory(cache, drive, args.method)
+    if args.format == "kitti":
+        return format_kitti_trajectory(traj)
+    try:
+        stamps = open_drive(cache.drive(drive).path).timestamps()
+    except DataError:
+        stamps = None
+    return format_tum_trajectory(traj, stamps)
+
+
+def run_export(args: argparse.Namespace) -> int:
+    with PoseCache(args.cache) as cache:
+        text = _export_text(cache, args)
     if args.out:
         atomic_write_text(args.out, text)
     else:
@@ -219,67 +212,27 @@ def run_export(args: argparse.Namespace) -> int:
 
 # --- eval --------------------------------------------------------------------------------------------
 
-def _reference(drive: Drive, how: str) -> tuple[dict[int, np.ndarray], str]:
-    if how == "auto":
-        ref = drive.reference_poses()
-        if ref is None:
-            raise DataError(drive.path, "has neither ground-truth poses nor OXTS to compare with")
-        return ref
-    if how == "gt":
-        gt = drive.ground_truth_poses()
-        if gt is None:
-            raise DataError(drive.path, "has no ground-truth poses file")
-        return gt, "ground truth"
-    if how == "oxts":
-        ox = drive.oxts()
-        if ox is None or drive.calibration.T_cam_imu is None:
-            raise DataError(drive.path, "has no OXTS records (or no IMU calibration)")
-        return ox.camera_poses(drive.calibration.T_cam_imu), "oxts"
-    T_w_cam0 = read_poses_file(how)
-    T_cam0_cam = invert(drive.calibration.T_cam_cam0)
-    return {i: T @ T_cam0_cam for i, T in enumerate(T_w_cam0)}, Path(how).name
-
-
-def evaluate_cache(cache: PoseCache, how: str = "auto") -> dict:
-    """Errors of every method of the cache against the reference ``how`` (see ``poses eval --help``):
-    {"reference", "methods": {method: summary}, "pairs": {method: [per-pair errors]}}."""
-    drives = cache.drives()
-    if not drives:
-        raise DataError(cache.path, "holds no drive")
-    if how not in ("auto", "gt", "oxts") and len(drives) != 1:
-        raise CommandError("a reference poses file needs a cache with one drive")
-    reference, kinds = {}, set()
-    for d in drives:
-        reference[d["drive"]], kind = _reference(open_drive(d["path"]), how)
-        kinds.add(kind)
-    out = {"reference": "/".join(sorted(kinds)), "methods": {}, "pairs": {}}
-    for method in METHODS:
-        errors, missing = pair_errors(cache.poses(None, method), reference)
-        out["methods"][method] = summarize(errors, missing)
-        out["pairs"][method] = [vars(e) for e in errors]
-    return out
-
-
-def print_evaluation(out: dict) -> None:
-    """The table of :func:`evaluate_cache`: one row per method."""
+def print_evaluation(ev: CacheEvaluation) -> None:
+    """The table of :func:`geoservice.poseeval.evaluate_cache`: one row per method."""
     rows = []
-    for method, s in out["methods"].items():
-        if not s.get("usable"):
-            rows.append([method, f"0/{s['pairs']}"] + ["-"] * 7)
+    for method, s in ev.summaries.items():
+        if not s.usable:
+            rows.append([method, f"0/{s.pairs}"] + ["-"] * 7)
             continue
-        rows.append([method, f"{s['usable']}/{s['pairs']}", f"{s['t_median_m']:.3f}", f"{s['t_p90_m']:.3f}",
-                     f"{s['t_max_m']:.3f}", s["t_above_0.5m"], f"{s['r_median_deg']:.3f}", f"{s['r_p90_deg']:.3f}",
-                     f"{s['ratio_median']:.3f}"])
-    print(f"reference: {out['reference']}")
-    print_table(rows, ["method", "usable", "t med m", "t p90 m", "t max m", "> 0.5 m", "rot med deg", "rot p90 deg",
-                       "|t| ratio"])
+        ratio = "-" if s.ratio_median is None else f"{s.ratio_median:.3f}"
+        rows.append([method, f"{s.usable}/{s.pairs}", f"{s.t_median_m:.3f}", f"{s.t_p90_m:.3f}", f"{s.t_max_m:.3f}",
+                     s.t_above_threshold, f"{s.r_median_deg:.3f}", f"{s.r_p90_deg:.3f}", ratio])
+    threshold = next(iter(ev.summaries.values())).threshold_m
+    print(f"reference: {ev.reference}")
+    print_table(rows, ["method", "usable", "t med m", "t p90 m", "t max m", f"> {threshold:g} m", "rot med deg",
+                       "rot p90 deg", "|t| ratio"])
 
 
 def run_eval(args: argparse.Namespace) -> int:
     with PoseCache(args.cache) as cache:
-        out = evaluate_cache(cache, args.reference)
+        ev = evaluate_cache(cache, args.reference)
     if args.json:
-        print_json(out)
+        print_json(ev.as_dict())
     else:
-        print_evaluation(out)
+        print_evaluation(ev)
     return 0

@@ -17,13 +17,11 @@ from geoservice.sparsify import scan_sparse_depth
 from learn.inference import DepthPredictor
 
 
-def add_parser(sub) -> None:
-    p = sub.add_parser(
-        "predict", help="depth of one image with a trained checkpoint (KITTI depth PNG)",
-        description="Depth of one image at its own size, written as a KITTI depth PNG (uint16, metres x 256). A "
-                    "LiDAR model (Monodepth2-L) also needs the frame's scan and calibration: --calib is a KITTI raw "
-                    "date folder, a calib_cam_to_cam.txt with calib_velo_to_cam.txt beside it, or an odometry "
-                    "calib.txt; the scan is reduced to the checkpoint's beams.")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = ("Depth of one image at its own size, written as a KITTI depth PNG (uint16, metres x 256). A "
+                     "LiDAR model (Monodepth2-L) also needs the frame's scan and calibration: --calib is a KITTI raw "
+                     "date folder, a calib_cam_to_cam.txt with calib_velo_to_cam.txt beside it, or an odometry "
+                     "calib.txt; the scan is reduced to the checkpoint's beams.")
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--image", required=True, help="PNG or JPEG")
     p.add_argument("--scan", help="KITTI velodyne .bin of the same frame")
@@ -38,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     predictor = DepthPredictor.load(args.checkpoint, args.device)
     image = read_image(args.image)
     h, w = image.shape[:2]
-    sparse, K = None, None
+    sparse = None
     if args.scan:
         if not args.calib:
             raise CommandError("--scan needs --calib")
@@ -47,12 +45,11 @@ def run(args: argparse.Namespace) -> int:
             raise CommandError(f"the image is {w}x{h} but the calibration is for {calib.image_size[0]}x"
                                f"{calib.image_size[1]}")
         scan = load_scan(args.scan)
-        sparse = scan_sparse_depth(scan, calib, (w, h), predictor.spec["beams"])[0].depth
-        K = calib.K
+        sparse = scan_sparse_depth(scan, calib, (w, h), predictor.spec.beams)[0].depth
     elif predictor.needs_lidar:
-        raise CommandError(f"this {predictor.spec['arch']} checkpoint needs the LiDAR: give --scan and --calib")
+        raise CommandError(f"this {predictor.spec.arch} checkpoint needs the LiDAR: give --scan and --calib")
     try:
-        depth = predictor.predict(image, sparse, K)
+        depth = predictor.predict(image, sparse)
     except ValueError as exc:
         raise CommandError(str(exc)) from None
     write_depth_png(args.out, depth)
@@ -60,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     msg = f"{out}: {w}x{h}, depth {depth.min():.2f}-{depth.max():.2f} m, median {float(np.median(depth)):.2f} m"
     if args.preview:
         preview = out.with_suffix(".preview.png")
-        write_png(preview, colourise_depth(depth, predictor.spec["max_depth"]))
+        write_png(preview, colourise_depth(depth, predictor.spec.max_depth))
         msg += f"; preview {preview}"
     print(msg)
     return 0

@@ -9,15 +9,13 @@ from api.cli.common import CommandError, print_json
 from geoservice.errors import DataError
 
 
-def add_parser(sub) -> None:
-    p = sub.add_parser(
-        "serve", help="run the HTTP API (depth, sparse depth, poses, pose jobs, health, metrics)",
-        description="Serve the HTTP API with uvicorn; OpenAPI at /docs. Settings come from environment variables: "
-                    "LIDARTOUCH_CHECKPOINT (depth model), LIDARTOUCH_DEVICE (cpu, cuda), LIDARTOUCH_DATA_ROOT (drives "
-                    "pose jobs may read), LIDARTOUCH_POSE_CACHE (SQLite pose cache), LIDARTOUCH_JOBS_DB, "
-                    "LIDARTOUCH_MAX_UPLOAD_MB, LIDARTOUCH_MAX_IMAGE_PIXELS, LIDARTOUCH_API_KEYS (comma-separated), "
-                    "LIDARTOUCH_COMPUTE_THREADS, LIDARTOUCH_JOB_WORKERS, LIDARTOUCH_JOB_CHUNK_SIZE, ... "
-                    "A wrong setting stops the start with a one-line reason.")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = ("Serve the HTTP API with uvicorn; OpenAPI at /docs. Settings come from environment variables: "
+                     "LIDARTOUCH_CHECKPOINT (depth model), LIDARTOUCH_DEVICE (cpu, cuda), LIDARTOUCH_DATA_ROOT (drives "
+                     "pose jobs may read), LIDARTOUCH_POSE_CACHE (SQLite pose cache), LIDARTOUCH_JOBS_DB, "
+                     "LIDARTOUCH_MAX_UPLOAD_MB, LIDARTOUCH_MAX_IMAGE_PIXELS, LIDARTOUCH_API_KEYS (comma-separated), "
+                     "LIDARTOUCH_COMPUTE_THREADS, LIDARTOUCH_JOB_WORKERS, LIDARTOUCH_JOB_CHUNK_SIZE, ... "
+                     "A wrong setting stops the start with a one-line reason.")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1; 0.0.0.0 for all)")
     p.add_argument("--port", type=int, default=8000, help="port (default 8000)")
     p.add_argument("--workers", type=int, default=1,

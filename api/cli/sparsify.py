@@ -3,27 +3,25 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 
-from api.cli.common import CommandError, parse_int_list, print_table, progress_bar
+from api.cli.common import CommandError, int_list, print_table, progress_bar
 from geoservice.drive import open_drive
 from geoservice.sparsify import SparsifyParams, run_sparsify
 
 
-def add_parser(sub) -> None:
-    p = sub.add_parser(
-        "sparsify", help="write N-beam sparse depth PNGs (KITTI format) for every scan of a drive",
-        description="Recover the rings of every scan from the azimuth wrap, keep N beams (4 = 1 in 16, the "
-                    "official ring choice) or explicit rings, project them into the rectified colour image with a "
-                    "z-buffer and write DIR/<frame:010d>.png (uint16, metres x 256) and DIR/summary.json. "
-                    "Frames already done are skipped when run again; a broken scan fails its frame only.")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = ("Recover the rings of every scan from the azimuth wrap, keep N beams (4 = 1 in 16, the "
+                     "official ring choice) or explicit rings, project them into the rectified colour image with a "
+                     "z-buffer and write DIR/<frame:010d>.png (uint16, metres x 256) and DIR/summary.json. "
+                     "Frames already done are skipped when run again; a broken scan fails its frame only.")
     p.add_argument("--drive", required=True, help="drive folder")
     p.add_argument("--beams", type=int, default=4, help="beams to keep by the official choice (default 4)")
-    p.add_argument("--rings", help="explicit comma-separated ring ids to keep instead of --beams (0 = first in file)")
+    p.add_argument("--rings", type=int_list,
+                   help="explicit comma-separated ring ids to keep instead of --beams, e.g. 8,24 (0 = first in file)")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--workers", type=int, default=max(1, min(4, os.cpu_count() or 1)),
-                   help="worker processes (default: up to 4 CPUs)")
+    p.add_argument("--workers", type=int,
+                   help="worker processes (default: one per 100 scans, at most 4 and the number of CPUs)")
     p.add_argument("--motion-compensation", action="store_true",
                    help="undo the ego motion within each sweep from OXTS (yaw and translation)")
     p.add_argument("--overwrite", action="store_true", help="redo every frame, even with other settings")
@@ -34,7 +32,9 @@ def add_parser(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.beams <= 0:
         raise CommandError("--beams must be positive")
-    rings = tuple(parse_int_list(args.rings)) if args.rings else None
+    if args.workers is not None and args.workers < 1:
+        raise CommandError("--workers must be at least 1")
+    rings = args.rings or None
     params = SparsifyParams(beams=None if rings else args.beams, rings=rings,
                             motion_compensation=args.motion_compensation)
     drive = open_drive(args.drive)

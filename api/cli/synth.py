@@ -9,13 +9,11 @@ from api.cli.common import CommandError, progress_bar
 from geoservice.synth.writer import write_synthetic_drive
 
 
-def add_parser(sub) -> None:
-    p = sub.add_parser(
-        "synth", help="render a synthetic drive (KITTI raw or odometry layout) with exact ground truth",
-        description="Ray-cast a procedural street (textured road, facades, parked cars, poles, sky; lead vehicles "
-                    "driving at the ego speed) from a KITTI-like rig: colour images, 64-beam HDL-64-like scans, "
-                    "OXTS, calibration, and exact ground truth (dense depth PNGs, vehicle instance masks, camera "
-                    "poses). Deterministic for a seed.")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = ("Ray-cast a procedural street (textured road, facades, parked cars, poles, sky; lead vehicles "
+                     "driving at the ego speed) from a KITTI-like rig: colour images, 64-beam HDL-64-like scans, "
+                     "OXTS, calibration, and exact ground truth (dense depth PNGs, vehicle instance masks, camera "
+                     "poses). Deterministic for a seed.")
     p.add_argument("out", help="output root; the drive goes to OUT/2000_01_01/2000_01_01_drive_NNNN_sync "
                                "(raw) or OUT/sequences/NN (odometry)")
     p.add_argument("--frames", type=int, default=50, help="number of frames (default 50, 10 Hz)")

@@ -14,14 +14,12 @@ from learn.config import ConfigError, TrainConfig, load_config
 from learn.trainer import Training, build_dataset, with_resolution
 
 
-def add_parser(sub) -> None:
-    p = sub.add_parser(
-        "train", help="train a depth network (Monodepth2 / Monodepth2-L) from camera + few-beam LiDAR",
-        description="Train a depth network with the LiDARTouch losses (photometric with PnP poses + LiDAR) or "
-                    "the ablations of the paper's Table 5 (configs/). Writes RUN/config.yaml, "
-                    "RUN/checkpoints/last.pt and best.pt, RUN/metrics.jsonl and TensorBoard logs under "
-                    "RUN/tensorboard. Run it again with the same --out to resume exactly where it stopped. "
-                    "Under torchrun (--nproc-per-node K) it trains with DDP.")
+def configure(p: argparse.ArgumentParser) -> None:
+    p.description = ("Train a depth network with the LiDARTouch losses (photometric with PnP poses + LiDAR) or "
+                     "the ablations of the paper's Table 5 (configs/). Writes RUN/config.yaml, "
+                     "RUN/checkpoints/last.pt and best.pt, RUN/metrics.jsonl and TensorBoard logs under "
+                     "RUN/tensorboard. Run it again with the same --out to resume exactly where it stopped. "
+                     "Under torchrun (--nproc-per-node K) it trains with DDP.")
     p.add_argument("--config", help="YAML config (default: LiDARTouch Monodepth2-L, PnP poses, masked L4)")
     p.add_argument("--drive", action="append", required=True, help="training drive folder (repeat for several)")
     p.add_argument("--out", required=True, help="run folder (resumed when it holds a checkpoint)")
@@ -77,16 +75,16 @@ def run(args: argparse.Namespace) -> int:
     source = pose_source_for(cfg, drives, out, args.pose_cache, args.workers, args.quiet)
     try:
         dataset = build_dataset(cfg, drives, source)
-        training = Training(cfg, dataset, out)
+        training = Training.create(cfg, dataset, out)
     except ValueError as exc:
         raise CommandError(str(exc)) from None
     start = training.step
-    with progress_bar(training.total_steps, "train", args.quiet or training.rank != 0) as advance:
+    with progress_bar(training.total_steps, "train", args.quiet or not training.env.is_main) as advance:
         if start:
             advance(start)
         training.progress = lambda step, total: advance(1)
         result = training.run()
-    if training.rank == 0:
+    if training.env.is_main:
         print_table([["steps", f"{result.steps} (from {start})"], ["last loss", f"{result.loss:.4f}"],
                      ["samples / s", f"{result.samples_per_second:.2f}"], ["time", f"{result.seconds:.1f} s"],
                      ["last checkpoint", result.last], ["best checkpoint", result.best or "-"]], ["train", ""])

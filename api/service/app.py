@@ -13,6 +13,7 @@ from api.service.security import ApiKeyMiddleware, require_api_key
 from api.service.settings import Settings, load_settings
 from api.service.state import ServiceState
 from api.service.uploads import BodyLimitMiddleware
+from api.version import package_version
 
 DESCRIPTION = """Classical-geometry poses and sparse depth from a camera and a few-beam LiDAR, and depth from a
 LiDARTouch network. Images are PNG/JPEG, scans KITTI velodyne `.bin`, calibration KITTI text files, depth maps KITTI
@@ -32,7 +33,7 @@ def create_app(settings: Settings) -> FastAPI:
         finally:
             await state.stop()
 
-    app = FastAPI(title="lidartouch", description=DESCRIPTION, version=health._version(), lifespan=lifespan)
+    app = FastAPI(title="lidartouch", description=DESCRIPTION, version=package_version(), lifespan=lifespan)
     app.state.service = state
     install_error_handlers(app)
     app.include_router(health.router)

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import json
-
 from starlette.types import Receive, Send
+
+from geoservice import jsonio
 
 # A refused request body is read (and dropped) up to this many bytes before the answer is sent: a
 # client sends its whole request before it reads the answer, and the server cannot read the body
@@ -13,7 +13,7 @@ DRAIN_LIMIT = 64 * 1024 * 1024
 
 
 async def send_json_error(send: Send, status: int, detail: str, headers: dict[str, str] | None = None) -> None:
-    body = json.dumps({"detail": detail}).encode()
+    body = jsonio.dumps({"detail": detail}).encode()
     raw = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
     raw += [(k.lower().encode(), v.encode()) for k, v in (headers or {}).items()]
     await send({"type": "http.response.start", "status": status, "headers": raw})

@@ -8,7 +8,6 @@ uploaded files equals the one the build computes from the same files.
 
 from __future__ import annotations
 
-import struct
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,42 +15,10 @@ import numpy as np
 from geoservice.calibration import parse_kv, parse_odometry_calibration, parse_raw_calibration
 from geoservice.depth_png import decode_depth_png
 from geoservice.errors import DataError
-from geoservice.fileio import decode_image
+from geoservice.fileio import PNG_SIGNATURE, decode_image, image_header_size
 from geoservice.lidar import parse_scan
 from geoservice.sparsify import scan_sparse_depth
 from geoservice.types import Calibration, Scan, SparseDepth
-
-PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-# JPEG start-of-frame markers (they hold the image size); C4, C8 and CC are other segments.
-_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
-
-
-def image_header_size(data: bytes, field: str) -> tuple[int, int]:
-    """(width, height) from a PNG or JPEG header, without decoding; DataError for other bytes."""
-    if data.startswith(PNG_SIGNATURE):
-        if len(data) < 24 or data[12:16] != b"IHDR":
-            raise DataError(field, "truncated PNG (no IHDR header)")
-        return struct.unpack(">II", data[16:24])
-    if data.startswith(b"\xff\xd8"):
-        i = 2
-        while i + 4 <= len(data):
-            if data[i] != 0xFF:
-                break
-            marker = data[i + 1]
-            if marker == 0xFF:  # fill byte
-                i += 1
-                continue
-            if marker in (0x01, *range(0xD0, 0xD9)):  # markers without a length
-                i += 2
-                continue
-            (length,) = struct.unpack(">H", data[i + 2:i + 4])
-            if marker in _SOF and i + 9 <= len(data):
-                h, w = struct.unpack(">HH", data[i + 5:i + 9])
-                return w, h
-            i += 2 + length
-        raise DataError(field, "not a decodable JPEG (no frame header)")
-    head = data[:8]
-    raise DataError(field, f"not a PNG or JPEG image (it starts with {head!r})")
 
 
 def check_pixels(size: tuple[int, int], field: str, max_pixels: int) -> None:

@@ -16,7 +16,7 @@ import threading
 import time
 from pathlib import Path
 
-from api.service.jobs import FAILED, SUCCEEDED, JobStore, job_params
+from api.service.jobs import JobState, JobStore, job_params
 from api.service.security import PathError, confine
 from geoservice.drive import open_drive
 from geoservice.errors import DataError
@@ -64,13 +64,13 @@ def run_job(store: JobStore, job_id: str, owner: str, cache_path: Path, data_roo
         with PoseCache(cache_path, params.to_dict()) as cache:
             reports = build_poses([plan], cache, params, workers=workers, progress=advance, chunk_size=chunk_size)
         store.progress(job_id, owner, total, total)
-        store.finish(job_id, owner, SUCCEEDED, result=report_dict(reports[0]))
+        store.finish(job_id, owner, JobState.SUCCEEDED, result=report_dict(reports[0]))
         return 0
     except (DataError, PathError) as exc:
-        store.finish(job_id, owner, FAILED, error=f"drive: {exc}" if isinstance(exc, PathError) else str(exc))
+        store.finish(job_id, owner, JobState.FAILED, error=f"drive: {exc}" if isinstance(exc, PathError) else str(exc))
     except Exception as exc:
         log.exception("pose job %s failed", job_id)
-        store.finish(job_id, owner, FAILED, error=f"internal error ({type(exc).__name__}); see the server log")
+        store.finish(job_id, owner, JobState.FAILED, error=f"internal error ({type(exc).__name__}); see the server log")
     return 1
 
 

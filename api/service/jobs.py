@@ -26,15 +26,24 @@ import sys
 import threading
 import time
 import uuid
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
+from enum import StrEnum
 from pathlib import Path
 
+from geoservice import jsonio
 from geoservice.posebuild import PoseBuildParams
 
 log = logging.getLogger("lidartouch.service.jobs")
 
-QUEUED, RUNNING, SUCCEEDED, FAILED = "queued", "running", "succeeded", "failed"
-STATES = (QUEUED, RUNNING, SUCCEEDED, FAILED)
+
+class JobState(StrEnum):
+    """The life of a job: queued -> running -> succeeded | failed (stored and answered as its value)."""
+
+    QUEUED = "queued"
+    RUNNING = "running"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
@@ -48,17 +57,15 @@ CREATE INDEX IF NOT EXISTS jobs_state ON jobs (state, created);
 
 def job_params(request: dict) -> PoseBuildParams:
     """The build parameters of a pose-job request (the defaults of ``lidartouch poses build``)."""
-    return replace(PoseBuildParams(), beams=int(request["beams"]), offsets=tuple(request["offsets"]),
-                   graph_offsets=tuple(request.get("graph_offsets", ())),
-                   smooth=None if request.get("smooth") == "none" else "gtsam",
-                   oxts_priors=bool(request.get("oxts_priors", False)))
+    return PoseBuildParams.from_options(request["beams"], request["offsets"], request.get("graph_offsets", ()),
+                                        request.get("smooth", "gtsam"), request.get("oxts_priors", False))
 
 
 @dataclass(frozen=True)
 class Job:
     id: str
     kind: str
-    state: str
+    state: JobState
     request: dict
     drive: str
     drive_path: str          # relative to the data root
@@ -83,6 +90,7 @@ def _job(row) -> Job:
     d = dict(zip([c.strip() for c in _COLUMNS.split(",")], row, strict=True))
     d["request"] = json.loads(d["request"])
     d["result"] = None if d["result"] is None else json.loads(d["result"])
+    d["state"] = JobState(d["state"])
     return Job(**d)
 
 
@@ -110,7 +118,7 @@ class JobStore:
             row = self.db.execute(f"SELECT {_COLUMNS} FROM jobs WHERE id = ?", (job_id,)).fetchone()
         return None if row is None else _job(row)
 
-    def list(self, limit: int = 100, state: str | None = None) -> list[Job]:
+    def list(self, limit: int = 100, state: JobState | None = None) -> list[Job]:
         q, args = f"SELECT {_COLUMNS} FROM jobs", []
         if state is not None:
             q += " WHERE state = ?"
@@ -123,15 +131,15 @@ class JobStore:
     def counts(self) -> dict[str, int]:
         with self._lock:
             rows = self.db.execute("SELECT state, COUNT(*) FROM jobs GROUP BY state").fetchall()
-        return {s: 0 for s in STATES} | dict(rows)
+        return {s.value: 0 for s in JobState} | dict(rows)
 
     # --- the life of a job -----------------------------------------------------------------------------
     def create(self, request: dict, drive: str, drive_path: str, total: int, kind: str = "poses") -> Job:
         job_id = uuid.uuid4().hex
         self._write("INSERT INTO jobs (id, kind, state, request, drive, drive_path, total, created) "
                     "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                    (job_id, kind, QUEUED, json.dumps(request, sort_keys=True), drive, drive_path, int(total),
-                     time.time()))
+                    (job_id, kind, JobState.QUEUED, jsonio.dumps(request, sort_keys=True), drive, drive_path,
+                     int(total), time.time()))
         return self.get(job_id)
 
     def claim(self, owner: str) -> Job | None:
@@ -140,11 +148,12 @@ class JobStore:
             self.db.execute("BEGIN IMMEDIATE")
             try:
                 row = self.db.execute("SELECT id FROM jobs WHERE state = ? ORDER BY created, id LIMIT 1",
-                                      (QUEUED,)).fetchone()
+                                      (JobState.QUEUED,)).fetchone()
                 if row is not None:
                     now = time.time()
                     self.db.execute("UPDATE jobs SET state = ?, owner = ?, heartbeat = ?, "
-                                    "started = COALESCE(started, ?) WHERE id = ?", (RUNNING, owner, now, now, row[0]))
+                                    "started = COALESCE(started, ?) WHERE id = ?",
+                                    (JobState.RUNNING, owner, now, now, row[0]))
                 self.db.execute("COMMIT")
             except BaseException:
                 self.db.execute("ROLLBACK")
@@ -153,26 +162,26 @@ class JobStore:
 
     def heartbeat(self, job_id: str, owner: str) -> bool:
         return bool(self._write("UPDATE jobs SET heartbeat = ? WHERE id = ? AND owner = ? AND state = ?",
-                                (time.time(), job_id, owner, RUNNING)))
+                                (time.time(), job_id, owner, JobState.RUNNING)))
 
     def progress(self, job_id: str, owner: str, done: int, total: int) -> bool:
         return bool(self._write("UPDATE jobs SET done = ?, total = ? WHERE id = ? AND owner = ? AND state = ?",
-                                (int(done), int(total), job_id, owner, RUNNING)))
+                                (int(done), int(total), job_id, owner, JobState.RUNNING)))
 
-    def finish(self, job_id: str, owner: str, state: str, result: dict | None = None,
+    def finish(self, job_id: str, owner: str, state: JobState, result: dict | None = None,
                error: str | None = None) -> bool:
         """Mark a running job of ``owner`` succeeded or failed (False when it is no longer its job)."""
-        if state not in (SUCCEEDED, FAILED):
-            raise ValueError(f"a job finishes as {SUCCEEDED} or {FAILED}, not {state}")
+        if state not in (JobState.SUCCEEDED, JobState.FAILED):
+            raise ValueError(f"a job finishes as {JobState.SUCCEEDED} or {JobState.FAILED}, not {state}")
         return bool(self._write("UPDATE jobs SET state = ?, result = ?, error = ?, finished = ?, owner = NULL "
                                 "WHERE id = ? AND owner = ? AND state = ?",
-                                (state, None if result is None else json.dumps(result), error, time.time(), job_id,
-                                 owner, RUNNING)))
+                                (state, None if result is None else jsonio.dumps(result), error, time.time(), job_id,
+                                 owner, JobState.RUNNING)))
 
     def requeue(self, job_id: str, owner: str, note: str) -> bool:
         """Give a running job back to the queue (a graceful shutdown; not counted as an interruption)."""
         return bool(self._write("UPDATE jobs SET state = ?, owner = NULL, note = ? WHERE id = ? AND owner = ? "
-                                "AND state = ?", (QUEUED, note, job_id, owner, RUNNING)))
+                                "AND state = ?", (JobState.QUEUED, note, job_id, owner, JobState.RUNNING)))
 
     def recover(self, stale_s: float, max_interruptions: int, now: float | None = None) -> tuple[list[str], list[str]]:
         """Running jobs whose runner has been silent for ``stale_s`` seconds: queued again, or failed
@@ -183,19 +192,19 @@ class JobStore:
             self.db.execute("BEGIN IMMEDIATE")
             try:
                 rows = self.db.execute("SELECT id, interruptions FROM jobs WHERE state = ? AND "
-                                       "COALESCE(heartbeat, 0) < ?", (RUNNING, now - stale_s)).fetchall()
+                                       "COALESCE(heartbeat, 0) < ?", (JobState.RUNNING, now - stale_s)).fetchall()
                 for job_id, n in rows:
                     n += 1
                     if n > max_interruptions:
                         self.db.execute("UPDATE jobs SET state = ?, owner = NULL, interruptions = ?, finished = ?, "
                                         "error = ? WHERE id = ?",
-                                        (FAILED, n, now, f"the server running it stopped {n} times; giving up", job_id))
+                                        (JobState.FAILED, n, now, f"the server running it stopped {n} times; giving up",
+                                         job_id))
                         failed.append(job_id)
                     else:
+                        note = f"resumed after the server running it stopped (interruption {n} of {max_interruptions})"
                         self.db.execute("UPDATE jobs SET state = ?, owner = NULL, interruptions = ?, note = ? "
-                                        "WHERE id = ?", (QUEUED, n, f"resumed after the server running it stopped "
-                                                                    f"(interruption {n} of {max_interruptions})",
-                                                         job_id))
+                                        "WHERE id = ?", (JobState.QUEUED, n, note, job_id))
                         resumed.append(job_id)
                 self.db.execute("COMMIT")
             except BaseException:
@@ -298,9 +307,9 @@ class JobRunner:
             with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.killpg(proc.pid, signal.SIGKILL)
         after = self.store.get(job.id)
-        if after is not None and after.state == RUNNING and after.owner == self.owner:
+        if after is not None and after.state == JobState.RUNNING and after.owner == self.owner:
             how = f"signal {-rc}" if rc < 0 else f"exit code {rc}"
-            self.store.finish(job.id, self.owner, FAILED, error=f"the job worker died ({how})")
+            self.store.finish(job.id, self.owner, JobState.FAILED, error=f"the job worker died ({how})")
             after = self.store.get(job.id)
         log.info("pose job %s: %s", job.id, after.state if after is not None else "gone")
 

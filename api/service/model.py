@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from geoservice.errors import DataError
+from geoservice.types import SparseDepth
 
 
 class DepthModel:
@@ -40,15 +41,15 @@ class DepthModel:
         info["checkpoint"] = self.checkpoint.name  # the file name only: server paths stay private
         return info
 
-    def predict(self, image: np.ndarray, sparse: np.ndarray | None, K: np.ndarray | None
-                ) -> tuple[np.ndarray, float, float]:
-        """(H, W) float32 depth in metres at the image's size, the seconds the network took, and the
+    def predict(self, image: np.ndarray, sparse: SparseDepth | np.ndarray | None) -> tuple[np.ndarray, float, float]:
+        """(H, W) float32 depth in metres at the image's size (``sparse``: the image's LiDAR, see
+        :meth:`learn.inference.DepthPredictor.predict`), the seconds the network took, and the
         seconds spent waiting for it (another request had it)."""
         asked = time.perf_counter()
         with self._lock:
             t0 = time.perf_counter()
             try:
-                depth = self.predictor.predict(image, sparse, K)
+                depth = self.predictor.predict(image, sparse)
             except ValueError as exc:  # the predictor's word on an input it cannot use
                 raise DataError("image", str(exc)) from None
             seconds = time.perf_counter() - t0

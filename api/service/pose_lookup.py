@@ -17,8 +17,8 @@ from api.service.security import PathError, confine
 from geoservice.drive import Drive, open_drive
 from geoservice.errors import DataError
 from geoservice.posebuild import PoseBuildParams, compute_chunk
-from geoservice.posecache import PoseCache
-from geoservice.types import RelativePose
+from geoservice.posecache import DriveRecord, PoseCache
+from geoservice.types import PoseMethod, RelativePose
 
 
 class NotFound(LookupError):
@@ -77,7 +77,7 @@ class PoseLookup:
             cache = self._open()
             if cache is None:
                 return "not built yet"
-            cache.db.execute("SELECT COUNT(*) FROM meta").fetchone()
+            cache.count()
         return "readable"
 
     def params(self) -> dict | None:
@@ -86,27 +86,27 @@ class PoseLookup:
             cache = self._open()
             return None if cache is None else dict(cache.params)
 
-    def drives(self) -> list[dict]:
+    def drive_record(self, name: str) -> DriveRecord | None:
         with self._lock:
             cache = self._open()
-            return [] if cache is None else cache.drives()
+            return None if cache is None else cache.drive(name)
 
-    def cached(self, drive: str, target: int, source: int, method: str) -> RelativePose | None:
+    def cached(self, drive: str, target: int, source: int, method: PoseMethod) -> RelativePose | None:
         with self._lock:
             cache = self._open()
             return None if cache is None else cache.get(drive, target, source, method)
 
     def resolve(self, name: str) -> Drive:
         """A drive known to the cache, else found under the data root."""
-        for d in self.drives():
-            if d["drive"] == name:
-                return open_drive(d["path"])
+        record = self.drive_record(name)
+        if record is not None:
+            return open_drive(record.path)
         if self.data_root is None:
             raise NotFound(f"drive {name!r} is not in the pose cache (and this server has no data root to "
                            "compute poses from)")
         return resolve_under_root(self.data_root, name)[0]
 
-    def lookup(self, name: str, target: int, source: int, method: str, compute: bool = True
+    def lookup(self, name: str, target: int, source: int, method: PoseMethod, compute: bool = True
                ) -> tuple[str, RelativePose, bool]:
         """(drive name, pose, from the cache?) of a pair. NotFound when it is neither cached nor computable."""
         pose = self.cached(name, target, source, method)

@@ -3,24 +3,33 @@
 from __future__ import annotations
 
 import math
-from datetime import datetime, timezone
-from typing import Literal
+from datetime import UTC, datetime
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from geoservice.types import RelativePose
+from api.service.jobs import JobState
+from geoservice.posebuild import Smoother
+from geoservice.types import PoseMethod, PoseStatus, RelativePose
 
 
 class ErrorOut(BaseModel):
     detail: str = Field(description="what is wrong, in one line")
 
 
+# The error answers of the endpoints that take uploads (for their OpenAPI ``responses``).
+UPLOAD_ERRORS = {413: {"model": ErrorOut, "description": "request too large"},
+                 415: {"model": ErrorOut, "description": "not multipart, or a part of the wrong type"},
+                 422: {"model": ErrorOut,
+                       "description": "a field that cannot be used (undecodable, wrong calibration)"}}
+NO_MODEL_ERROR = {503: {"model": ErrorOut, "description": "this server has no depth model"}}
+
+
 class PoseOut(BaseModel):
     """A relative pose: T maps points of the TARGET camera frame into the SOURCE camera frame (metres)."""
 
     T: list[list[float]] | None = Field(description="4x4 row-major, target camera -> source camera; null on failure")
-    status: str = Field(description="ok, smoothed, too_few_points, ransac_failed, rejected_by_median, input_error")
-    method: str = Field(description="pnp (raw RANSAC PnP), filtered or smoothed (GTSAM pose graph)")
+    status: PoseStatus = Field(description="ok and smoothed carry a usable T")
+    method: PoseMethod = Field(description="pnp (raw RANSAC PnP), filtered or smoothed (GTSAM pose graph)")
     usable: bool
     translation_m: float | None = Field(description="|t| in metres")
     inliers: int
@@ -113,7 +122,7 @@ class PoseJobRequest(BaseModel):
     offsets: list[int] = Field([-1, 1], min_length=1, max_length=16, description="source offsets of the pairs")
     graph_offsets: list[int] = Field([], max_length=16, description="extra offsets for the pose graph only")
     beams: int = Field(4, ge=1, le=256, description="LiDAR beams kept for the 3D points")
-    smooth: Literal["gtsam", "none"] = "gtsam"
+    smooth: Smoother = "gtsam"
     oxts_priors: bool = False
     workers: int | None = Field(None, ge=1, le=256, description="worker processes (capped by the server)")
 
@@ -135,7 +144,7 @@ class JobProgress(BaseModel):
 
 class PoseJobOut(BaseModel):
     id: str
-    state: Literal["queued", "running", "succeeded", "failed"]
+    state: JobState
     drive: str
     path: str = Field(description="the drive's folder relative to the data root")
     request: dict
@@ -154,4 +163,4 @@ class PoseJobsOut(BaseModel):
 
 
 def utc(t: float | None) -> datetime | None:
-    return None if t is None else datetime.fromtimestamp(t, tz=timezone.utc)
+    return None if t is None else datetime.fromtimestamp(t, tz=UTC)

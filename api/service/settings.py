@@ -1,18 +1,22 @@
-"""Service settings: environment variables prefixed ``LIDARTOUCH_``, validated once at start-up.
+"""Service settings: environment variables prefixed ``LIDARTOUCH_`` (or a ``.env`` file), validated once
+at start-up.
 
-Every field ``name`` is read from ``LIDARTOUCH_<NAME>`` (``max_upload_mb`` from ``LIDARTOUCH_MAX_UPLOAD_MB``).
-A wrong value stops the start with one line naming the variable and what is wrong with it
-(:class:`SettingsError`); files and folders are checked to exist.
+Every field ``name`` is read from ``LIDARTOUCH_<NAME>`` (``max_upload_mb`` from ``LIDARTOUCH_MAX_UPLOAD_MB``)
+by pydantic-settings (:class:`EnvSettings`); an empty variable counts as unset. A wrong value stops the
+start with one line naming the variable and what is wrong with it (:class:`SettingsError`); files and
+folders are checked to exist. :class:`Settings` holds the same fields without reading the
+environment, for a service started from code (the demo, the tests).
 """
 
 from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Mapping
 from pathlib import Path
+from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 PREFIX = "LIDARTOUCH_"
 # LIDARTOUCH_ variables that other parts of the project read: not a typo of a service setting.
@@ -45,7 +49,9 @@ class Settings(BaseModel):
     jobs_db: Path | None = Field(None, description="SQLite job store (default: <pose_cache>.jobs.sqlite)")
     max_upload_mb: float = Field(32.0, gt=0, le=4096, description="largest request body, MiB")
     max_image_pixels: int = Field(16_777_216, ge=1, description="largest uploaded image, width x height")
-    api_keys: tuple[str, ...] = Field((), description="comma-separated keys; empty: no authentication")
+    # NoDecode: the variable is a comma-separated list, not JSON.
+    api_keys: Annotated[tuple[str, ...], NoDecode] = Field((), description="comma-separated keys; empty: no "
+                                                                             "authentication")
     compute_threads: int = Field(default_factory=_cpus, ge=1, le=256,
                                  description="requests computed at the same time (SIFT, PnP, the model)")
     job_workers: int = Field(default_factory=_cpus, ge=1, le=256, description="worker processes of a pose job")
@@ -144,19 +150,22 @@ def _one_line(exc: ValidationError) -> str:
     return "; ".join(parts)
 
 
-def load_settings(environ: Mapping[str, str] | None = None) -> Settings:
-    """Settings from ``LIDARTOUCH_*`` variables of ``environ`` (default: the process environment)."""
-    environ = os.environ if environ is None else environ
-    values: dict[str, str] = {}
-    for field in Settings.model_fields:
-        raw = environ.get(env_name(field))
-        if raw is not None and raw.strip() != "":
-            values[field] = raw.strip()
+class EnvSettings(BaseSettings, Settings):
+    """:class:`Settings` read from ``LIDARTOUCH_*`` environment variables and a ``.env`` file in the
+    working folder (the environment wins)."""
+
+    model_config = SettingsConfigDict(env_prefix=PREFIX, env_file=".env", env_ignore_empty=True, extra="ignore",
+                                      frozen=True)
+
+
+def load_settings() -> Settings:
+    """Settings from the ``LIDARTOUCH_*`` variables of the process (and ``.env``); SettingsError in one
+    line for a wrong value. Unknown ``LIDARTOUCH_*`` variables are logged, not fatal (a typo shows)."""
     known = {env_name(f) for f in Settings.model_fields} | _OTHER_KNOWN
-    unknown = sorted(k for k in environ if k.startswith(PREFIX) and k not in known)
+    unknown = sorted(k for k in os.environ if k.startswith(PREFIX) and k not in known)
     if unknown:
         log.warning("ignoring unknown settings %s (known: %s)", ", ".join(unknown), ", ".join(sorted(known)))
     try:
-        return Settings.model_validate(values)
+        return EnvSettings()
     except ValidationError as exc:
         raise SettingsError(_one_line(exc)) from None

@@ -51,6 +51,44 @@ def drive_path(out: str | Path, layout: str = "raw", drive_id: int = 1) -> Path:
     return out / "sequences" / f"{drive_id:02d}"
 
 
+def _check_arguments(frames: int, layout: str, width: int, height: int) -> None:
+    if frames < 1:
+        raise ValueError("frames must be at least 1")
+    if layout not in ("raw", "odometry"):
+        raise ValueError("layout must be 'raw' or 'odometry'")
+    if width < 32 or height < 32:
+        raise ValueError("image size must be at least 32 x 32")
+
+
+def _frame_folders(drive: Path, layout: str) -> dict:
+    """The folders of the per-frame files of a drive in ``layout`` (created), and the frame name digits."""
+    if layout == "raw":
+        paths = {"digits": 10, "image": drive / "image_02" / "data", "scan": drive / "velodyne_points" / "data",
+                 "depth": drive / "proj_depth" / "groundtruth" / "image_02",
+                 "instances": drive / "instances" / "image_02"}
+    else:
+        paths = {"digits": 6, "image": drive / "image_2", "scan": drive / "velodyne",
+                 "depth": drive / "proj_depth" / "groundtruth" / "image_2",
+                 "instances": drive / "instances" / "image_2"}
+    for key in ("image", "scan", "depth", "instances"):
+        paths[key].mkdir(parents=True, exist_ok=True)
+    return paths
+
+
+def _write_outside_drive(out: Path, final: Path, layout: str, rig, T_world_imu: np.ndarray) -> None:
+    """What KITTI keeps beside the drive folder: the raw date folder's calibration, or the odometry
+    ground-truth poses file."""
+    if layout == "raw":
+        cam, velo, imu = rig.raw_calibration_texts()
+        final.parent.mkdir(parents=True, exist_ok=True)
+        for name, text in ((RAW_CAM_TO_CAM, cam), (RAW_VELO_TO_CAM, velo), (RAW_IMU_TO_VELO, imu)):
+            atomic_write_text(final.parent / name, text)
+    else:
+        final.parent.mkdir(parents=True, exist_ok=True)
+        (out / "poses").mkdir(exist_ok=True)
+        atomic_write_text(out / "poses" / f"{final.name}.txt", _cam0_poses_text(rig, T_world_imu))
+
+
 def write_synthetic_drive(out: str | Path, frames: int, seed: int, width: int = 1242, height: int = 375,
                           lead_vehicles: int = 1, layout: str = "raw", drive_id: int = 1, workers: int | None = None,
                           overwrite: bool = False, progress: Callable[[int], None] | None = None) -> Path:
@@ -59,12 +97,7 @@ def write_synthetic_drive(out: str | Path, frames: int, seed: int, width: int = 
     Returns the drive folder. The drive appears whole or not at all: it is written into a staging
     folder beside it and moved into place at the end. Deterministic for a seed and size.
     """
-    if frames < 1:
-        raise ValueError("frames must be at least 1")
-    if layout not in ("raw", "odometry"):
-        raise ValueError("layout must be 'raw' or 'odometry'")
-    if width < 32 or height < 32:
-        raise ValueError("image size must be at least 32 x 32")
+    _check_arguments(frames, layout, width, height)
     out = Path(out)
     final = drive_path(out, layout, drive_id)
     if final.exists() and not overwrite:
@@ -78,20 +111,8 @@ def write_synthetic_drive(out: str | Path, frames: int, seed: int, width: int = 
     out.mkdir(parents=True, exist_ok=True)
     stage = Path(tempfile.mkdtemp(prefix=".synth-", dir=out))
     try:
-        if layout == "raw":
-            drive = stage / "drive"
-            paths = {"digits": 10, "image": drive / "image_02" / "data",
-                     "scan": drive / "velodyne_points" / "data",
-                     "depth": drive / "proj_depth" / "groundtruth" / "image_02",
-                     "instances": drive / "instances" / "image_02"}
-        else:
-            drive = stage / "drive"
-            paths = {"digits": 6, "image": drive / "image_2", "scan": drive / "velodyne",
-                     "depth": drive / "proj_depth" / "groundtruth" / "image_2",
-                     "instances": drive / "instances" / "image_2"}
-        for key in ("image", "scan", "depth", "instances"):
-            paths[key].mkdir(parents=True, exist_ok=True)
-
+        drive = stage / "drive"
+        paths = _frame_folders(drive, layout)
         poses: list[np.ndarray] = []
         tasks = [(f, street, rig, paths) for f in range(frames)]
         for T in run_tasks(_render_and_write, tasks, workers or os.cpu_count() or 1):
@@ -101,17 +122,7 @@ def write_synthetic_drive(out: str | Path, frames: int, seed: int, width: int = 
         T_world_imu = np.stack(poses)
         times = START_TIME_S + np.arange(frames) * FRAME_PERIOD_S
         _write_metadata(drive, layout, rig, traj, T_world_imu, times, seed, frames, lead_vehicles, (width, height))
-        if layout == "raw":
-            cam, velo, imu = rig.raw_calibration_texts()
-            date_dir = final.parent
-            date_dir.mkdir(parents=True, exist_ok=True)
-            for name, text in ((RAW_CAM_TO_CAM, cam), (RAW_VELO_TO_CAM, velo), (RAW_IMU_TO_VELO, imu)):
-                atomic_write_text(date_dir / name, text)
-        else:
-            final.parent.mkdir(parents=True, exist_ok=True)
-            poses_dir = out / "poses"
-            poses_dir.mkdir(exist_ok=True)
-            atomic_write_text(poses_dir / f"{final.name}.txt", _cam0_poses_text(rig, T_world_imu))
+        _write_outside_drive(out, final, layout, rig, T_world_imu)
         if final.exists():
             shutil.rmtree(final)
         os.replace(drive, final)

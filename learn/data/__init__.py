@@ -1,12 +1,14 @@
 """Datasets of LiDARTouch samples: frames, sparse LiDAR depth, poses, augmentation."""
 
 from learn.data.augment import JitterParams, apply_jitter, flip_intrinsics, mirror_pose
-from learn.data.dataset import Augmentation, DatasetConfig, DepthDataset, collate, valid_targets
-from learn.data.resize import resize_image, resize_sparse_depth, scale_intrinsics
+from learn.data.batch import Batch, collate
+from learn.data.dataset import Augmentation, DatasetConfig, DepthDataset, valid_targets
+from learn.data.resize import resize_image, resize_sparse_depth
 from learn.data.splits import SplitSamples, samples_from_split
 
 __all__ = [
     "Augmentation",
+    "Batch",
     "DatasetConfig",
     "DepthDataset",
     "JitterParams",
@@ -18,6 +20,5 @@ __all__ = [
     "resize_image",
     "resize_sparse_depth",
     "samples_from_split",
-    "scale_intrinsics",
     "valid_targets",
 ]

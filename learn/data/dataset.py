@@ -1,30 +1,10 @@
 """A torch Dataset of LiDARTouch training / evaluation samples over one or more drives.
 
-Each sample is a target frame t with its source frames t + o (o in ``source_offsets``), resized to
-the training resolution, the N-beam sparse depth of t computed on the fly, the relative poses from
-a pose cache (or none, for a pose network), the OXTS translation magnitudes (IMU loss) and, in
-evaluation, the ground-truth depth at full resolution.
-
-Sample keys (S = number of sources, (H, W) = training resolution):
-
-=================  ======================  =======================================================
-"image"            (3, H, W) float32       target RGB in [0, 1], the one the losses compare with
-"image_aug"        (3, H, W) float32       target as the network sees it (colour-jittered in training)
-"sources"          (S, 3, H, W) float32    source images, not jittered
-"sources_aug"      (S, 3, H, W) float32    source images with the target's jitter
-"sparse_depth"     (1, H, W) float32       N-beam LiDAR depth, metres (camera z), 0 = no return
-"K"                (3, 3) float32          intrinsics at (H, W), flip included
-"T"                (S, 4, 4) float32       target camera -> source camera, metres; only with a pose
-                                           cache; identity where no usable pose
-"pose_valid"       (S,) bool               a usable pose from the cache (False without a cache);
-                                           the loss should ignore sources where it is False
-"imu_translation"  (S,) float32            |translation| target -> source camera from OXTS, metres
-"imu_valid"        (S,) bool               whether OXTS gave that translation (0 in the value if not)
-"frame"            () int64                target frame index
-"drive"            () int64                index into ``dataset.drives``
-"flipped"          () bool                 whether the sample was mirrored
-"gt_depth"         (1, Hf, Wf) float32     evaluation only: full-resolution ground truth, metres, 0 = none
-=================  ======================  =======================================================
+Each sample (a :class:`learn.data.batch.Batch` without the batch dimension) is a target frame t
+with its source frames t + o (o in ``source_offsets``), resized to the training resolution, the
+N-beam sparse depth of t computed on the fly, the relative poses from a pose source (or none, for
+a pose network), the OXTS translation magnitudes (IMU loss) and, in evaluation, the ground-truth
+depth at full resolution.
 
 Augmentation (training only) is drawn from (seed, epoch, index) alone, so a run is reproducible
 whatever the number of DataLoader workers; call :meth:`DepthDataset.set_epoch` each epoch (with
@@ -45,9 +25,11 @@ from torch.utils.data import Dataset
 
 from geoservice.drive import Drive, open_drive
 from geoservice.errors import DataError
-from geoservice.posecache import METHODS, PoseCache
+from geoservice.posecache import PoseCache
+from geoservice.projection import scale_intrinsics
 from geoservice.se3 import relative
 from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.types import POSE_METHODS, PoseMethod
 from learn.data.augment import (
     Jitter,
     JitterParams,
@@ -56,7 +38,8 @@ from learn.data.augment import (
     mirror_pose,
     sample_jitter,
 )
-from learn.data.resize import resize_image, resize_sparse_depth, scale_intrinsics
+from learn.data.batch import Batch
+from learn.data.resize import resize_image, resize_sparse_depth
 from learn.evaluation.ground_truth import GT_SOURCES, ground_truth_depth
 
 
@@ -70,7 +53,7 @@ class DatasetConfig:
     width: int = 640
     source_offsets: tuple[int, ...] = (-1, 1)
     sparsify: SparsifyParams = field(default_factory=lambda: SparsifyParams(beams=4))
-    pose_method: str = "smoothed"
+    pose_method: PoseMethod = "smoothed"
     flip_prob: float = 0.5
     jitter: JitterParams | None = field(default_factory=JitterParams)
     gt_source: str | None = "auto"
@@ -83,8 +66,8 @@ class DatasetConfig:
             raise ValueError("height and width must be positive")
         if 0 in self.source_offsets:
             raise ValueError("source offsets must be non-zero")
-        if self.pose_method not in METHODS:
-            raise ValueError(f"pose_method must be one of {METHODS}")
+        if self.pose_method not in POSE_METHODS:
+            raise ValueError(f"pose_method must be one of {POSE_METHODS}")
         if self.gt_source is not None and self.gt_source not in GT_SOURCES:
             raise ValueError(f"gt_source must be one of {GT_SOURCES} or None")
 
@@ -164,17 +147,6 @@ class DepthDataset(Dataset):
         self.__dict__.update(state)
         self._reset_caches()
 
-    @classmethod
-    def from_split(cls, split_path: str | Path, kitti_root: str | Path, config: DatasetConfig | None = None,
-                   pose_cache: str | Path | PoseCache | None = None, train: bool = True) -> DepthDataset:
-        """Dataset of the frames of an Eigen-format split file found under a KITTI raw root; frames
-        and drives not on disk are left out (see :func:`learn.data.splits.samples_from_split`)."""
-        from learn.data.splits import samples_from_split
-
-        config = config or DatasetConfig()
-        found = samples_from_split(split_path, kitti_root, config.source_offsets)
-        return cls(found.drives, config, found.samples, pose_cache, train)
-
     def __len__(self) -> int:
         return len(self.samples)
 
@@ -206,10 +178,7 @@ class DepthDataset(Dataset):
 
     def _oxts_camera_poses(self, di: int) -> dict[int, np.ndarray] | None:
         if di not in self._camera_poses:
-            drive = self.drives[di]
-            ox = drive.oxts()
-            T_cam_imu = drive.calibration.T_cam_imu
-            self._camera_poses[di] = None if ox is None or T_cam_imu is None else ox.camera_poses(T_cam_imu)
+            self._camera_poses[di] = self.drives[di].oxts_camera_poses()
         return self._camera_poses[di]
 
     def _motion_poses(self, di: int) -> dict[int, np.ndarray] | None:
@@ -248,7 +217,7 @@ class DepthDataset(Dataset):
         return out, ok
 
     # --- samples -----------------------------------------------------------------------------------
-    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+    def __getitem__(self, index: int) -> Batch:
         di, t = self.samples[index]
         drive = self.drives[di]
         cfg = self.config
@@ -263,7 +232,7 @@ class DepthDataset(Dataset):
         K = scale_intrinsics(calib.K, (w0, h0), size)
         images = _to_tensor([im for im, _ in resized])
         sd, _ = frame_sparse_depth(drive, t, cfg.sparsify, self._motion_poses(di))
-        depth = resize_sparse_depth(sd, calib.K, K, size)
+        depth = resize_sparse_depth(sd, (w0, h0), size)
         T, pose_ok = self.poses(di, t)
         imu, imu_ok = self.imu_translations(di, t)
 
@@ -274,28 +243,21 @@ class DepthDataset(Dataset):
             T = mirror_pose(T)
         images_aug = images if aug.jitter is None else apply_jitter(images, aug.jitter)
 
-        sample = {
-            "image": images[0],
-            "image_aug": images_aug[0],
-            "sources": images[1:],
-            "sources_aug": images_aug[1:],
-            "sparse_depth": torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32))[None],
-            "K": torch.from_numpy(K.astype(np.float32)),
-            "pose_valid": torch.from_numpy(pose_ok),
-            "imu_translation": torch.from_numpy(imu.astype(np.float32)),
-            "imu_valid": torch.from_numpy(imu_ok),
-            "frame": torch.tensor(t, dtype=torch.int64),
-            "drive": torch.tensor(di, dtype=torch.int64),
-            "flipped": torch.tensor(aug.flip),
-        }
+        sample = Batch(
+            image=images[0], image_aug=images_aug[0], sources=images[1:], sources_aug=images_aug[1:],
+            sparse_depth=torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32))[None],
+            K=torch.from_numpy(K.astype(np.float32)), pose_valid=torch.from_numpy(pose_ok),
+            imu_translation=torch.from_numpy(imu.astype(np.float32)), imu_valid=torch.from_numpy(imu_ok),
+            frame=torch.tensor(t, dtype=torch.int64), drive=torch.tensor(di, dtype=torch.int64),
+            flipped=torch.tensor(aug.flip))
         if self.pose_cache_path is not None or self.pose_source is not None:
-            sample["T"] = torch.from_numpy(T.astype(np.float32))
+            sample.T = torch.from_numpy(T.astype(np.float32))
         if self.train and cfg.train_gt:
             gt = self._ground_truth(drive, t, (h0, w0))
             gt = cv2.resize(gt, size, interpolation=cv2.INTER_NEAREST)  # nearest: no invented depths
-            sample["gt_train"] = torch.from_numpy(np.ascontiguousarray(gt[:, ::-1] if aug.flip else gt))[None]
+            sample.gt_train = torch.from_numpy(np.ascontiguousarray(gt[:, ::-1] if aug.flip else gt))[None]
         if not self.train and cfg.gt_source is not None:
-            sample["gt_depth"] = torch.from_numpy(self._ground_truth(drive, t, (h0, w0)))[None]
+            sample.gt_depth = torch.from_numpy(self._ground_truth(drive, t, (h0, w0)))[None]
         return sample
 
     def _resized_image(self, di: int, frame: int) -> tuple[np.ndarray, tuple[int, int]]:
@@ -318,16 +280,3 @@ class DepthDataset(Dataset):
         except DataError:
             return np.zeros(shape, dtype=np.float32)
         return np.ascontiguousarray(gt, dtype=np.float32)
-
-
-def collate(batch: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor | list[torch.Tensor]]:
-    """Stack samples into a batch; a key whose tensors differ in shape (full-resolution "gt_depth"
-    of drives with different image sizes) becomes a list."""
-    keys = batch[0].keys()
-    if any(b.keys() != keys for b in batch):
-        raise ValueError("samples of one batch hold different keys")
-    out: dict[str, torch.Tensor | list[torch.Tensor]] = {}
-    for k in keys:
-        vals = [b[k] for b in batch]
-        out[k] = torch.stack(vals) if all(v.shape == vals[0].shape for v in vals) else vals
-    return out

@@ -12,14 +12,17 @@ With ``space="inverse_depth"`` the LiDAR residual is |1/D - 1/H| (official code)
 
 from __future__ import annotations
 
+from typing import get_args
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from learn.config import LidarMode, LidarSpace
 from learn.networks.depth_net import sparse_to_inverse_depth
 
-SPACES = ("depth", "inverse_depth")
-MODES = ("naive", "masked", "hinted")
+SPACES: tuple[str, ...] = get_args(LidarSpace)
+MODES: tuple[str, ...] = get_args(LidarMode)
 
 
 def masked_mean(values: Tensor, mask: Tensor) -> Tensor:

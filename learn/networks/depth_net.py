@@ -8,9 +8,12 @@ Contract shared by both: ``forward(image, sparse_depth) -> [disp_0 .. disp_3]``,
 
 from __future__ import annotations
 
+from typing import get_args
+
 import torch
 from torch import Tensor, nn
 
+from learn.config import Arch
 from learn.networks.depth_decoder import DepthDecoder
 from learn.networks.resnet import ResNetEncoder
 
@@ -20,7 +23,9 @@ IMAGE_STD = 0.225
 SIZE_MULTIPLE = 32
 # The stride-32 map must be at least 2 x 2 for the decoder's reflection padding.
 MIN_SIZE = 64
-ARCHS = ("monodepth2", "monodepth2l")
+ARCHS: tuple[str, ...] = get_args(Arch)
+# The networks whose forward needs the sparse depth.
+LIDAR_ARCHS = ("monodepth2l",)
 
 
 def disp_to_depth(disp: Tensor, min_depth: float, max_depth: float) -> Tensor:

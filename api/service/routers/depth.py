@@ -11,17 +11,11 @@ from fastapi.responses import JSONResponse, Response
 from api.service import inputs, render, uploads
 from api.service.fields import Beams, beams_or_all, geometry_fields
 from api.service.inputs import GeometryUploads
-from api.service.schemas import DepthStats, ErrorOut, ModelOut, ModelsOut
+from api.service.schemas import NO_MODEL_ERROR, UPLOAD_ERRORS, DepthStats, ModelOut, ModelsOut
 from api.service.state import ServiceState, State, add_queue_time
 from api.service.uploads import require_multipart
 
 router = APIRouter(prefix="/v1", tags=["depth"])
-
-_ERRORS = {413: {"model": ErrorOut, "description": "request too large"},
-           415: {"model": ErrorOut, "description": "not multipart, or a part of the wrong type"},
-           422: {"model": ErrorOut, "description": "a field that cannot be used (undecodable, wrong calibration)"},
-           503: {"model": ErrorOut, "description": "this server has no depth model"}}
-
 
 @router.get("/models", response_model=ModelsOut, summary="the depth model this server answers with")
 def models(state: State) -> ModelsOut:
@@ -47,7 +41,7 @@ def _predict(state: ServiceState, image_bytes: bytes, geo: GeometryUploads, beam
     model = state.model
     if model.needs_lidar and lidar.sparse is None:
         raise HTTPException(422, "this model needs LiDAR: send scan with calib, or sparse_depth")
-    depth, model_s, waited_s = model.predict(rgb, lidar.sparse, lidar.K)
+    depth, model_s, waited_s = model.predict(rgb, lidar.sparse)
     if preview:
         return _Answer(render.preview_png(depth, model.info.get("max_depth")), "image/png", model_s, waited_s)
     if fmt == "npy":
@@ -65,7 +59,7 @@ def _predict(state: ServiceState, image_bytes: bytes, geo: GeometryUploads, beam
                                              "(format=npy), statistics (format=json) or a colour preview "
                                              "(preview=true)",
                               "model": DepthStats, "content": {"image/png": {}, render.NPY_MEDIA_TYPE: {}}},
-                        **_ERRORS})
+                        **UPLOAD_ERRORS, **NO_MODEL_ERROR})
 async def depth(request: Request, state: State,
                 image: Annotated[UploadFile, File(description="the rectified colour image, PNG or JPEG")],
                 geo: Annotated[GeometryUploads, Depends(geometry_fields)],

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import time
-from importlib.metadata import PackageNotFoundError, version
 
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse, Response
@@ -11,20 +10,14 @@ from prometheus_client import CONTENT_TYPE_LATEST
 
 from api.service.schemas import HealthOut, ReadyOut
 from api.service.state import State
+from api.version import package_version
 
 router = APIRouter(tags=["health"])
 
 
-def _version() -> str:
-    try:
-        return version("lidartouch")
-    except PackageNotFoundError:
-        return "unknown"
-
-
 @router.get("/healthz", response_model=HealthOut, summary="liveness: the process answers")
 def healthz(state: State) -> HealthOut:
-    return HealthOut(status="ok", version=_version(), uptime_s=round(time.time() - state.started, 3))
+    return HealthOut(status="ok", version=package_version(), uptime_s=round(time.time() - state.started, 3))
 
 
 @router.get("/readyz", response_model=ReadyOut, responses={503: {"model": ReadyOut, "description": "not ready"}},

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Query, Response
@@ -12,6 +11,7 @@ from api.service.pose_lookup import resolve_under_root
 from api.service.schemas import ErrorOut, JobProgress, PoseJobOut, PoseJobRequest, PoseJobsOut, utc
 from api.service.state import ServiceState, State
 from geoservice.posebuild import plan_drive
+from geoservice.posecache import settings_difference
 
 router = APIRouter(prefix="/v1/pose-jobs", tags=["pose jobs"])
 
@@ -35,22 +35,14 @@ def _enabled(state: ServiceState) -> None:
                                  "LIDARTOUCH_POSE_CACHE")
 
 
-def _conflict(recorded: dict | None, wanted: dict) -> str | None:
-    """Why the pose cache cannot take a build with ``wanted`` parameters (None: it can)."""
-    if recorded is None or json.dumps(recorded, sort_keys=True) == json.dumps(wanted, sort_keys=True):
-        return None
-    diff = sorted(k for k in set(recorded) | set(wanted) if recorded.get(k) != wanted.get(k))
-    return ("the pose cache was built with other settings (" + ", ".join(
-        f"{k}: {recorded.get(k)} there, {wanted.get(k)} asked" for k in diff[:4]) + ")")
-
-
 def _submit(state: ServiceState, req: PoseJobRequest) -> Job:
     drive, rel = resolve_under_root(state.settings.data_root, req.drive)
     request = req.model_dump()
     params = job_params(request)
-    problem = _conflict(state.poses.params(), params.to_dict())
-    if problem:
-        raise HTTPException(409, problem)
+    recorded = state.poses.params()
+    difference = None if recorded is None else settings_difference(recorded, params.to_dict())
+    if difference:
+        raise HTTPException(409, f"the pose cache was built with other settings ({difference})")
     plan = plan_drive(drive, params)
     if not plan.requested:
         raise HTTPException(422, f"{drive.name} has no frame whose sources {list(req.offsets)} all exist")

@@ -4,20 +4,19 @@ from __future__ import annotations
 
 import time
 from dataclasses import replace
-from typing import Annotated, Literal
+from typing import Annotated
 
 from fastapi import APIRouter, Depends, File, HTTPException, Query, Request, UploadFile
 
 from api.service import inputs, uploads
 from api.service.fields import Beams, beams_or_all, geometry_fields
 from api.service.inputs import GeometryUploads
-from api.service.routers.depth import _ERRORS
-from api.service.schemas import CachedPoseOut, ErrorOut, PoseOut
+from api.service.schemas import UPLOAD_ERRORS, CachedPoseOut, ErrorOut, PoseOut
 from api.service.state import ServiceState, State
 from api.service.uploads import require_multipart
 from geoservice.errors import DataError
 from geoservice.posebuild import PoseBuildParams, estimate_pose
-from geoservice.types import RelativePose
+from geoservice.types import PoseMethod, RelativePose
 
 router = APIRouter(prefix="/v1", tags=["poses"])
 
@@ -45,7 +44,7 @@ def _pose(state: ServiceState, target: bytes, source: bytes, geo: GeometryUpload
              summary="metric pose (target camera -> source camera) of an image pair, from the target's LiDAR",
              description="SIFT on both grey images, matches, 3D points from the target's N-beam LiDAR, RANSAC PnP: "
                          "the raw pose of a pair exactly as `lidartouch poses build` computes it (method pnp).",
-             responses={k: v for k, v in _ERRORS.items() if k != 503})
+             responses=UPLOAD_ERRORS)
 async def pose(request: Request, state: State, image_target: ImageFile, image_source: ImageFile,
                geo: Annotated[GeometryUploads, Depends(geometry_fields)],
                beams: Beams = DEFAULT_BEAMS) -> PoseOut:
@@ -72,8 +71,7 @@ async def get_pose(request: Request, state: State,
                                                            "or its path relative to the data root")],
                    target: Annotated[int, Query(ge=0, le=10_000_000)],
                    source: Annotated[int, Query(ge=0, le=10_000_000)],
-                   method: Annotated[Literal["pnp", "filtered", "smoothed"],
-                                     Query(description="which pose of the cache")] = "smoothed",
+                   method: Annotated[PoseMethod, Query(description="which pose of the cache")] = "smoothed",
                    compute: Annotated[bool, Query(description="compute the raw PnP pose on a cache miss")] = True,
                    ) -> CachedPoseOut:
     if target == source:

@@ -11,8 +11,7 @@ from fastapi.responses import JSONResponse, Response
 
 from api.service import inputs, render, uploads
 from api.service.fields import Beams, beams_or_all
-from api.service.routers.depth import _ERRORS
-from api.service.schemas import LidarCounts, SparseDepthOut
+from api.service.schemas import UPLOAD_ERRORS, LidarCounts, SparseDepthOut
 from api.service.state import ServiceState, State
 from api.service.uploads import require_multipart
 from geoservice.errors import DataError
@@ -44,7 +43,7 @@ def _sparse(state: ServiceState, scan: bytes, calib: bytes, calib_velo: bytes | 
              responses={200: {"description": "KITTI depth PNG with the counts in X-Lidartouch-* headers, or "
                                              "the counts as JSON (format=json; png=true adds the PNG in base64)",
                               "model": SparseDepthOut, "content": {"image/png": {}}},
-                        **{k: v for k, v in _ERRORS.items() if k != 503}})
+                        **UPLOAD_ERRORS})
 async def sparse_depth(request: Request, state: State,
                        scan: Annotated[UploadFile, File(description="KITTI velodyne .bin")],
                        calib: Annotated[UploadFile, File(description="KITTI raw calib_cam_to_cam.txt (with "

@@ -1,0 +1,182 @@
+"""The shape of the code: layers that import downwards only, no import cycles, no private names used
+across modules, a complexity bound, JSON written only through the strict writer, no torch where no
+network runs."""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+PACKAGES = ("geoservice", "learn", "api")
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(REPO).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def _sources(*folders: str) -> dict[str, tuple[Path, ast.Module]]:
+    out = {}
+    for folder in folders:
+        for path in sorted((REPO / folder).rglob("*.py")):
+            out[_module_name(path)] = (path, ast.parse(path.read_text(), str(path)))
+    return out
+
+
+def _imports(name: str, tree: ast.Module) -> list[tuple[str, list[str], int]]:
+    """(imported module, imported names, line) of every import statement, at any depth (the project
+    imports absolutely; a relative import is reported with a leading dot)."""
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found += [(a.name, [], node.lineno) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            found.append(("." * node.level + (node.module or ""), [a.name for a in node.names], node.lineno))
+    return found
+
+
+SOURCES = _sources(*PACKAGES)
+
+
+def _project_target(module: str, names: list[str]) -> list[str]:
+    """The project modules an import statement loads: ``from a.b import c`` loads a.b.c when it is a module."""
+    targets = [module] if module in SOURCES else []
+    targets += [f"{module}.{n}" for n in names if f"{module}.{n}" in SOURCES]
+    return targets
+
+
+def test_imports_are_absolute() -> None:
+    relative = [f"{SOURCES[n][0].relative_to(REPO)}:{line}" for n, (_, tree) in SOURCES.items()
+                for module, _, line in _imports(n, tree) if module.startswith(".")]
+    assert not relative, relative
+
+
+def test_no_import_cycles() -> None:
+    graph = {name: set() for name in SOURCES}
+    for name, (_, tree) in SOURCES.items():
+        for module, names, _ in _imports(name, tree):
+            graph[name] |= {t for t in _project_target(module, names) if t != name}
+    # a package's __init__ that re-exports its modules is not a cycle with them
+    for name in graph:
+        graph[name] = {t for t in graph[name] if not name.startswith(t + ".")}
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(n: str) -> None:
+        state[n] = 1
+        stack.append(n)
+        for m in sorted(graph[n]):
+            if state.get(m) == 1:
+                cycle = [*stack[stack.index(m):], m]
+                pytest.fail("import cycle: " + " -> ".join(cycle))
+            if m not in state:
+                visit(m)
+        stack.pop()
+        state[n] = 2
+
+    for n in sorted(graph):
+        if n not in state:
+            visit(n)
+
+
+@pytest.mark.parametrize(("package", "forbidden"), [
+    ("geoservice", ("torch", "learn", "api", "fastapi", "starlette", "uvicorn")),
+    ("learn", ("api", "fastapi", "starlette", "uvicorn")),
+])
+def test_layers_import_downwards_only(package: str, forbidden: tuple[str, ...]) -> None:
+    bad = [f"{SOURCES[name][0].relative_to(REPO)}:{line} imports {module}"
+           for name, (_, tree) in SOURCES.items() if name.split(".")[0] == package
+           for module, _, line in _imports(name, tree) if module.split(".")[0] in forbidden]
+    assert not bad, "\n".join(bad)
+
+
+def test_no_private_name_is_used_across_modules() -> None:
+    everything = {**SOURCES, **_sources("bench", "tests")}
+    bad = []
+    for name, (path, tree) in everything.items():
+        aliases = {}
+        for module, names, line in _imports(name, tree):
+            project = module.split(".")[0] in PACKAGES
+            for n in names:
+                if project and n.startswith("_") and not n.startswith("__"):
+                    bad.append(f"{path.relative_to(REPO)}:{line} imports {module}.{n}")
+                if f"{module}.{n}" in SOURCES:
+                    aliases[n] = f"{module}.{n}"
+        for node in ast.walk(tree):
+            if not (isinstance(node, ast.Attribute) and node.attr.startswith("_") and not node.attr.startswith("__")):
+                continue
+            owner = node.value.id if isinstance(node.value, ast.Name) else None
+            if owner in aliases:
+                bad.append(f"{path.relative_to(REPO)}:{node.lineno} uses {aliases[owner]}.{node.attr}")
+            elif owner not in ("self", "cls"):  # another object's private state (or a library's)
+                bad.append(f"{path.relative_to(REPO)}:{node.lineno} uses {ast.unparse(node)}")
+    assert not bad, "\n".join(bad)
+
+
+def test_json_is_written_only_by_the_strict_writer() -> None:
+    """``json.dump(s)`` writes NaN and Infinity, which is not JSON: every writer goes through
+    geoservice.jsonio, which writes null instead."""
+    bad = []
+    for name, (path, tree) in SOURCES.items():
+        if name == "geoservice.jsonio":
+            continue
+        for node in ast.walk(tree):
+            if (isinstance(node, ast.Attribute) and node.attr in ("dump", "dumps") and isinstance(node.value, ast.Name)
+                    and node.value.id == "json"):
+                bad.append(f"{path.relative_to(REPO)}:{node.lineno}")
+    assert not bad, "json.dump(s) outside geoservice/jsonio.py: " + ", ".join(bad)
+
+
+def test_ruff_is_clean_with_a_complexity_bound() -> None:
+    r = subprocess.run([sys.executable, "-m", "ruff", "check", "--no-cache", "--select", "C901", "--config",
+                        "lint.mccabe.max-complexity = 10", *PACKAGES], cwd=REPO, capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    r = subprocess.run([sys.executable, "-m", "ruff", "check", "--no-cache", "."], cwd=REPO, capture_output=True,
+                       text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+_NO_TORCH = """
+import sys
+from api.cli.main import main
+try:
+    code = main(sys.argv[1:])
+except SystemExit as exc:
+    code = exc.code
+heavy = sorted(m for m in ("torch", "learn", "fastapi", "uvicorn", "matplotlib") if m in sys.modules)
+print("IMPORTED", ",".join(heavy))
+sys.exit(code)
+"""
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["sparsify", "--help"], ["info", "--help"], ["poses", "build", "--help"],
+                                  ["synth", "--help"]], ids=" ".join)
+def test_geometry_commands_do_not_import_torch(argv: list[str]) -> None:
+    r = subprocess.run([sys.executable, "-c", _NO_TORCH, *argv], capture_output=True, text=True, cwd=REPO,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().splitlines()[-1] == "IMPORTED", r.stdout[-300:]
+
+
+def test_a_pose_build_does_not_import_torch(synth_root: Path, tmp_path: Path) -> None:
+    r = subprocess.run([sys.executable, "-c", _NO_TORCH, "poses", "build", "--drive", str(synth_root), "--cache",
+                        str(tmp_path / "c.sqlite"), "--offsets", "-1,1", "--workers", "1", "-q"],
+                       capture_output=True, text=True, cwd=REPO, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().splitlines()[-1] == "IMPORTED"
+    assert "pairs" in r.stdout  # the build's table: it ran
+
+
+def test_a_sparsify_run_does_not_import_torch(synth_root: Path, tmp_path: Path) -> None:
+    r = subprocess.run([sys.executable, "-c", _NO_TORCH, "sparsify", "--drive", str(synth_root), "--out",
+                        str(tmp_path / "s"), "-q"], capture_output=True, text=True, cwd=REPO, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().splitlines()[-1] == "IMPORTED"
+    assert len(list((tmp_path / "s").glob("*.png"))) == 6
