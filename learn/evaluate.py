@@ -40,8 +40,7 @@ def predict_frame(predictor: DepthPredictor, drive: Drive, frame: int) -> np.nda
     """(H, W) float32 metres of one frame of a drive, with its LiDAR when the model needs it."""
     sparse = None
     if predictor.needs_lidar:
-        sd, _ = frame_sparse_depth(drive, frame, SparsifyParams(beams=predictor.spec.beams))
-        sparse = sd.depth
+        sparse, _ = frame_sparse_depth(drive, frame, SparsifyParams(beams=predictor.spec.beams))
     return predictor.predict(drive.image(frame), sparse)
 
 

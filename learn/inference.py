@@ -52,30 +52,38 @@ class DepthPredictor:
     def info(self) -> dict:
         return {**self.spec.as_dict(), "step": self.step, "checkpoint": self.source}
 
-    def _lidar_input(self, sparse: SparseDepth | np.ndarray, size: tuple[int, int]) -> torch.Tensor:
-        """(1, 1, H, W) sparse depth at the network resolution from returns in an image of ``size``."""
-        if isinstance(sparse, np.ndarray):
-            if sparse.shape != (size[1], size[0]):
-                raise ValueError(f"sparse depth is {sparse.shape[1]}x{sparse.shape[0]}, the image {size[0]}x{size[1]}")
-            sparse = sparse_map_to_points(sparse)
-        small = resize_sparse_depth(sparse, size, (self.spec.width, self.spec.height))
-        return torch.from_numpy(small)[None, None].float()
-
-    def predict(self, image: np.ndarray, sparse: SparseDepth | np.ndarray | None = None) -> np.ndarray:
-        """(H, W) float32 metres for an (H, W, 3) uint8 RGB image.
+    def inputs(self, image: np.ndarray, sparse: SparseDepth | np.ndarray | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The network's inputs for an (H, W, 3) uint8 RGB image: (1, 3, h, w) float in [0, 1] and
+        (1, 1, h, w) sparse depth in metres (None for a camera-only network) at the training resolution,
+        made as the training samples are (:class:`learn.data.dataset.DepthDataset`).
 
         ``sparse``: the LiDAR of the image, required by LiDAR models: a :class:`SparseDepth` projected
-        into it (its returns keep their sub-pixel positions, as in training), or an (H, W) depth map in
-        metres, 0 = no return (a KITTI depth PNG: its returns sit at pixel centres).
+        into it (its returns keep their sub-pixel positions, exactly as in training), or an (H, W) depth
+        map in metres, 0 = no return (a KITTI depth PNG, whose returns sit at pixel centres).
         """
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise ValueError(f"image must be (H, W, 3) uint8 RGB, got {image.shape} {image.dtype}")
         h0, w0 = image.shape[:2]
-        if self.needs_lidar and sparse is None:
+        size = (self.spec.width, self.spec.height)
+        x = torch.from_numpy(resize_image(image, size)).permute(2, 0, 1)[None].float().div_(255.0)
+        if not self.needs_lidar:
+            return x, None
+        if sparse is None:
             raise ValueError(f"this {self.spec.arch} checkpoint needs the LiDAR (a scan or a sparse depth map)")
-        x = torch.from_numpy(resize_image(image, (self.spec.width, self.spec.height))).permute(2, 0, 1)
-        x = x[None].float().div_(255.0)
-        lidar = self._lidar_input(sparse, (w0, h0)) if self.needs_lidar else None
+        if isinstance(sparse, np.ndarray):
+            if sparse.shape != (h0, w0):
+                raise ValueError(f"sparse depth is {sparse.shape[1]}x{sparse.shape[0]}, the image {w0}x{h0}")
+            sparse = sparse_map_to_points(sparse)
+        elif sparse.depth.shape != (h0, w0):
+            raise ValueError(f"the LiDAR was projected into a {sparse.depth.shape[1]}x{sparse.depth.shape[0]} "
+                             f"image, the image is {w0}x{h0}")
+        return x, torch.from_numpy(resize_sparse_depth(sparse, (w0, h0), size))[None, None].float()
+
+    def predict(self, image: np.ndarray, sparse: SparseDepth | np.ndarray | None = None) -> np.ndarray:
+        """(H, W) float32 metres for an (H, W, 3) uint8 RGB image and its LiDAR (see :meth:`inputs`)."""
+        h0, w0 = image.shape[:2]
+        x, lidar = self.inputs(image, sparse)
         with self._lock, torch.inference_mode():
             disp = self.model(x.to(self.device), None if lidar is None else lidar.to(self.device))[0]
             disp = F.interpolate(disp, size=(h0, w0), mode="bilinear", align_corners=False)

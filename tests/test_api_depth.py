@@ -38,7 +38,8 @@ def lidar(real_drive) -> np.ndarray:
 def test_the_service_answers_what_the_predictor_computes(client, frame, lidar, real_drive, trained_checkpoint) -> None:
     from learn.inference import DepthPredictor
 
-    want = DepthPredictor.load(trained_checkpoint).predict(real_drive.image(10), lidar)
+    scan_lidar = frame_sparse_depth(real_drive, 10, SparsifyParams(beams=4))[0]   # the returns, sub-pixel
+    want = DepthPredictor.load(trained_checkpoint).predict(real_drive.image(10), scan_lidar)
     got = decode_depth_png(client.post("/v1/depth", files=frame).content)
     assert np.abs(got - np.clip(want, 0, 65535 / 256)).max() <= 0.5 / 256 + 1e-5
 

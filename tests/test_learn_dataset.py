@@ -19,6 +19,7 @@ from geoservice.se3 import make_T, relative, rot_y, transform_points
 from geoservice.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.synth.writer import write_synthetic_drive
 from geoservice.types import PoseStatus, RelativePose
+from learn.checkpoint import Checkpoint, ModelSpec
 from learn.data import (
     Batch,
     DatasetConfig,
@@ -29,6 +30,7 @@ from learn.data import (
     samples_from_split,
 )
 from learn.data.augment import MIRROR, Jitter, hsv_to_rgb, rgb_to_hsv
+from learn.inference import DepthPredictor
 
 SIZE = (160, 48)  # training (width, height): half of the synthetic drive
 CFG = DatasetConfig(height=SIZE[1], width=SIZE[0])
@@ -244,3 +246,20 @@ def test_real_drive_sample_and_split(data_root, real_drive):
     np.testing.assert_allclose(s.K.numpy(), K_new, rtol=1e-6)
     check_sparse_resize(sd, c.K, K_new, (640, 192), s.sparse_depth[0].numpy())
     assert s.sources.shape == (0, 3, 192, 640) and s.imu_translation.shape == (0,)
+
+
+def test_inference_feeds_the_network_what_training_fed_it(drive):
+    """predict (and so evaluate, predict --scan and the service) moves a scan's returns to the network
+    resolution from their sub-pixel positions, as the training samples do; a depth map (an uploaded
+    KITTI PNG) only has pixel centres, which land elsewhere."""
+    # 320x96 -> 192x64: not a whole ratio, where pixel centres and sub-pixel positions part
+    spec = ModelSpec(arch="monodepth2l", num_layers=18, min_depth=0.1, max_depth=100.0, height=64, width=192, beams=4)
+    predictor = DepthPredictor(Checkpoint(spec, {}, spec.build().state_dict()))
+    sample = DepthDataset([drive], DatasetConfig(height=64, width=192), train=False)[0]
+    sd, _ = frame_sparse_depth(drive, int(sample.frame), SparsifyParams(beams=4))
+    image, lidar = predictor.inputs(drive.image(int(sample.frame)), sd)
+    assert torch.equal(image[0], sample.image)
+    assert torch.equal(lidar[0], sample.sparse_depth) and (lidar > 0).sum() > 100
+    _, from_map = predictor.inputs(drive.image(int(sample.frame)), sd.depth)
+    assert not torch.equal(from_map[0], sample.sparse_depth)
+    assert predictor.predict(drive.image(int(sample.frame)), sd).shape == (96, 320)

@@ -45,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
             raise CommandError(f"the image is {w}x{h} but the calibration is for {calib.image_size[0]}x"
                                f"{calib.image_size[1]}")
         scan = load_scan(args.scan)
-        sparse = scan_sparse_depth(scan, calib, (w, h), predictor.spec.beams)[0].depth
+        sparse = scan_sparse_depth(scan, calib, (w, h), predictor.spec.beams)[0]
     elif predictor.needs_lidar:
         raise CommandError(f"this {predictor.spec.arch} checkpoint needs the LiDAR: give --scan and --calib")
     try:

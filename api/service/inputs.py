@@ -116,11 +116,17 @@ class GeometryUploads:
 
 @dataclass(frozen=True)
 class LidarInput:
-    """What a request's LiDAR fields give for an image: sparse depth at its size, K, and the counts."""
+    """What a request's LiDAR fields give for an image: its sparse depth (a projected scan keeps its
+    returns' sub-pixel positions; an uploaded KITTI depth PNG is a map), K, and the scan's counts."""
 
-    sparse: np.ndarray | None
+    sparse: SparseDepth | np.ndarray | None
     K: np.ndarray | None
     counts: dict | None
+
+    @property
+    def depth_map(self) -> np.ndarray | None:
+        """(H, W) float32 metres at the image's size, 0 = no return."""
+        return self.sparse.depth if isinstance(self.sparse, SparseDepth) else self.sparse
 
 
 def field_problem(scan: bool, calib: bool, calib_velo: bool, sparse: bool, intrinsics: int) -> str | None:
@@ -149,7 +155,7 @@ def lidar_input(u: GeometryUploads, size: tuple[int, int], beams: int | None, ma
     K = calib.K if calib is not None else (None if u.intrinsics is None else intrinsics(*u.intrinsics))
     if u.scan is not None:
         ld = lidar_depth(scan(u.scan), calib, beams, size)
-        return LidarInput(ld.depth.depth, K, ld.counts)
+        return LidarInput(ld.depth, K, ld.counts)
     if u.sparse_depth is not None:
         sd = depth_png(u.sparse_depth, "sparse_depth", max_pixels)
         if sd.shape != (size[1], size[0]):

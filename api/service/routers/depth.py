@@ -47,7 +47,7 @@ def _predict(state: ServiceState, image_bytes: bytes, geo: GeometryUploads, beam
     if fmt == "npy":
         return _Answer(render.npy(depth), render.NPY_MEDIA_TYPE, model_s, waited_s)
     if fmt == "json":
-        stats = render.depth_stats(depth, lidar.sparse)
+        stats = render.depth_stats(depth, lidar.depth_map)
         return _Answer(DepthStats(**stats, model_ms=round(model_s * 1000, 3), model=model.info).model_dump(),
                        "application/json", model_s, waited_s)
     return _Answer(render.depth_png(depth), "image/png", model_s, waited_s)

@@ -36,7 +36,7 @@ def _pose(state: ServiceState, target: bytes, source: bytes, geo: GeometryUpload
     h, w = grey_t.shape
     lidar = inputs.lidar_input(geo, (w, h), beams, limit)
     t0 = time.perf_counter()
-    pose = estimate_pose(grey_t, grey_s, lidar.sparse, lidar.K, replace(PoseBuildParams(), beams=beams))
+    pose = estimate_pose(grey_t, grey_s, lidar.depth_map, lidar.K, replace(PoseBuildParams(), beams=beams))
     return pose, time.perf_counter() - t0
 
 
