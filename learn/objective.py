@@ -75,6 +75,12 @@ def unless_posed(error: Tensor, valid: Tensor) -> Tensor:
     return torch.where(valid.view(-1, 1, 1, 1), error, torch.full_like(error, NO_SOURCE))
 
 
+def uses_photometric(cfg: LossConfig, poses: PoseInputs) -> bool:
+    """Whether the photometric error enters the loss: asked for, poses to warp with, not the
+    ground-truth-supervised upper bound."""
+    return cfg.photometric and poses.T is not None and not cfg.supervised_gt
+
+
 def warped_errors(depth: Tensor, batch: Batch, poses: PoseInputs, alpha: float) -> Tensor:
     """(B, S, H, W) photometric error of every source warped into the target with ``depth``."""
     errors = []
@@ -98,14 +104,10 @@ class ScaleInputs:
     disp: Tensor                   # (B, 1, H / 2^s, W / 2^s) sigmoid disparity of this scale
     depth: Tensor                  # (B, 1, H, W) metres, upsampled
 
-    @property
-    def uses_photometric(self) -> bool:
-        return self.cfg.photometric and self.poses.T is not None and not self.cfg.supervised_gt
-
     @cached_property
     def photo(self) -> PhotoMap:
         """The photometric error map of this scale (all zero, no pixel, without a photometric term)."""
-        if not self.uses_photometric:
+        if not uses_photometric(self.cfg, self.poses):
             return PhotoMap(torch.zeros_like(self.depth), torch.zeros_like(self.depth, dtype=torch.bool))
         error = warped_errors(self.depth, self.batch, self.poses, self.cfg.ssim_alpha).min(dim=1, keepdim=True).values
         mask = error < NO_SOURCE
@@ -192,7 +194,7 @@ class Objective:
         supervision = (dilate_sparse(sparse, cfg.lidar_dilation, cfg.lidar_dilation_iterations)
                        if cfg.lidar_dilation > 0 else sparse)
         identity = None
-        if cfg.photometric and poses.T is not None and not cfg.supervised_gt and cfg.automask:
+        if cfg.automask and uses_photometric(cfg, poses):
             errors = [photometric_error(batch.sources[:, j], batch.image, cfg.ssim_alpha)
                       for j in range(poses.T.shape[1])]
             identity = min_over_sources([unless_posed(e, poses.valid[:, j]) for j, e in enumerate(errors)])

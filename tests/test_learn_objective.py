@@ -9,7 +9,16 @@ import torch
 from learn.config import LossConfig
 from learn.data.batch import Batch
 from learn.networks.depth_net import disp_to_depth
-from learn.objective import Objective, ObjectiveResult, PoseInputs
+from learn.objective import (
+    Objective,
+    ObjectiveResult,
+    PoseInputs,
+    ScaleInputs,
+    lidar_term,
+    photometric_term,
+    smoothness_term,
+    supervised_term,
+)
 
 
 def _batch(b: int = 2, h: int = 16, w: int = 24, seed: int = 0) -> Batch:
@@ -117,3 +126,25 @@ def test_photometric_objective_is_lowest_at_the_true_depth_with_cached_pnp_poses
     # at 96x320 interpolation blurs the optimum: measured 0.041 at the true depth, 0.050 at x0.9, 0.054 at x1.1
     assert errors[1.0] < 0.9 * min(errors[0.9], errors[1.1])
     assert errors[0.8] > errors[0.9] and errors[1.25] > errors[1.1]
+
+
+def test_the_objective_is_the_mean_over_scales_of_the_terms_its_config_names() -> None:
+    assert Objective(LossConfig()).terms == [lidar_term, smoothness_term]
+    assert Objective(LossConfig(lidar="none", smoothness=0.0)).terms == [photometric_term]
+    assert Objective(LossConfig(supervised_gt=True, photometric=False, lidar="none")).terms == [supervised_term,
+                                                                                                  smoothness_term]
+    batch = _batch()
+    T = torch.eye(4).expand(2, 2, 4, 4).clone()
+    T[:, 0, 0, 3], T[:, 1, 2, 3] = 0.2, -0.3
+    poses = PoseInputs(T, torch.tensor([[True, True], [True, False]]))
+    cfg = LossConfig(lidar="hinted", scales=2, smoothness=1e-2, automask=False)
+    g = torch.Generator().manual_seed(1)
+    disps = [torch.rand(2, 1, 16 // 2 ** s, 24 // 2 ** s, generator=g) * 0.5 + 0.05 for s in range(4)]
+    result = Objective(cfg)(disps, _depth, batch, poses)
+    by_hand = []
+    for s in range(2):
+        depth = _depth(torch.nn.functional.interpolate(disps[s], size=(16, 24), mode="bilinear", align_corners=False))
+        x = ScaleInputs(cfg, batch, poses, batch.sparse_depth, None, s, disps[s], depth)
+        by_hand.append(lidar_term(x)[0] + smoothness_term(x)[0])
+    torch.testing.assert_close(result.loss, (by_hand[0] + by_hand[1]) / 2)
+    assert {"lidar", "photometric", "hint_fraction", "smoothness", "loss"} <= set(result.parts)
