@@ -6,18 +6,33 @@ matrix built from the OXTS motion to the next frame (yaw and translation, linear
 project with P_rect_02 and keep the nearest point per pixel. The last frame has no next OXTS record:
 the recipe fails there and saves zeros; lidartouch uses the motion from the previous frame.
 
-    python bench/sparsify.py            # prints one table
+Besides the computation in one process, the whole command as a user runs it
+(``lidartouch sparsify --beams 4 --motion-compensation``, start-up, reading, PNG encoding, journal
+and summary included) on drives of 11 and 211 frames made of the real drive's scans (symbolic links,
+frame i = scan i mod 51): per frame = (t(211) - t(11)) / 200, start-up = t(11) - 11 per-frame costs,
+fastest of 3 runs each. The official recipe's figure is its computation alone (no PNG written), so the
+whole-command speed-up is a lower bound.
+
+    python bench/sparsify.py            # prints two tables
 """
 
 from __future__ import annotations
 
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
 import numpy as np
-from common import best_of, real_drive_path
+from common import REPO, best_of, real_drive_path
 
 from geoservice.depth_png import depth_to_uint16
 from geoservice.drive import open_drive
 from geoservice.lidar import sweep_motion
-from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.sparsify import SparsifyParams, frame_sparse_depth, run_sparsify
 
 
 def official_recipe(scan_path, T_cam_velo: np.ndarray, K: np.ndarray, size, motion: np.ndarray | None) -> np.ndarray:
@@ -54,7 +69,7 @@ def official_recipe(scan_path, T_cam_velo: np.ndarray, K: np.ndarray, size, moti
     return depth
 
 
-def main() -> None:
+def main() -> float:
     drive = open_drive(real_drive_path())
     calib = drive.calibration
     poses = drive.oxts().imu_poses()
@@ -101,7 +116,56 @@ def main() -> None:
           f"{max_diff * 1000:.4f} mm")
     print(f"last frame ({frames[-1]}): official recipe fails and saves zeros; lidartouch: {last_pixels} pixels "
           "(motion of the previous frame)")
+    return t_off
+
+
+def copy_of_drive(real: Path, root: Path, frames: int) -> Path:
+    """A drive of ``frames`` frames linking to the real drive's scans and OXTS (frame i = i mod 51)."""
+    drive = root / real.parent.name / real.name
+    for sub in ("velodyne_points/data", "oxts/data"):
+        (drive / sub).mkdir(parents=True)
+    for name in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt", "calib_imu_to_velo.txt"):
+        shutil.copy(real.parent / name, drive.parent / name)
+    n = len(list((real / "velodyne_points" / "data").glob("*.bin")))
+    for f in range(frames):
+        for sub, ext in (("velodyne_points/data", "bin"), ("oxts/data", "txt")):
+            (drive / sub / f"{f:010d}.{ext}").symlink_to(real / sub / f"{f % n:010d}.{ext}")
+    return drive
+
+
+def command_seconds(drive: Path, out: Path, workers: str | None) -> float:
+    """Fastest of 3 whole ``lidartouch sparsify`` runs into an empty folder."""
+    args = [sys.executable, "-m", "api.cli.main", "sparsify", "--drive", str(drive), "--beams", "4",
+            "--motion-compensation", "--out", str(out), "-q"] + (["--workers", workers] if workers else [])
+    best = float("inf")
+    for _ in range(3):
+        shutil.rmtree(out, ignore_errors=True)
+        t0 = time.perf_counter()
+        subprocess.run(args, check=True, capture_output=True, cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)})
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def whole_command_table(t_official: float) -> None:
+    real = real_drive_path()
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        small, large = (copy_of_drive(real, tmp / f"d{n}", n) for n in (11, 211))
+        drive = open_drive(large)
+        in_process = best_of(lambda: run_sparsify(drive, tmp / f"in-{time.perf_counter_ns()}",
+                                                  SparsifyParams(beams=4, motion_compensation=True), workers=1), 3)
+        print("\nwhole command, lidartouch sparsify --beams 4 --motion-compensation (211 and 11 frames, fastest of 3)")
+        print(f"{'run':58s} {'ms/frame':>9s} {'start-up s':>11s} {'speed-up':>9s}")
+        print(f"{'official recipe (computation only, no PNG written)':58s} {1000 * t_official:9.2f} {'':>11s} "
+              f"{1.0:8.1f}x")
+        t = in_process / 211
+        print(f"{'in one process: run_sparsify (PNGs, journal, summary)':58s} {1000 * t:9.2f} {'':>11s} "
+              f"{t_official / t:8.1f}x")
+        for workers, label in (("1", "whole command, --workers 1"), (None, "whole command, default --workers")):
+            a, b = command_seconds(large, tmp / "out", workers), command_seconds(small, tmp / "out", workers)
+            per = (a - b) / 200
+            print(f"{label:58s} {1000 * per:9.2f} {b - 11 * per:11.2f} {t_official / per:8.1f}x")
 
 
 if __name__ == "__main__":
-    main()
+    whole_command_table(main())

@@ -5,6 +5,7 @@ network runs."""
 from __future__ import annotations
 
 import ast
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -143,40 +144,51 @@ def test_ruff_is_clean_with_a_complexity_bound() -> None:
     assert r.returncode == 0, r.stdout + r.stderr
 
 
-_NO_TORCH = """
+_PROBE = """
 import sys
 from api.cli.main import main
 try:
     code = main(sys.argv[1:])
 except SystemExit as exc:
     code = exc.code
-heavy = sorted(m for m in ("torch", "learn", "fastapi", "uvicorn", "matplotlib") if m in sys.modules)
-print("IMPORTED", ",".join(heavy))
+heavy = ("torch", "learn", "fastapi", "uvicorn", "matplotlib")
+print("IMPORTED", ",".join(sorted(m for m in heavy if m in sys.modules)))
 sys.exit(code)
 """
+
+
+def _imported(argv: list[str], **kw) -> tuple[subprocess.CompletedProcess, set[str]]:
+    """Run ``lidartouch argv`` in a new interpreter: the result and the heavy packages it imported."""
+    r = subprocess.run([sys.executable, "-c", _PROBE, *argv], capture_output=True, text=True, cwd=REPO, timeout=600,
+                       **kw)
+    last = r.stdout.strip().splitlines()[-1] if r.stdout.strip() else ""
+    assert last.startswith("IMPORTED"), r.stdout[-500:] + r.stderr[-2000:]
+    return r, set(filter(None, last.removeprefix("IMPORTED").strip().split(",")))
 
 
 @pytest.mark.parametrize("argv", [["--help"], ["sparsify", "--help"], ["info", "--help"], ["poses", "build", "--help"],
                                   ["synth", "--help"]], ids=" ".join)
 def test_geometry_commands_do_not_import_torch(argv: list[str]) -> None:
-    r = subprocess.run([sys.executable, "-c", _NO_TORCH, *argv], capture_output=True, text=True, cwd=REPO,
-                       timeout=120)
+    r, imported = _imported(argv)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.strip().splitlines()[-1] == "IMPORTED", r.stdout[-300:]
+    assert not imported, imported
 
 
 def test_a_pose_build_does_not_import_torch(synth_root: Path, tmp_path: Path) -> None:
-    r = subprocess.run([sys.executable, "-c", _NO_TORCH, "poses", "build", "--drive", str(synth_root), "--cache",
-                        str(tmp_path / "c.sqlite"), "--offsets", "-1,1", "--workers", "1", "-q"],
-                       capture_output=True, text=True, cwd=REPO, timeout=600)
+    r, imported = _imported(["poses", "build", "--drive", str(synth_root), "--cache", str(tmp_path / "c.sqlite"),
+                             "--offsets", "-1,1", "--workers", "1", "-q"])
     assert r.returncode == 0, r.stderr
-    assert r.stdout.strip().splitlines()[-1] == "IMPORTED"
-    assert "pairs" in r.stdout  # the build's table: it ran
+    assert "pairs" in r.stdout and not imported  # the build's table: it ran
 
 
 def test_a_sparsify_run_does_not_import_torch(synth_root: Path, tmp_path: Path) -> None:
-    r = subprocess.run([sys.executable, "-c", _NO_TORCH, "sparsify", "--drive", str(synth_root), "--out",
-                        str(tmp_path / "s"), "-q"], capture_output=True, text=True, cwd=REPO, timeout=600)
+    r, imported = _imported(["sparsify", "--drive", str(synth_root), "--out", str(tmp_path / "s"), "-q"])
     assert r.returncode == 0, r.stderr
-    assert r.stdout.strip().splitlines()[-1] == "IMPORTED"
-    assert len(list((tmp_path / "s").glob("*.png"))) == 6
+    assert not imported and len(list((tmp_path / "s").glob("*.png"))) == 6
+
+
+def test_a_service_without_a_model_does_not_import_torch(tmp_path: Path) -> None:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("LIDARTOUCH_")}
+    r, imported = _imported(["serve", "--check"], env=env)
+    assert r.returncode == 0, r.stderr
+    assert "torch" not in imported and "learn" not in imported and "fastapi" in imported
