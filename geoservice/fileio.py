@@ -24,9 +24,9 @@ def atomic_write_bytes(path: str | Path, data: bytes, durable: bool = True) -> N
     """Write ``data`` to ``path`` so that readers see the old file or the whole new one, never a part.
 
     The file gets the mode a plain ``open(path, "w")`` would give (0666 less the umask). ``durable``:
-    fsync before the rename, so the new content also survives a crash of the machine; without it
-    a killed process still never leaves a partial file, and the caller syncs later (see
-    :func:`sync_files`).
+    fsync before the rename, so the new content also survives a crash of the machine; without it a
+    killed process still never leaves a partial file, but a machine crash may (callers that pass
+    False check what they wrote, e.g. the sparsify journal's CRC-32).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -44,22 +44,6 @@ def atomic_write_bytes(path: str | Path, data: bytes, durable: bool = True) -> N
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
-
-
-def sync_files(paths: list[Path]) -> None:
-    """fsync files written with ``durable=False`` and the folders holding them (their renames)."""
-    for p in paths:
-        fd = os.open(p, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-    for folder in {p.parent for p in paths}:
-        fd = os.open(folder, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:
