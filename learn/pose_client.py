@@ -17,7 +17,7 @@ import urllib.request
 import numpy as np
 
 from geoservice.errors import DataError
-from geoservice.types import RelativePose
+from geoservice.types import POSE_METHODS, PoseMethod, PoseStatus, RelativePose
 
 
 class HttpPoseSource:
@@ -93,6 +93,12 @@ def _detail(exc: urllib.error.HTTPError) -> str:
         return str(exc.reason)
 
 
+def _method(value) -> PoseMethod:
+    if value not in POSE_METHODS:
+        raise ValueError(f"unknown pose method {value!r}")
+    return value
+
+
 def pose_from_json(body: dict, target: int, source: int) -> RelativePose:
     """A RelativePose from the JSON of ``GET /v1/poses``."""
     def matrix(v, n: int) -> np.ndarray | None:
@@ -106,7 +112,8 @@ def pose_from_json(body: dict, target: int, source: int) -> RelativePose:
     try:
         rmse = body.get("rmse_px")
         return RelativePose(target=int(body.get("target", target)), source=int(body.get("source", source)),
-                            T=matrix(body.get("T"), 4), status=str(body["status"]), method=str(body["method"]),
+                            T=matrix(body.get("T"), 4), status=PoseStatus(body["status"]),
+                            method=_method(body["method"]),
                             inliers=int(body.get("inliers", 0)), inlier_ratio=float(body.get("inlier_ratio", 0.0)),
                             rmse_px=math.nan if rmse is None else float(rmse),
                             correspondences=int(body.get("correspondences", 0)),

@@ -209,6 +209,9 @@ def test_pose_json_round_trip() -> None:
     assert p.usable and np.array_equal(p.T, T) and np.isnan(p.rmse_px) and (p.target, p.source) == (3, 4)
     with pytest.raises(DataError, match="cannot be read"):
         pose_from_json({"T": [[1, 2]], "status": "ok", "method": "pnp"}, 0, 1)
+    for bad in ({"status": "fine"}, {"method": "guessed"}):
+        with pytest.raises(DataError, match="cannot be read"):
+            pose_from_json({"T": None, "status": "ok", "method": "pnp"} | bad, 0, 1)
 
 
 def test_pose_client_reports_an_unreachable_server() -> None:

@@ -29,7 +29,7 @@ log = logging.getLogger("lidartouch.service.job_worker")
 def report_dict(r: DriveReport) -> dict:
     """The counts of a finished build, JSON-ready (at most 20 failed pairs listed)."""
     return {"pairs": r.pairs, "ok": r.ok, "failed": r.failed, "rejected": r.rejected, "filled": r.filled,
-            "median_translation_m": None if r.median_t != r.median_t else round(r.median_t, 6),
+            "median_translation_m": round(r.median_t, 6),  # NaN without a usable pose: stored as null
             "computed": r.computed, "seconds": round(r.seconds, 3), "failures": r.failures[:20]}
 
 
