@@ -1,50 +1,103 @@
-"""The paper's claim in miniature: LiDARTouch depth is metric, a camera-only metric baseline is not.
+"""The paper's claim in miniature: LiDARTouch depth is metric, a camera-only metric baseline is not, for
+every network of the paper, each given the same CPU budget (wall-clock seconds of training).
 
-Two models, the same CPU budget (wall-clock seconds of training) each:
-  A. LiDARTouch-Monodepth2-L: PnP poses from the 4-beam LiDAR, photometric + masked L4 loss;
-  B. Monodepth2 with a pose network and IMU (OXTS) translation supervision (camera only).
-Both are evaluated WITHOUT rescaling: AbsRel, RMSE, delta < 1.25, the median scale ratio
-(median prediction / median ground truth per image, then the median over images) and CDR(0.5)
-on the vehicle masks.
+Models (configs/ beside each):
+  LiDARTouch-Monodepth2-L, -S2D, -NLSPN, -ACMNet, -SAN: PnP poses from the 4-beam LiDAR, photometric +
+      masked L4 loss with the paper's dilated LiDAR supervision (lidartouch_<arch>.yaml);
+  ACMNet naive L4: the LiDAR alone, no photometric term (acmnet_naive_l4.yaml; the paper's failing
+      ablation); ACMNet supervised with ground truth (acmnet_supervised_gt.yaml; the upper bound, only
+      with --models ...,acmnet_gt);
+  Monodepth2 with a pose network and IMU (OXTS) translation supervision (camera only).
+Every model is evaluated WITHOUT rescaling: AbsRel, RMSE, delta < 1.25, the median scale ratio
+(median prediction / median ground truth per image, then the median over images) and CDR(0.5) on the
+vehicle masks, on frames it never trained on and, beside them, on its training frames:
 
-1. Synthetic: trained on one synthetic drive with lead vehicles, evaluated on another (exact
-   ground truth and instance masks).
-2. Real: trained on the real drive of ../shared/data and evaluated on the same frames against its
-   64-beam scans projected into the image (the excerpt has no separate test drive and no masks).
+1. Synthetic: trained on a synthetic drive with lead vehicles (seed 21), evaluated on another (seed 22;
+   exact ground truth and instance masks).
+2. Real: trained on frames 0-34 of the real drive of ../shared/data, evaluated on frames 36-50 (never
+   trained on; 35 is only a source image of 34) against their 64-beam scans projected into the image,
+   beside nearest-neighbour filling of the same 4-beam input (a free baseline a learned model must beat).
 
-    python bench/metric_scale.py [--budget 400] [--height 96 --width 320] [--skip-real] [--steps N]
+    python bench/metric_scale.py [--budget 300] [--models md2l,acmnet,...] [--height 96 --width 320]
+                                 [--skip-real] [--steps N]
 
-Settings for short CPU runs (both models unless said): batch 4, lr 5e-4 with the official step
-schedule (x0.1 when half the budget is spent, so the checkpoint is not a noisy high-lr step), and for
-LiDARTouch the paper's dilated LiDAR supervision (2 iterations of a 10x10 dilation). Without the
-dilation, a few hundred steps leave the multi-scale network metric only on the LiDAR rows (scale
-ratio 1.19 synthetic, 1.65 real at 240 s); with it, 0.99-1.17 synthetic and 0.98 real.
-The goal (LiDARTouch metric, scale ratio in [0.9, 1.1], and a lower CDR(0.5) than the baseline) is
-checked and printed under each table.
+Settings for short CPU runs (all models): batch 4, lr 5e-4 with the official step schedule (x0.1 when
+half the budget is spent, so the checkpoint is not a noisy high-lr step), the trainer's default
+precision (bf16 autocast + channels-last on a CPU with native bf16). Without the LiDAR dilation, a few
+hundred steps leave the multi-scale network metric only on the LiDAR rows (scale ratio 1.19 synthetic,
+1.65 real at 240 s); with it, 0.99-1.17 synthetic and 0.98 real. The goals (every LiDARTouch network
+metric, scale ratio in [0.9, 1.1]; LiDARTouch-ACMNet at least as good as LiDARTouch-Monodepth2-L on
+AbsRel on the synthetic test drive; the naive ablation far from it; every learned LiDAR model better
+than nearest-neighbour filling on the held-out real frames) are checked and printed under the tables.
 """
 
 from __future__ import annotations
 
 import argparse
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
+import numpy as np
 from common import real_drive_path
 
 from geoservice.drive import open_drive
 from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
 from geoservice.posecache import PoseCache
 from geoservice.synth.writer import write_synthetic_drive
+from geoservice.types import SparseDepth
 from learn.config import load_config
-from learn.evaluate import evaluate_drive
+from learn.data.dataset import DepthDataset, valid_targets
+from learn.evaluate import Evaluation, evaluate_drive
 from learn.inference import DepthPredictor
-from learn.trainer import Training, build_dataset, with_resolution
+from learn.trainer import Training, dataset_config, with_resolution
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-LIDARTOUCH = "LiDARTouch-Monodepth2-L (PnP, P+L4)"
-BASELINE = "Monodepth2 + pose net + IMU"
-MODELS = {LIDARTOUCH: ("lidartouch_monodepth2l.yaml", ["loss.lidar_dilation=10"]),
-          BASELINE: ("monodepth2_posenet_imu.yaml", [])}
+BASELINE = "baseline"
+# key: (label, config, extra overrides)
+MODELS = {
+    "md2l": ("LiDARTouch-Monodepth2-L", "lidartouch_monodepth2l.yaml", ["loss.lidar_dilation=10"]),
+    "s2d": ("LiDARTouch-S2D", "lidartouch_s2d.yaml", []),
+    "nlspn": ("LiDARTouch-NLSPN", "lidartouch_nlspn.yaml", []),
+    "acmnet": ("LiDARTouch-ACMNet", "lidartouch_acmnet.yaml", []),
+    "san": ("LiDARTouch-SAN", "lidartouch_san.yaml", []),
+    "acmnet_naive": ("ACMNet naive L4 (LiDAR only)", "acmnet_naive_l4.yaml", []),
+    "acmnet_gt": ("ACMNet supervised GT (upper bound)", "acmnet_supervised_gt.yaml", []),
+    BASELINE: ("Monodepth2 + pose net + IMU", "monodepth2_posenet_imu.yaml", []),
+}
+LIDARTOUCH = ("md2l", "s2d", "nlspn", "acmnet", "san")
+DEFAULT_MODELS = (*LIDARTOUCH, "acmnet_naive", BASELINE)
+REAL_TRAIN = range(0, 35)
+REAL_TEST = range(36, 51)
+NEAREST = "nearest-neighbour fill of the 4 beams"
+
+
+@dataclass
+class _Spec:
+    beams: int
+
+
+class NearestFill:
+    """The free baseline: every pixel takes the depth of the nearest 4-beam return (in the image plane).
+
+    Quacks like :class:`DepthPredictor` for :func:`learn.evaluate.evaluate_drive`."""
+
+    needs_lidar = True
+
+    def __init__(self, beams: int = 4) -> None:
+        self.spec = _Spec(beams)
+
+    def predict(self, image: np.ndarray, sparse: SparseDepth) -> np.ndarray:
+        depth = sparse.depth
+        empty = (depth <= 0).astype(np.uint8)
+        if empty.all():
+            return np.zeros_like(depth)
+        # Labels of the nearest zero pixel of ``empty`` (= a LiDAR pixel), one label per such pixel.
+        _, labels = cv2.distanceTransformWithLabels(empty, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+        lut = np.zeros(labels.max() + 1, dtype=np.float32)
+        lut[labels[empty == 0]] = depth[empty == 0]
+        return lut[labels]
 
 
 def _config(name: str, extra: list[str], args):
@@ -56,11 +109,15 @@ def _config(name: str, extra: list[str], args):
     return with_resolution(load_config(CONFIGS / name, sets), args.height, args.width)
 
 
-def train_for(name: str, extra: list[str], drive, cache: Path | None, out: Path, args) -> tuple[Path, int]:
-    """Train config ``name`` (with overrides ``extra``) for ``args.budget`` seconds; its last checkpoint
-    and the steps taken."""
+def train_for(key: str, drive, frames, cache: Path | None, out: Path, args) -> tuple[Path, int]:
+    """Train model ``key`` on the targets ``frames`` of ``drive`` for the budget; its last checkpoint and
+    the steps taken."""
+    _, name, extra = MODELS[key]
     cfg = _config(name, extra, args)
-    result = Training.create(cfg, build_dataset(cfg, [drive], cache), out).run()
+    config = dataset_config(cfg)
+    samples = [(0, t) for t in valid_targets(drive, config.source_offsets) if t in frames]
+    dataset = DepthDataset([drive], config, samples, pose_cache=cache)
+    result = Training.create(cfg, dataset, out).run()
     return result.last, result.steps
 
 
@@ -71,55 +128,97 @@ def pose_cache(drive, path: Path) -> Path:
     return path
 
 
-def table(title: str, train_drive, test_drive, args, tmp: Path) -> None:
+def _cells(ev: Evaluation) -> str:
+    m = ev.metric
+    cdr = f"{100 * ev.cdr.get(0.5, float('nan')):5.1f}%" if ev.cdr_masks else "     -"
+    return f"{m.abs_rel:7.3f} {m.rmse:7.3f} {m.a1:6.3f} {m.scale_ratio_median:6.3f} {cdr:>6s}"
+
+
+def table(title: str, train_drive, train_frames, test_drive, test_frames, args, tmp: Path) -> dict[str, Evaluation]:
+    """Train every model of ``args.models`` and print its row; the held-out evaluations by model key."""
     cache = pose_cache(train_drive, tmp / f"{title}.sqlite")
-    print(f"\n{title}: train {train_drive.name} ({len(train_drive.frames)} frames), "
-          f"test {test_drive.name}, {args.height}x{args.width}, "
-          + (f"{args.steps} steps" if args.steps else f"{args.budget:.0f} s") + " of training each")
-    print(f"{'model':40s} {'steps':>6s} {'AbsRel':>7s} {'RMSE m':>7s} {'d<1.25':>7s} {'scale':>6s} "
-          f"{'CDR(0.5)':>9s} {'masks':>6s}")
+    budget = f"{args.steps} steps" if args.steps else f"{args.budget:.0f} s"
+    train_eval = sorted(set(train_frames) & set(train_drive.scan_frames) & set(train_drive.image_frames))
+    print(f"\n{title}: trained on {train_drive.name} frames {train_eval[0]}-{train_eval[-1]}, tested on "
+          f"{test_drive.name} frames {test_frames[0]}-{test_frames[-1]} (never trained on); "
+          f"{args.height}x{args.width}, {budget} of training each; no rescaling")
+    print(f"{'model':36s} {'steps':>6s} | {'test: AbsRel':>12s} {'RMSE m':>7s} {'d1':>6s} {'scale':>6s} "
+          f"{'CDR.5':>6s} | {'train: AbsRel':>13s} {'scale':>6s}")
     results = {}
-    for label, (cfg_name, extra) in MODELS.items():
-        ckpt, steps = train_for(cfg_name, extra, train_drive, cache, tmp / title / cfg_name, args)
-        ev = evaluate_drive(DepthPredictor.load(ckpt), test_drive)
-        results[label] = ev
-        m = ev.metric
-        cdr = ev.cdr.get(0.5, float("nan"))
-        cdr_text = f"{100 * cdr:8.1f}%" if ev.cdr_masks else "       -"
-        print(f"{label:40s} {steps:6d} {m.abs_rel:7.3f} {m.rmse:7.3f} {m.a1:7.3f} {m.scale_ratio_median:6.3f} "
-              f"{cdr_text:>9s} {ev.cdr_masks:6d}", flush=True)
-    ours, base = results[LIDARTOUCH], results[BASELINE]
-    scale = ours.metric.scale_ratio_median
-    print(f"goal: LiDARTouch scale ratio {scale:.3f} in [0.9, 1.1]: {'yes' if 0.9 <= scale <= 1.1 else 'NO'}", end="")
-    if ours.cdr_masks and base.cdr_masks:
-        lower = ours.cdr.get(0.5, 1.0) < base.cdr.get(0.5, 0.0)
-        print(f"; CDR(0.5) lower than the baseline's: {'yes' if lower else 'NO'}")
-    else:
-        print("; CDR: no instance masks on this drive")
+    rows = [(k, *MODELS[k]) for k in args.models]
+    for key, label, _, _ in rows:
+        ckpt, steps = train_for(key, train_drive, set(train_frames), cache, tmp / title / key, args)
+        predictor = DepthPredictor.load(ckpt)
+        test = evaluate_drive(predictor, test_drive, test_frames)
+        train = evaluate_drive(predictor, train_drive, train_eval)
+        results[key] = test
+        print(f"{label:36s} {steps:6d} | {_cells(test):>41s} | {train.metric.abs_rel:13.3f} "
+              f"{train.metric.scale_ratio_median:6.3f}", flush=True)
+    nearest = evaluate_drive(NearestFill(4), test_drive, test_frames)
+    results[NEAREST] = nearest
+    print(f"{NEAREST:36s} {'-':>6s} | {_cells(nearest):>41s} |")
+    goals(results)
+    return results
+
+
+def goals(results: dict[str, Evaluation]) -> None:
+    def yes(ok: bool) -> str:
+        return "yes" if ok else "NO"
+
+    for key in LIDARTOUCH:
+        if key in results:
+            s = results[key].metric.scale_ratio_median
+            print(f"goal: {MODELS[key][0]} metric, scale {s:.3f} in [0.9, 1.1]: {yes(0.9 <= s <= 1.1)}")
+    if "acmnet" in results and "md2l" in results:
+        a, m = results["acmnet"].metric.abs_rel, results["md2l"].metric.abs_rel
+        print(f"goal: LiDARTouch-ACMNet AbsRel {a:.3f} <= LiDARTouch-Monodepth2-L {m:.3f}: {yes(a <= m)}")
+    if "acmnet" in results and "acmnet_naive" in results:
+        a, n = results["acmnet"].metric.abs_rel, results["acmnet_naive"].metric.abs_rel
+        print(f"goal: naive L4 far from LiDARTouch-ACMNet: AbsRel {n:.3f} against {a:.3f} ({n / a:.1f}x)")
+    near = results[NEAREST].metric.abs_rel
+    for key in (*LIDARTOUCH, "acmnet_gt"):
+        if key in results:
+            a = results[key].metric.abs_rel
+            print(f"goal: {MODELS[key][0]} beats nearest-neighbour filling: AbsRel {a:.3f} < {near:.3f}: "
+                  f"{yes(a < near)}")
+    if BASELINE in results and "md2l" in results:
+        ours, base = results["md2l"], results[BASELINE]
+        if ours.cdr_masks and base.cdr_masks:
+            lower = ours.cdr.get(0.5, 1.0) < base.cdr.get(0.5, 0.0)
+            print(f"goal: LiDARTouch-Monodepth2-L CDR(0.5) lower than the camera-only baseline's: {yes(lower)}")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--budget", type=float, default=400.0, help="training seconds per model (default 400)")
+    ap.add_argument("--budget", type=float, default=300.0, help="training seconds per model (default 300)")
+    ap.add_argument("--models", default=",".join(DEFAULT_MODELS),
+                    help=f"comma-separated, of {', '.join(MODELS)} (default: all but acmnet_gt)")
     ap.add_argument("--height", type=int, default=96)
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--lr", type=float, default=5e-4)
     ap.add_argument("--frames", type=int, default=40, help="frames of the synthetic training drive")
     ap.add_argument("--skip-real", action="store_true")
+    ap.add_argument("--skip-synthetic", action="store_true")
     ap.add_argument("--steps", type=int, help="train this many steps instead of --budget seconds (bit-reproducible)")
     args = ap.parse_args()
+    args.models = [m for m in args.models.split(",") if m]
+    unknown = set(args.models) - set(MODELS)
+    if unknown:
+        ap.error(f"unknown models {sorted(unknown)}; allowed: {', '.join(MODELS)}")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        size = dict(width=args.width * 2, height=args.height * 2)
-        train = open_drive(write_synthetic_drive(tmp / "train", args.frames, seed=21, lead_vehicles=2, workers=2,
-                                                 **size))
-        test = open_drive(write_synthetic_drive(tmp / "test", 20, seed=22, lead_vehicles=2, workers=2, drive_id=2,
-                                                **size))
-        table("synthetic", train, test, args, tmp)
+        if not args.skip_synthetic:
+            size = dict(width=args.width * 2, height=args.height * 2)
+            train = open_drive(write_synthetic_drive(tmp / "train", args.frames, seed=21, lead_vehicles=2,
+                                                     workers=2, **size))
+            test = open_drive(write_synthetic_drive(tmp / "test", 20, seed=22, lead_vehicles=2, workers=2,
+                                                    drive_id=2, **size))
+            table("synthetic", train, train.frames, test, sorted(set(test.image_frames) & set(test.scan_frames)),
+                  args, tmp)
         if not args.skip_real:
             real = open_drive(real_drive_path())
-            table("real", real, real, args, tmp)
+            table("real", real, REAL_TRAIN, real, list(REAL_TEST), args, tmp)
 
 
 if __name__ == "__main__":

@@ -3,8 +3,9 @@
 Training: samples/s of full optimisation steps (forward of the depth network, warping of both
 sources at 4 scales, the loss, backward, Adam) on batches of real frames loaded beforehand, so the
 number is the model's; the data loading time per sample is reported beside it. Inference: ms per
-frame through ``DepthPredictor`` (resize, network, upsampling to 1242x375). CPU, and CUDA (plain and
-mixed precision) when a GPU is present.
+frame through ``DepthPredictor`` (resize, network, upsampling to 1242x375; fp32). CPU in fp32 and in
+the trainer's default precision (bf16 autocast + channels-last where the CPU computes bf16), and
+CUDA alike when a GPU is present.
 
     python bench/train_speed.py [--height 192 --width 640] [--batch 4] [--steps 5]
 """
@@ -27,16 +28,17 @@ from learn.config import load_config
 from learn.data.batch import collate
 from learn.evaluate import predict_frame
 from learn.inference import DepthPredictor
+from learn.precision import autocast_dtype
 from learn.trainer import Training, build_dataset, with_resolution
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "lidartouch_monodepth2l.yaml"
 
 
-def measure(device: str, amp: bool, args, dataset, batches, tmp: Path) -> tuple[float, float]:
-    cfg = with_resolution(load_config(CONFIG, [f"data.batch_size={args.batch}", f"run.device={device}",
-                                               f"run.amp={str(amp).lower()}", "optim.max_steps=1000"]),
-                          args.height, args.width)
-    training = Training.create(cfg, dataset, tmp / f"run-{device}-{amp}")
+def measure(device: str, precision: str, args, dataset, batches, tmp: Path) -> tuple[float, float]:
+    sets = [f"data.batch_size={args.batch}", f"run.device={device}", f"run.precision={precision}",
+            f"run.channels_last={str(precision != 'fp32').lower()}", "optim.max_steps=1000"]
+    cfg = with_resolution(load_config(CONFIG, sets), args.height, args.width)
+    training = Training.create(cfg, dataset, tmp / f"run-{device}-{precision}")
     dev = training.device
     training.train_step(batches[0].to(dev))   # warm-up (allocations, kernels)
     if dev.type == "cuda":
@@ -60,6 +62,11 @@ def measure(device: str, amp: bool, args, dataset, batches, tmp: Path) -> tuple[
     return train_sps, infer_ms
 
 
+def autocast_label(device: str) -> str:
+    dtype = autocast_dtype("auto", torch.device(device))
+    return "fp32 (no native bf16)" if dtype is None else f"channels-last + {str(dtype).removeprefix('torch.')} autocast"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--height", type=int, default=192)
@@ -81,15 +88,18 @@ def main() -> None:
         samples = [dataset[i % len(dataset)] for i in range(n)]
         load_ms = 1000 * (time.perf_counter() - t0) / n
         batches = [collate(samples[i:i + args.batch]) for i in range(0, n, args.batch)]
-        rows = [("cpu", False, f"cpu ({torch.get_num_threads()} threads)")]
+        threads = torch.get_num_threads()
+        rows = [("cpu", "fp32", f"cpu fp32 ({threads} threads)"),
+                ("cpu", "auto", f"cpu default: {autocast_label('cpu')} ({threads} threads)")]
         if torch.cuda.is_available():
             name = torch.cuda.get_device_name(0)
-            rows += [("cuda", False, f"cuda fp32 ({name})"), ("cuda", True, f"cuda amp ({name})")]
+            rows += [("cuda", "fp32", f"cuda fp32 ({name})"),
+                     ("cuda", "auto", f"cuda {autocast_label('cuda')} ({name})")]
         print(f"Monodepth2-L, LiDARTouch loss (PnP, P+L4 masked, 2 sources, 4 scales), {args.height}x{args.width}, "
               f"batch {args.batch}; data loading {load_ms:.0f} ms/sample on the CPU (not in the figures below)")
         print(f"{'device':40s} {'train samples/s':>16s} {'inference ms/frame':>19s}")
-        for device, amp, label in rows:
-            sps, ms = measure(device, amp, args, dataset, batches, tmp)
+        for device, precision, label in rows:
+            sps, ms = measure(device, precision, args, dataset, batches, tmp)
             print(f"{label:40s} {sps:16.2f} {ms:19.1f}", flush=True)
 
 

@@ -16,10 +16,11 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from geoservice.types import PoseMethod
 
 # The vocabulary of the configs, spelled once: the depth networks of learn.networks, the LiDAR loss
-# modes and spaces of learn.losses.lidar.
-Arch = Literal["monodepth2", "monodepth2l"]
+# modes and spaces of learn.losses.lidar, the precisions of learn.precision.
+Arch = Literal["monodepth2", "monodepth2l", "s2d", "nlspn", "acmnet", "san"]
 LidarMode = Literal["naive", "masked", "hinted"]
 LidarSpace = Literal["depth", "inverse_depth"]
+Precision = Literal["auto", "fp32", "bf16", "fp16"]
 
 
 class _Section(BaseModel):
@@ -101,7 +102,9 @@ class OptimConfig(_Section):
 class RunConfig(_Section):
     seed: int = 0
     device: str = "auto"
-    amp: bool = False
+    precision: Precision = Field("auto", description="auto: bf16 autocast where the CPU or GPU computes bf16 "
+                                                     "natively, else fp32; fp32 | bf16 | fp16 (CUDA) forces one")
+    channels_last: bool = Field(True, description="channels-last memory format for the networks (faster convs)")
     log_every: int = Field(10, gt=0)
     checkpoint_every: int = Field(100, gt=0)
     image_every: int = Field(200, gt=0)

@@ -19,7 +19,7 @@ from geoservice.errors import DataError
 from geoservice.types import SparseDepth
 from learn.checkpoint import Checkpoint, load_checkpoint
 from learn.data.resize import resize_image, resize_sparse_depth, sparse_map_to_points
-from learn.networks.depth_net import disp_to_depth
+from learn.networks.base import disp_to_depth
 
 
 class DepthPredictor:

@@ -1,7 +1,9 @@
 """The LiDARTouch training objective, assembled once from the loss config: one function per term.
 
-Per decoder scale (each disparity upsampled to the training resolution first, as Monodepth2 does),
-the loss is a data term plus the edge-aware smoothness; the IMU term of a pose network is added
+Per output of the network (a decoder scale, or one of several full-resolution outputs; each
+disparity upsampled to the training resolution first, as Monodepth2 does), the loss is a data term
+plus the edge-aware smoothness, averaged over the outputs (weighted, for a network that says so);
+the IMU term of a pose network is added
 once per batch:
 
 - data term, one of: :func:`supervised_term` (|D - ground truth|, the Lgt upper bound),
@@ -17,7 +19,8 @@ error is set above any real one); a pixel with no usable source at all drops out
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -100,7 +103,7 @@ class ScaleInputs:
     poses: PoseInputs
     supervision: Tensor            # (B, 1, H, W) LiDAR depth, dilated when the config says so
     identity: Tensor | None        # (B, 1, H, W) minimum error of the unwarped sources (auto-masking)
-    scale: int
+    scale: int                     # s where the disparity is 1 / 2^s of the training resolution
     disp: Tensor                   # (B, 1, H / 2^s, W / 2^s) sigmoid disparity of this scale
     depth: Tensor                  # (B, 1, H, W) metres, upsampled
 
@@ -173,6 +176,12 @@ def data_term(cfg: LossConfig) -> Term:
     return lidar_term
 
 
+def scale_of(disp: Tensor, size: tuple[int, int]) -> int:
+    """s such that ``disp`` is 1 / 2^s of the training ``size``: a multi-scale decoder's scale index, 0 for
+    every output of a network whose outputs are all at full resolution (ACMNet's three)."""
+    return round(math.log2(size[0] / disp.shape[-2]))
+
+
 def _upsample(disp: Tensor, size: tuple[int, int]) -> Tensor:
     return disp if disp.shape[-2:] == size else F.interpolate(disp, size=size, mode="bilinear", align_corners=False)
 
@@ -180,7 +189,9 @@ def _upsample(disp: Tensor, size: tuple[int, int]) -> Tensor:
 class Objective:
     """The loss of a batch for one :class:`LossConfig`: ``Objective(cfg)(disps, depth_of, batch, poses)``.
 
-    disps: the network's sigmoid disparities per scale, (B, 1, H/2^s, W/2^s); depth_of: disparity ->
+    disps: the network's sigmoid disparities, one per decoder scale (B, 1, H/2^s, W/2^s) or per output
+    at full resolution (the first one the prediction; at most ``cfg.scales`` are used), weighted by
+    ``weights`` (the network's ``output_weights``; None: the mean); depth_of: disparity ->
     metres (the network's ``depth``); batch: a collated :class:`Batch`; poses: :class:`PoseInputs`.
     """
 
@@ -201,27 +212,28 @@ class Objective:
         return supervision, identity
 
     def __call__(self, disps: list[Tensor], depth_of: Callable[[Tensor], Tensor], batch: Batch,
-                 poses: PoseInputs) -> ObjectiveResult:
+                 poses: PoseInputs, weights: Sequence[float] | None = None) -> ObjectiveResult:
         cfg = self.cfg
         size = tuple(batch.image.shape[-2:])
         supervision, identity = self._context(batch, poses)
         n = min(cfg.scales, len(disps))
+        w = [1.0] * n if weights is None else [float(v) for v in weights[:n]]
         total = torch.zeros((), device=batch.sparse_depth.device)
         sums: dict[str, float] = {}
         depth0 = None
         for s in range(n):
             depth = depth_of(_upsample(disps[s], size))
             depth0 = depth if s == 0 else depth0
-            x = ScaleInputs(cfg, batch, poses, supervision, identity, s, disps[s], depth)
+            x = ScaleInputs(cfg, batch, poses, supervision, identity, scale_of(disps[s], size), disps[s], depth)
             term = None
             for fn in self.terms:
                 value, parts = fn(x)
                 term = value if term is None else term + value
                 for k, v in parts.items():
-                    sums[k] = sums.get(k, 0.0) + float(v)
-            total = total + term
-        total = total / n
-        out = {k: v / n for k, v in sums.items()}
+                    sums[k] = sums.get(k, 0.0) + w[s] * float(v)
+            total = total + w[s] * term
+        total = total / sum(w)
+        out = {k: v / sum(w) for k, v in sums.items()}
         if cfg.imu > 0 and poses.translation is not None:
             imu, parts = imu_term(cfg, batch, poses)
             total = total + imu

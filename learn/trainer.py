@@ -34,6 +34,7 @@ from learn.data.dataset import DatasetConfig, DepthDataset
 from learn.distributed import DistEnv, max_over_processes, mean_over_processes, setup_distributed, wrap_ddp
 from learn.networks.pose_net import PoseNet
 from learn.objective import Objective, PoseInputs
+from learn.precision import autocast_dtype
 from learn.runlog import RunLogger
 
 
@@ -165,8 +166,9 @@ class Training:
         self.steps_per_epoch = n // cfg.data.batch_size
         self.total_steps = cfg.optim.max_steps or cfg.optim.epochs * self.steps_per_epoch
         self.spec = ModelSpec.of(cfg)
-        self.model = model.to(self.device)
-        self.pose_net = None if pose_net is None else pose_net.to(self.device)
+        memory_format = torch.channels_last if cfg.run.channels_last else torch.contiguous_format
+        self.model = model.to(self.device, memory_format=memory_format)
+        self.pose_net = None if pose_net is None else pose_net.to(self.device, memory_format=memory_format)
         params = list(self.model.parameters()) + ([] if self.pose_net is None else list(self.pose_net.parameters()))
         self.optimizer = torch.optim.Adam(params, lr=cfg.optim.lr, betas=(0.9, 0.999),
                                           weight_decay=cfg.optim.weight_decay)
@@ -181,9 +183,9 @@ class Training:
         self.train_model = wrap_ddp(self.model, env)
         self.train_pose = None if self.pose_net is None else wrap_ddp(self.pose_net, env)
         self.objective = Objective(cfg.loss)
-        self.use_amp = cfg.run.amp
-        self.autocast_dtype = torch.float16 if self.device.type == "cuda" else torch.bfloat16
-        self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp and self.device.type == "cuda")
+        self.autocast_dtype = autocast_dtype(cfg.run.precision, self.device)
+        # Loss scaling is for fp16 only: bf16 has the exponent range of fp32.
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.autocast_dtype == torch.float16)
 
     @classmethod
     def create(cls, cfg: TrainConfig, dataset: DepthDataset, out: str | Path, env: DistEnv | None = None,
@@ -272,13 +274,14 @@ class Training:
         if self.train_pose is not None:
             self.train_pose.train()
         lidar = batch.sparse_depth if self.spec.needs_lidar else None
-        with torch.autocast(self.device.type, dtype=self.autocast_dtype, enabled=self.use_amp):
+        with torch.autocast(self.device.type, dtype=self.autocast_dtype or torch.float32,
+                            enabled=self.autocast_dtype is not None):
             disps = self.train_model(batch.image_aug, lidar)
             poses = self._poses(batch)
         disps = [d.float() for d in disps]
         if poses.T is not None:
             poses = replace(poses, T=poses.T.float())
-        result = self.objective(disps, self.model.depth, batch, poses)
+        result = self.objective(disps, self.model.depth, batch, poses, self.model.output_weights)
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(result.loss).backward()
         self.scaler.step(self.optimizer)

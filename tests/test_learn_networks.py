@@ -9,8 +9,8 @@ import torch
 from torch import nn
 
 from learn.networks import Monodepth2, Monodepth2L, PoseNet, ResNetEncoder, build_depth_net
+from learn.networks.base import disp_to_depth, sparse_to_inverse_depth
 from learn.networks.depth_decoder import DepthDecoder
-from learn.networks.depth_net import disp_to_depth, sparse_to_inverse_depth
 from learn.networks.resnet import BasicBlock
 
 B, H, W = 2, 64, 192

@@ -8,7 +8,7 @@ import torch
 
 from learn.config import LossConfig
 from learn.data.batch import Batch
-from learn.networks.depth_net import disp_to_depth
+from learn.networks.base import disp_to_depth
 from learn.objective import (
     Objective,
     ObjectiveResult,

@@ -19,21 +19,23 @@ from geoservice.fileio import write_png
 from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
 from geoservice.posecache import PoseCache
 from geoservice.poseeval import evaluate_cache
-from geoservice.preview import colourise_depth
+from geoservice.preview import depth_preview
 from geoservice.sparsify import SparsifyParams, frame_sparse_depth, run_sparsify
 from geoservice.synth.writer import drive_path, write_synthetic_drive
 from learn.config import load_config
 from learn.evaluate import evaluate_drive, predict_frame
 from learn.evaluation.cdr import plot_cdr, write_cdr_csv
 from learn.inference import DepthPredictor
+from learn.networks.depth_net import ARCHS, DISPLAY_NAMES
 from learn.trainer import Training, build_dataset, with_resolution
 
 
 def configure(p: argparse.ArgumentParser) -> None:
     p.description = ("Render a synthetic drive with lead vehicles, describe it, sparsify its LiDAR to 4 beams and "
                      "check the sparse depth against the exact ground truth, build the pose cache of the drive (SIFT + "
-                     "RANSAC PnP + GTSAM) and evaluate it against the exact poses, train a small LiDARTouch "
-                     "Monodepth2-L on the drive and evaluate it (Eigen metrics, CDR plot, a depth PNG), and call the "
+                     "RANSAC PnP + GTSAM) and evaluate it against the exact poses, train a small LiDARTouch depth "
+                     "network (Monodepth2-L unless --arch says otherwise) on the drive and evaluate it (Eigen "
+                     "metrics, CDR plot, a depth PNG and its preview: image, LiDAR and depth stacked), and call the "
                      "HTTP service once for depth and once for a pose. Needs no data and no network.")
     p.add_argument("--out", default="lidartouch-demo", help="working folder (default ./lidartouch-demo)")
     p.add_argument("--frames", type=int, default=30, help="frames of the synthetic drive (default 30)")
@@ -41,6 +43,10 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--train-steps", type=int, default=150,
                    help="training steps of the small depth model (default 150, a few minutes on 2 CPU cores; "
                         "0 skips training)")
+    p.add_argument("--arch", choices=ARCHS, default="monodepth2l",
+                   help="the depth network to train (default monodepth2l; s2d, nlspn and acmnet work at full "
+                        "resolution and take several times longer per step on a CPU; the demo gives S2D and NLSPN "
+                        "a ResNet-18 body, the paper a ResNet-34)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -108,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
     ok &= evaluation.summaries["smoothed"].usable == len(plan.requested)
     checkpoint = None
     if args.train_steps > 0:
-        checkpoint = train_and_evaluate(drive, out, out / "poses.sqlite", args.train_steps, args.quiet)
+        checkpoint = train_and_evaluate(drive, out, out / "poses.sqlite", args.train_steps, args.quiet, args.arch)
         ok &= checkpoint is not None
     ok &= call_service(drive, out, checkpoint)
     return 0 if ok else 1
@@ -143,15 +149,18 @@ def call_service(drive, out: Path, checkpoint: Path | None) -> bool:
     return ok
 
 
-def train_and_evaluate(drive, out: Path, poses: Path, steps: int, quiet: bool) -> Path | None:
-    """Steps 6-7: a small LiDARTouch Monodepth2-L on the drive, its metrics, a depth PNG and the CDR plot."""
-    t0 = _step(f"6. train LiDARTouch-Monodepth2-L (PnP poses, photometric + masked 4-beam LiDAR), {steps} steps "
+def train_and_evaluate(drive, out: Path, poses: Path, steps: int, quiet: bool, arch: str = "monodepth2l"
+                       ) -> Path | None:
+    """Steps 6-7: a small LiDARTouch network on the drive, its metrics, a depth PNG with its preview
+    (image, LiDAR, depth) and the CDR plot."""
+    name = f"LiDARTouch-{DISPLAY_NAMES[arch]}"
+    t0 = _step(f"6. train {name} (PnP poses, photometric + masked 4-beam LiDAR), {steps} steps "
                "at 96x320 on the CPU")
     # The defaults are configs/lidartouch_monodepth2l.yaml (the paper's LiDARTouch setting), plus the
     # paper's dilated LiDAR supervision: in a few hundred steps the network is otherwise metric only on
-    # the LiDAR rows (bench/metric_scale.py).
+    # the LiDAR rows (bench/metric_scale.py). The other networks take the same objective, as in the paper.
     settings = [f"optim.max_steps={steps}", "optim.lr=5e-4", "run.checkpoint_every=50", "run.log_every=10",
-                "data.cache_images=true", "loss.lidar_dilation=10"]
+                "data.cache_images=true", "loss.lidar_dilation=10", f"model.arch={arch}"]
     cfg = with_resolution(load_config(None, settings), 96, 320)
     dataset = build_dataset(cfg, [drive], poses)
     # The batch size does not shape the samples, so one dataset serves; a tiny drive gets a smaller batch.
@@ -173,9 +182,12 @@ def train_and_evaluate(drive, out: Path, poses: Path, steps: int, quiet: bool) -
     frame = frames[len(frames) // 2]
     depth = predict_frame(predictor, drive, frame)
     write_depth_png(out / f"depth_{frame:010d}.png", depth)
-    write_png(out / f"depth_{frame:010d}.preview.png", colourise_depth(depth, predictor.spec.max_depth))
-    write_cdr_csv(out / "cdr.csv", {"LiDARTouch-Monodepth2-L": ev.cdr})
-    plot_cdr(out / "cdr.png", {"LiDARTouch-Monodepth2-L": ev.cdr})
+    lidar = frame_sparse_depth(drive, frame, SparsifyParams(beams=predictor.spec.beams))[0].depth
+    write_png(out / f"depth_{frame:010d}.preview.png",
+              depth_preview(drive.image(frame), depth, lidar if predictor.needs_lidar else None,
+                            predictor.spec.max_depth))
+    write_cdr_csv(out / "cdr.csv", {name: ev.cdr})
+    plot_cdr(out / "cdr.png", {name: ev.cdr})
     print(f"wrote {out / f'depth_{frame:010d}.png'} (+ .preview.png), {out / 'cdr.csv'}, {out / 'cdr.png'} "
           f"({time.perf_counter() - t0:.0f} s)")
     return result.last if np.isfinite(ev.metric.abs_rel) else None

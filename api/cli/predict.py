@@ -12,22 +12,24 @@ from geoservice.calibration import load_calibration
 from geoservice.depth_png import write_depth_png
 from geoservice.fileio import read_image, write_png
 from geoservice.lidar import load_scan
-from geoservice.preview import colourise_depth
+from geoservice.preview import depth_preview
 from geoservice.sparsify import scan_sparse_depth
 from learn.inference import DepthPredictor
 
 
 def configure(p: argparse.ArgumentParser) -> None:
     p.description = ("Depth of one image at its own size, written as a KITTI depth PNG (uint16, metres x 256). A "
-                     "LiDAR model (Monodepth2-L) also needs the frame's scan and calibration: --calib is a KITTI raw "
-                     "date folder, a calib_cam_to_cam.txt with calib_velo_to_cam.txt beside it, or an odometry "
+                     "LiDAR model (Monodepth2-L, S2D, NLSPN, ACMNet, SAN) also needs the frame's scan and "
+                     "calibration: --calib is a KITTI raw date folder, a calib_cam_to_cam.txt with "
+                     "calib_velo_to_cam.txt beside it, or an odometry "
                      "calib.txt; the scan is reduced to the checkpoint's beams.")
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--image", required=True, help="PNG or JPEG")
     p.add_argument("--scan", help="KITTI velodyne .bin of the same frame")
     p.add_argument("--calib", help="calibration (see above); needed with --scan")
     p.add_argument("--out", required=True, help="output depth PNG")
-    p.add_argument("--preview", action="store_true", help="also write OUT with .preview.png: a colourised depth")
+    p.add_argument("--preview", action="store_true",
+                   help="also write OUT with .preview.png: the image, the LiDAR input and the depth stacked")
     p.add_argument("--device", default="cpu")
     p.set_defaults(func=run)
 
@@ -57,7 +59,8 @@ def run(args: argparse.Namespace) -> int:
     msg = f"{out}: {w}x{h}, depth {depth.min():.2f}-{depth.max():.2f} m, median {float(np.median(depth)):.2f} m"
     if args.preview:
         preview = out.with_suffix(".preview.png")
-        write_png(preview, colourise_depth(depth, predictor.spec.max_depth))
+        lidar = None if sparse is None else sparse.depth
+        write_png(preview, depth_preview(image, depth, lidar, predictor.spec.max_depth))
         msg += f"; preview {preview}"
     print(msg)
     return 0

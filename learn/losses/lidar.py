@@ -19,7 +19,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from learn.config import LidarMode, LidarSpace
-from learn.networks.depth_net import sparse_to_inverse_depth
+from learn.networks.base import sparse_to_inverse_depth
 
 SPACES: tuple[str, ...] = get_args(LidarSpace)
 MODES: tuple[str, ...] = get_args(LidarMode)

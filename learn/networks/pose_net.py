@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from learn.networks.depth_net import IMAGE_MEAN, IMAGE_STD
+from learn.networks.base import IMAGE_MEAN, IMAGE_STD
 from learn.networks.resnet import ResNetEncoder
 from learn.warping import pose_vec_to_matrix
 

@@ -14,7 +14,8 @@ BLOCKS_PER_LAYER = {18: (2, 2, 2, 2), 34: (3, 4, 6, 3)}
 LAYER_CHANNELS = (64, 128, 256, 512)
 
 
-def _check_num_layers(num_layers: int) -> None:
+def check_num_layers(num_layers: int) -> None:
+    """ValueError unless ``num_layers`` is a ResNet depth written here (18 or 34)."""
     if num_layers not in BLOCKS_PER_LAYER:
         raise ValueError(f"num_layers must be one of {sorted(BLOCKS_PER_LAYER)}, got {num_layers}")
 
@@ -45,6 +46,23 @@ class BasicBlock(nn.Module):
         return self.relu(out + identity)
 
 
+def make_layer(in_channels: int, out_channels: int, blocks: int, stride: int) -> nn.Sequential:
+    """A ResNet stage: ``blocks`` BasicBlocks, the first one with ``stride`` (and a projection if needed)."""
+    layer = [BasicBlock(in_channels, out_channels, stride)]
+    layer += [BasicBlock(out_channels, out_channels) for _ in range(blocks - 1)]
+    return nn.Sequential(*layer)
+
+
+def init_resnet_weights(module: nn.Module) -> None:
+    """He initialisation of every conv, unit-scale zero-shift batch norms (ResNet's initialisation)."""
+    for m in module.modules():
+        if isinstance(m, nn.Conv2d | nn.ConvTranspose2d):
+            nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+        elif isinstance(m, nn.BatchNorm2d):
+            nn.init.ones_(m.weight)
+            nn.init.zeros_(m.bias)
+
+
 class ResNetEncoder(nn.Module):
     """ResNet-18 or -34 feature extractor.
 
@@ -62,7 +80,7 @@ class ResNetEncoder(nn.Module):
 
     def __init__(self, num_layers: int = 18, in_channels: int = 3, first_bn: bool = True, maxpool: bool = True) -> None:
         super().__init__()
-        _check_num_layers(num_layers)
+        check_num_layers(num_layers)
         self.num_layers = num_layers
         self.in_channels = in_channels
         self.num_ch_enc: list[int] = [64, *LAYER_CHANNELS]
@@ -73,23 +91,10 @@ class ResNetEncoder(nn.Module):
         self.maxpool: nn.Module = nn.MaxPool2d(3, stride=2, padding=1) if maxpool else nn.Identity()
         blocks = BLOCKS_PER_LAYER[num_layers]
         strides = (1 if maxpool else 2, 2, 2, 2)
-        layers = []
-        channels = 64
-        for out_channels, n, stride in zip(LAYER_CHANNELS, blocks, strides, strict=True):
-            layer = [BasicBlock(channels, out_channels, stride)]
-            layer += [BasicBlock(out_channels, out_channels) for _ in range(n - 1)]
-            layers.append(nn.Sequential(*layer))
-            channels = out_channels
-        self.layer1, self.layer2, self.layer3, self.layer4 = layers
-        self._init_weights()
-
-    def _init_weights(self) -> None:
-        for m in self.modules():
-            if isinstance(m, nn.Conv2d):
-                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
-            elif isinstance(m, nn.BatchNorm2d):
-                nn.init.ones_(m.weight)
-                nn.init.zeros_(m.bias)
+        ins = (64, *LAYER_CHANNELS[:-1])
+        self.layer1, self.layer2, self.layer3, self.layer4 = (
+            make_layer(i, o, n, s) for i, o, n, s in zip(ins, LAYER_CHANNELS, blocks, strides, strict=True))
+        init_resnet_weights(self)
 
     def forward(self, x: Tensor) -> list[Tensor]:
         f0 = self.relu(self.bn1(self.conv1(x)))

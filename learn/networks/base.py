@@ -1,0 +1,96 @@
+"""What every depth network shares: the input contract, the image normalisation, the depth range.
+
+Contract of a depth network: ``forward(image, sparse_depth) -> [disp_0, ...]``, image (B, 3, H, W) float
+in [0, 1], sparse_depth (B, 1, H, W) metres with 0 = no return (None for a camera-only network); each
+disp (B, 1, h, w) a sigmoid disparity in [0, 1] at the input size or a power-of-two fraction of it, the
+first one the prediction; ``depth(disp)`` maps a disparity to metres in [min_depth, max_depth]. H and W
+must be multiples of 32, at least 64.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+# Monodepth2's input normalisation, applied inside the networks so callers pass plain [0, 1] images.
+IMAGE_MEAN = 0.45
+IMAGE_STD = 0.225
+SIZE_MULTIPLE = 32
+# The stride-32 map must be at least 2 x 2 for the decoder's reflection padding.
+MIN_SIZE = 64
+
+
+def disp_to_depth(disp: Tensor, min_depth: float, max_depth: float) -> Tensor:
+    """Monodepth2 mapping of a sigmoid disparity in [0, 1] to depth in metres in [min_depth, max_depth]."""
+    min_disp = 1.0 / max_depth
+    max_disp = 1.0 / min_depth
+    return 1.0 / (min_disp + (max_disp - min_disp) * disp)
+
+
+def depth_to_disp(depth: Tensor, min_depth: float, max_depth: float) -> Tensor:
+    """The inverse of :func:`disp_to_depth`: metres (clamped to [min_depth, max_depth]) -> disparity in [0, 1]."""
+    min_disp = 1.0 / max_depth
+    max_disp = 1.0 / min_depth
+    return (1.0 / depth.clamp(min_depth, max_depth) - min_disp) / (max_disp - min_disp)
+
+
+def sparse_to_inverse_depth(sparse_depth: Tensor) -> Tensor:
+    """1 / H where H > 0, else 0; same shape. Metres -> 1/m (and, applied twice, back)."""
+    has_return = sparse_depth > 0
+    # The clamp keeps the unused branch finite, so no inf/NaN leaks through torch.where.
+    return torch.where(has_return, 1.0 / sparse_depth.clamp_min(1e-6), torch.zeros_like(sparse_depth))
+
+
+def normalise_image(image: Tensor) -> Tensor:
+    """(B, 3, H, W) in [0, 1] -> the network's zero-centred input."""
+    return (image - IMAGE_MEAN) / IMAGE_STD
+
+
+def check_image(image: Tensor) -> None:
+    """ValueError unless ``image`` is (B, 3, H, W) with H, W multiples of 32, at least 64."""
+    if image.dim() != 4 or image.shape[1] != 3:
+        raise ValueError(f"image must be (B, 3, H, W), got {tuple(image.shape)}")
+    h, w = image.shape[-2:]
+    if h % SIZE_MULTIPLE or w % SIZE_MULTIPLE or h < MIN_SIZE or w < MIN_SIZE:
+        raise ValueError(f"image height and width must be multiples of {SIZE_MULTIPLE} and at least {MIN_SIZE}, "
+                         f"got {h} x {w}")
+
+
+def check_sparse(image: Tensor, sparse_depth: Tensor | None, name: str) -> Tensor:
+    """``sparse_depth``, checked to be (B, 1, H, W) beside the (B, 3, H, W) image; ValueError naming the network."""
+    if sparse_depth is None:
+        raise ValueError(f"{name} needs sparse_depth (B, 1, H, W) in metres, 0 = no return")
+    expected = (image.shape[0], 1, *image.shape[-2:])
+    if tuple(sparse_depth.shape) != expected:
+        raise ValueError(f"sparse_depth must be {expected}, got {tuple(sparse_depth.shape)}")
+    return sparse_depth
+
+
+class DepthNet(nn.Module):
+    """Depth range handling shared by the depth networks.
+
+    ``output_weights``: the weight of each output in the loss (None: all outputs weigh the same).
+    """
+
+    output_weights: tuple[float, ...] | None = None
+
+    def __init__(self, min_depth: float, max_depth: float) -> None:
+        super().__init__()
+        if not 0 < min_depth < max_depth:
+            raise ValueError(f"need 0 < min_depth < max_depth, got {min_depth}, {max_depth}")
+        self.min_depth = float(min_depth)
+        self.max_depth = float(max_depth)
+
+    def depth(self, disp: Tensor) -> Tensor:
+        """Metres in [min_depth, max_depth] from a sigmoid disparity of any shape."""
+        return disp_to_depth(disp, self.min_depth, self.max_depth)
+
+    def disp(self, depth: Tensor) -> Tensor:
+        """The disparity in [0, 1] of a depth in metres (clamped to the range)."""
+        return depth_to_disp(depth, self.min_depth, self.max_depth)
+
+
+def conv_bn_relu(in_channels: int, out_channels: int, stride: int = 1) -> nn.Sequential:
+    """3x3 conv (zero padding 1, no bias) + batch norm + ReLU."""
+    return nn.Sequential(nn.Conv2d(in_channels, out_channels, 3, stride=stride, padding=1, bias=False),
+                         nn.BatchNorm2d(out_channels), nn.ReLU(inplace=True))

@@ -1,0 +1,97 @@
+"""Point graphs for ACMNet, in plain torch ops: sparse points of a depth map and their k nearest neighbours.
+
+The k-NN search is a chunked brute force: distances from a block of query points to every point,
+blocks sized so that a block's distance matrix stays under a fixed number of elements. Memory stays
+bounded for tens of thousands of points (a 64-beam scan at full resolution), where one N x N matrix
+would not fit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+# Elements of one block of the distance computation (x 3 coordinates, float32): ~100 MB.
+BLOCK_ELEMENTS = 8_000_000
+
+
+def knn(points: Tensor, batch: Tensor, k: int, block_elements: int = BLOCK_ELEMENTS) -> tuple[Tensor, Tensor]:
+    """The k nearest other points of every point within its own batch element.
+
+    points: (N, 3) float, metres; batch: (N,) int64, the batch element of each point.
+    Returns idx (N, k) int64 into ``points``, nearest first, and valid (N, k) bool: False where the
+    batch element has fewer than k + 1 points (idx is then the point itself).
+    """
+    n = points.shape[0]
+    idx = torch.arange(n, device=points.device).unsqueeze(1).repeat(1, k)
+    valid = torch.zeros(n, k, dtype=torch.bool, device=points.device)
+    if n < 2:
+        return idx, valid
+    kk = min(k, n - 1)
+    rows = max(1, block_elements // (3 * n))
+    for start in range(0, n, rows):
+        q = points[start:start + rows]
+        d2 = (q[:, None, :] - points[None, :, :]).pow(2).sum(-1)                 # (rows, N)
+        other = batch[start:start + rows, None] != batch[None, :]
+        d2 = d2.masked_fill(other, float("inf"))
+        own = torch.arange(start, start + q.shape[0], device=points.device)
+        d2[torch.arange(q.shape[0], device=points.device), own] = float("inf")
+        dist, nearest = d2.topk(kk, dim=1, largest=False)
+        ok = torch.isfinite(dist)
+        idx[start:start + rows, :kk] = torch.where(ok, nearest, own[:, None])
+        valid[start:start + rows, :kk] = ok
+    return idx, valid
+
+
+@dataclass(frozen=True)
+class PointGraph:
+    """The sparse points of one scale and their k-NN graph.
+
+    cells: (M,) int64 flat index of each point's cell in a (B, h, w) map; xyz: (M, 3) camera
+    coordinates, metres; neighbours: (M, k) int64 into the points; valid: (M, k) bool.
+    """
+
+    cells: Tensor
+    xyz: Tensor
+    neighbours: Tensor
+    valid: Tensor
+
+    @property
+    def offsets(self) -> Tensor:
+        """(M, k, 3) neighbour minus point, metres (0 for invalid neighbours)."""
+        d = self.xyz[self.neighbours] - self.xyz[:, None, :]
+        return d * self.valid[..., None]
+
+
+def pooled_points(sparse_depth: Tensor, K: Tensor, stride: int) -> tuple[Tensor, Tensor]:
+    """The points of a sparse depth map max-pooled by ``stride``, back-projected at their own pixels.
+
+    sparse_depth: (B, 1, H, W) metres, 0 = none; K: (B, 3, 3) intrinsics at (H, W).
+    Returns cells (M,) int64 flat index into (B, H / stride, W / stride) and xyz (M, 3) metres, camera
+    frame: the pooled return (the farthest of its cell, as ACMNet's max-pooling) back-projected from
+    the full-resolution pixel it came from.
+    """
+    b, _, _, w = sparse_depth.shape
+    pooled, where = F.max_pool2d(sparse_depth, stride, stride, return_indices=True)
+    pooled, where = pooled.flatten(), where.flatten()          # where: flat index into the (H, W) map
+    cells = torch.nonzero(pooled > 0).squeeze(1)
+    z = pooled[cells]
+    cell_batch = torch.div(cells, pooled.numel() // b, rounding_mode="floor")
+    pix = where[cells]
+    v = torch.div(pix, w, rounding_mode="floor").to(z.dtype)
+    u = (pix % w).to(z.dtype)
+    Kb = K[cell_batch]
+    x = (u - Kb[:, 0, 2]) * z / Kb[:, 0, 0]
+    y = (v - Kb[:, 1, 2]) * z / Kb[:, 1, 1]
+    return cells, torch.stack([x, y, z], dim=1)
+
+
+def point_graph(sparse_depth: Tensor, K: Tensor, stride: int, k: int) -> PointGraph:
+    """:func:`pooled_points` at ``stride`` and their k-NN graph (:func:`knn`)."""
+    cells, xyz = pooled_points(sparse_depth, K, stride)
+    per_image = sparse_depth.shape[-2] // stride * (sparse_depth.shape[-1] // stride)
+    neighbours, valid = knn(xyz, torch.div(cells, per_image, rounding_mode="floor"), k)
+    return PointGraph(cells, xyz, neighbours, valid)

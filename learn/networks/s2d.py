@@ -1,0 +1,31 @@
+"""LiDARTouch-S2D: Ma et al.'s self-supervised sparse-to-dense network, as LiDARTouch adapts it.
+
+The early-fusion ResNet-34 encoder-decoder of :mod:`learn.networks.fusion_backbone` on the image and
+the sparse depth given as inverse depth; the head is a reflection-padded 3x3 conv and a sigmoid whose
+output is a disparity in the network's depth range (the LiDARTouch adaptation: the original regresses
+depth with a ReLU). Mono-scale: ``forward`` returns one full-resolution disparity.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from learn.networks.base import DepthNet, check_image, check_sparse, normalise_image, sparse_to_inverse_depth
+from learn.networks.depth_decoder import Conv3x3
+from learn.networks.fusion_backbone import FEATURE_CHANNELS, FusionBackbone
+
+
+class S2D(DepthNet):
+    """``forward(image (B, 3, H, W) in [0, 1], sparse_depth (B, 1, H, W) metres) -> [disp (B, 1, H, W)]``."""
+
+    def __init__(self, num_layers: int = 34, min_depth: float = 0.1, max_depth: float = 100.0) -> None:
+        super().__init__(min_depth, max_depth)
+        self.backbone = FusionBackbone(num_layers)
+        self.head = Conv3x3(FEATURE_CHANNELS, 1)
+
+    def forward(self, image: Tensor, sparse_depth: Tensor | None = None) -> list[Tensor]:
+        check_image(image)
+        sparse_depth = check_sparse(image, sparse_depth, "S2D")
+        features = self.backbone(normalise_image(image), sparse_to_inverse_depth(sparse_depth))
+        return [torch.sigmoid(self.head(features))]
