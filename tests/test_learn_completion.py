@@ -15,7 +15,7 @@ from learn.config import LossConfig
 from learn.networks import ARCHS, LIDAR_ARCHS, NETWORKS, SAN, build_depth_net
 from learn.networks.graph import knn, pooled_points
 from learn.networks.nlspn import BASE_OFFSETS, NLSPN, normalise_affinity, propagate, sample_neighbours, sampling_grid
-from learn.networks.sparse_conv import MaskedConv2d, SparseEncoder
+from learn.networks.sparse_conv import MaskedBatchNorm2d, MaskedConv2d, SparseEncoder
 from learn.objective import Objective, PoseInputs, scale_of
 
 
@@ -230,3 +230,18 @@ def test_san_without_lidar_is_its_image_path() -> None:
     for a, b in zip(alone, path, strict=True):
         assert torch.equal(a, b)
     assert (completed[0] - alone[0]).abs().max() > 1e-4
+
+
+def test_masked_batch_norm_uses_the_active_sites_only() -> None:
+    g = torch.Generator().manual_seed(13)
+    x = torch.randn(2, 4, 6, 7, generator=g) * 3 + 1
+    mask = (torch.rand(2, 1, 6, 7, generator=g) < 0.4).float()
+    bn = MaskedBatchNorm2d(4)
+    out = bn(x, mask)
+    active = x.permute(1, 0, 2, 3)[:, mask[:, 0].bool()]           # (C, n) the active values
+    ref = torch.nn.BatchNorm1d(4)
+    expected = ref(active.T).T
+    torch.testing.assert_close(out.permute(1, 0, 2, 3)[:, mask[:, 0].bool()], expected, rtol=1e-5, atol=1e-5)
+    assert (out[mask.expand_as(out) == 0] == 0).all()
+    torch.testing.assert_close(bn.running_mean, ref.running_mean)
+    torch.testing.assert_close(bn.running_var, ref.running_var)

@@ -35,6 +35,9 @@ from learn.networks.fusion_backbone import FEATURE_CHANNELS, FusionBackbone
 NEIGHBOURS = 8
 ITERATIONS = 18
 GAMMA_INIT = 0.5 * NEIGHBOURS
+# Initial affinity logits: tanh(0.5) / 4 = 0.12 per neighbour (times the confidence), small weights.
+AFFINITY_BIAS_INIT = 0.5
+AFFINITY_WEIGHT_STD = 1e-3
 # The 3x3 window without its centre, (dy, dx) in pixels: where the neighbours sit before their offsets.
 BASE_OFFSETS = tuple((dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dy, dx) != (0, 0))
 
@@ -105,6 +108,15 @@ class NLSPN(DepthNet):
         self.guidance_head = head(3 * NEIGHBOURS)
         self.confidence_head = head(1)
         self.gamma = nn.Parameter(torch.tensor(GAMMA_INIT))
+        # Affinities start positive: the first propagations are then a convex combination, a stable
+        # diffusion. With default-initialised (random-sign) logits, a step can amplify the high
+        # frequencies of the depth up to 3x (centre weight up to 2, neighbours negative), 18 steps
+        # drive it out of the depth range, and its clamp leaves no gradient: on the real drive the
+        # depth had not left its 0.2 m start after 40 steps (0.6 s per step) where it reached ~9 m
+        # without propagation.
+        logits = self.guidance_head[-1].conv
+        nn.init.normal_(logits.weight[2 * NEIGHBOURS:], std=AFFINITY_WEIGHT_STD)
+        nn.init.constant_(logits.bias[2 * NEIGHBOURS:], AFFINITY_BIAS_INIT)
 
     def initial(self, image: Tensor, sparse_depth: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """Initial depth (B, 1, H, W) metres, offsets (B, 16, H, W) px, affinity logits (B, 8, H, W)

@@ -6,7 +6,7 @@ original's Minkowski convolutions; kernels 5, 5, 3, 3, 3) reads the inverse spar
 zero where no return reached, are fused with the image encoder's skips as PackNet-SAN does:
 skip * w_i + sparse_i + b_i, with learned scalars w_i (initially 1) and b_i (initially 0) per scale.
 Without LiDAR the same network predicts from the image path alone (the plain skips); with it, it
-completes. The original's sparse batch norms are left out (a batch norm over active sites only).
+completes. Its sparse batch norms take their statistics over the active sites only, as Minkowski's do.
 The sparse stages take the image encoder's channels (64, 64, 128, 256, 512 for a ResNet-18), so their
 maps add to its skips.
 """
