@@ -18,7 +18,7 @@ vehicle masks, on frames it never trained on and, beside them, on its training f
    trained on; 35 is only a source image of 34) against their 64-beam scans projected into the image,
    beside nearest-neighbour filling of the same 4-beam input (a free baseline a learned model must beat).
 
-    python bench/metric_scale.py [--budget 300] [--models md2l,acmnet,...] [--height 96 --width 320]
+    python bench/metric_scale.py [--budget 240] [--models md2l,acmnet,...] [--height 96 --width 320]
                                  [--skip-real] [--steps N]
 
 Settings for short CPU runs (all models): batch 4, lr 5e-4 with the official step schedule (x0.1 when
@@ -190,7 +190,7 @@ def goals(results: dict[str, Evaluation]) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--budget", type=float, default=300.0, help="training seconds per model (default 300)")
+    ap.add_argument("--budget", type=float, default=240.0, help="training seconds per model (default 240)")
     ap.add_argument("--models", default=",".join(DEFAULT_MODELS),
                     help=f"comma-separated, of {', '.join(MODELS)} (default: all but acmnet_gt)")
     ap.add_argument("--height", type=int, default=96)
