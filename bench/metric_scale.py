@@ -19,11 +19,12 @@ vehicle masks, on frames it never trained on and, beside them, on its training f
    beside nearest-neighbour filling of the same 4-beam input (a free baseline a learned model must beat).
 
     python bench/metric_scale.py [--budget 240] [--models md2l,acmnet,...] [--height 96 --width 320]
-                                 [--skip-real] [--steps N]
+                                 [--skip-real] [--skip-synthetic] [--steps N] [--precision auto|fp32|bf16]
 
 Settings for short CPU runs (all models): batch 4, lr 5e-4 with the official step schedule (x0.1 when
-half the budget is spent, so the checkpoint is not a noisy high-lr step), the trainer's default
-precision (bf16 autocast + channels-last on a CPU with native bf16). Without the LiDAR dilation, a few
+half the budget is spent, so the checkpoint is not a noisy high-lr step), fp32 unless --precision
+says otherwise (bf16 + channels-last made Monodepth2-L collapse on the real drive: see learn/config.py).
+Without the LiDAR dilation, a few
 hundred steps leave the multi-scale network metric only on the LiDAR rows (scale ratio 1.19 synthetic,
 1.65 real at 240 s); with it, 0.99-1.17 synthetic and 0.98 real. The goals (every LiDARTouch network
 metric, scale ratio in [0.9, 1.1]; LiDARTouch-ACMNet at least as good as LiDARTouch-Monodepth2-L on
@@ -105,7 +106,8 @@ def _config(name: str, extra: list[str], args):
     budget = ([f"optim.max_steps={args.steps}"] if args.steps else
               ["optim.max_steps=1000000", f"run.time_budget_s={args.budget}"])
     sets = [f"data.batch_size={args.batch}", "run.log_every=10", f"optim.lr={args.lr}", *budget,
-            "optim.schedule=official", "run.checkpoint_every=1000000", "data.cache_images=true", *extra]
+            "optim.schedule=official", "run.checkpoint_every=1000000", "data.cache_images=true",
+            f"run.precision={args.precision}", f"run.channels_last={str(args.precision != 'fp32').lower()}", *extra]
     return with_resolution(load_config(CONFIGS / name, sets), args.height, args.width)
 
 
@@ -201,6 +203,8 @@ def main() -> None:
     ap.add_argument("--skip-real", action="store_true")
     ap.add_argument("--skip-synthetic", action="store_true")
     ap.add_argument("--steps", type=int, help="train this many steps instead of --budget seconds (bit-reproducible)")
+    ap.add_argument("--precision", default="fp32", choices=["auto", "fp32", "bf16"],
+                    help="training precision (default fp32, the trainer's; the others with channels-last)")
     args = ap.parse_args()
     args.models = [m for m in args.models.split(",") if m]
     unknown = set(args.models) - set(MODELS)

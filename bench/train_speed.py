@@ -4,7 +4,7 @@ Training: samples/s of full optimisation steps (forward of the depth network, wa
 sources at 4 scales, the loss, backward, Adam) on batches of real frames loaded beforehand, so the
 number is the model's; the data loading time per sample is reported beside it. Inference: ms per
 frame through ``DepthPredictor`` (resize, network, upsampling to 1242x375; fp32). CPU in fp32 and in
-the trainer's default precision (bf16 autocast + channels-last where the CPU computes bf16), and
+`run.precision: auto` (bf16 autocast + channels-last where the CPU computes bf16), and
 CUDA alike when a GPU is present.
 
     python bench/train_speed.py [--height 192 --width 640] [--batch 4] [--steps 5]
@@ -90,7 +90,7 @@ def main() -> None:
         batches = [collate(samples[i:i + args.batch]) for i in range(0, n, args.batch)]
         threads = torch.get_num_threads()
         rows = [("cpu", "fp32", f"cpu fp32 ({threads} threads)"),
-                ("cpu", "auto", f"cpu default: {autocast_label('cpu')} ({threads} threads)")]
+                ("cpu", "auto", f"cpu {autocast_label('cpu')} ({threads} threads)")]
         if torch.cuda.is_available():
             name = torch.cuda.get_device_name(0)
             rows += [("cuda", "fp32", f"cuda fp32 ({name})"),

@@ -102,9 +102,13 @@ class OptimConfig(_Section):
 class RunConfig(_Section):
     seed: int = 0
     device: str = "auto"
-    precision: Precision = Field("auto", description="auto: bf16 autocast where the CPU or GPU computes bf16 "
-                                                     "natively, else fp32; fp32 | bf16 | fp16 (CUDA) forces one")
-    channels_last: bool = Field(True, description="channels-last memory format for the networks (faster convs)")
+    # fp32 by default: with bf16 + channels-last, LiDARTouch-Monodepth2-L trained on frames 0-34 of the
+    # real drive (bench/metric_scale.py --skip-synthetic --models md2l, 240 s) collapsed to 0.3 m depth
+    # (AbsRel 0.968 on frames 36-50) where fp32 reached AbsRel 0.226, scale 1.023.
+    precision: Precision = Field("fp32", description="fp32 | auto (bf16 autocast where the CPU or GPU computes "
+                                                     "bf16 natively, else fp32) | bf16 | fp16 (CUDA)")
+    channels_last: bool = Field(False, description="channels-last memory format for the networks (faster convs "
+                                                   "with bf16)")
     log_every: int = Field(10, gt=0)
     checkpoint_every: int = Field(100, gt=0)
     image_every: int = Field(200, gt=0)
