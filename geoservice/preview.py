@@ -37,10 +37,10 @@ def depth_preview(image: np.ndarray, depth: np.ndarray, sparse: np.ndarray | Non
 
     image: (H, W, 3) uint8 RGB; depth: (H, W) metres; sparse: (H, W) metres, 0 = no return (None for
     a camera-only model: no LiDAR row). The LiDAR and the prediction share one colour scale (that of
-    the prediction), so a person sees at a glance what the network added to its LiDAR; each return
-    is drawn 3x3 pixels large to be visible.
+    the LiDAR, the measurement, when there is one), so a person sees at a glance what the network
+    added to its LiDAR and where it disagrees; each return is drawn 3x3 pixels large to be visible.
     """
-    inv, _ = _inverse(depth)
+    inv, _ = _inverse(depth if sparse is None or not (sparse > 0).any() else sparse)
     hi = float(np.percentile(inv[inv > 0], 95)) if (inv > 0).any() else 1.0
     rows = [image]
     if sparse is not None:
