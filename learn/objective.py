@@ -3,8 +3,7 @@
 Per output of the network (a decoder scale, or one of several full-resolution outputs; each
 disparity upsampled to the training resolution first, as Monodepth2 does), the loss is a data term
 plus the edge-aware smoothness, averaged over the outputs (weighted, for a network that says so);
-the IMU term of a pose network is added
-once per batch:
+the IMU term of a pose network is added once per batch:
 
 - data term, one of: :func:`supervised_term` (|D - ground truth|, the Lgt upper bound),
   :func:`photometric_term` (camera only), :func:`lidar_term` (the LiDAR naive / masked / hinted
