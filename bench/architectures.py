@@ -28,7 +28,7 @@ import torch
 
 from geoservice import jsonio
 from learn.networks.depth_net import ARCHS, DISPLAY_NAMES, build_depth_net
-from learn.precision import autocast_dtype
+from learn.precision import autocast, autocast_dtype, precision_name
 
 SIZES = ((96, 320), (192, 640), (384, 1280))
 # The body each network has in the paper (S2D and NLSPN: ResNet-34) and its original parameter count,
@@ -73,12 +73,11 @@ def measure(arch: str, device_name: str, repeat: int, sizes) -> dict:
     net = build_depth_net(arch, LAYERS.get(arch, 18)).to(device)
     fast = autocast_dtype("auto", device)
     row = {"arch": arch, "params_m": sum(p.numel() for p in net.parameters()) / 1e6,
-           "fast": "fp32" if fast is None else str(fast).removeprefix("torch."), "forward": {}, "train": {}}
+           "fast": precision_name(fast), "forward": {}, "train": {}}
     base_mb = peak_mb(device)
 
     def forward(model, x, s, dtype):
-        with torch.inference_mode(), torch.autocast(device.type, dtype=dtype or torch.float32,
-                                                    enabled=dtype is not None):
+        with torch.inference_mode(), autocast(device, dtype):
             model(x, s)
 
     net.eval()
@@ -98,7 +97,7 @@ def measure(arch: str, device_name: str, repeat: int, sizes) -> dict:
         opt = torch.optim.Adam(model.parameters(), lr=1e-5)
 
         def step(model=model, opt=opt, dtype=dtype):
-            with torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
+            with autocast(device, dtype):
                 disps = model(x, s)
             loss = sum(d.float().mean() for d in disps)
             opt.zero_grad(set_to_none=True)

@@ -28,7 +28,7 @@ from learn.config import load_config
 from learn.data.batch import collate
 from learn.evaluate import predict_frame
 from learn.inference import DepthPredictor
-from learn.precision import autocast_dtype
+from learn.precision import autocast_dtype, precision_name
 from learn.trainer import Training, build_dataset, with_resolution
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "lidartouch_monodepth2l.yaml"
@@ -64,7 +64,7 @@ def measure(device: str, precision: str, args, dataset, batches, tmp: Path) -> t
 
 def autocast_label(device: str) -> str:
     dtype = autocast_dtype("auto", torch.device(device))
-    return "fp32 (no native bf16)" if dtype is None else f"channels-last + {str(dtype).removeprefix('torch.')} autocast"
+    return "fp32 (no native bf16)" if dtype is None else f"channels-last + {precision_name(dtype)} autocast"
 
 
 def main() -> None:

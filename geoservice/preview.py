@@ -40,12 +40,13 @@ def depth_preview(image: np.ndarray, depth: np.ndarray, sparse: np.ndarray | Non
     the LiDAR, the measurement, when there is one), so a person sees at a glance what the network
     added to its LiDAR and where it disagrees; each return is drawn 3x3 pixels large to be visible.
     """
-    inv, _ = _inverse(depth if sparse is None or not (sparse > 0).any() else sparse)
+    lidar_inv = None if sparse is None else _inverse(sparse)[0]
+    inv = _inverse(depth)[0] if lidar_inv is None or not (lidar_inv > 0).any() else lidar_inv
     hi = float(np.percentile(inv[inv > 0], 95)) if (inv > 0).any() else 1.0
     rows = [image]
-    if sparse is not None:
+    if lidar_inv is not None:
         # Nearest return wins where the enlarged points overlap: grow the inverse depth with a max filter.
-        grown = cv2.dilate(_inverse(sparse)[0], np.ones((3, 3), np.uint8))
+        grown = cv2.dilate(lidar_inv, np.ones((3, 3), np.uint8))
         rows.append(_colour(grown, grown > 0, 1.0 / max_depth if max_depth else 0.0, hi))
     rows.append(colourise_depth(depth, max_depth, hi))
     return np.concatenate(rows, axis=0)

@@ -217,6 +217,7 @@ class Objective:
         supervision, identity = self._context(batch, poses)
         n = min(cfg.scales, len(disps))
         w = [1.0] * n if weights is None else [float(v) for v in weights[:n]]
+        total_weight = sum(w)
         total = torch.zeros((), device=batch.sparse_depth.device)
         sums: dict[str, float] = {}
         depth0 = None
@@ -231,8 +232,8 @@ class Objective:
                 for k, v in parts.items():
                     sums[k] = sums.get(k, 0.0) + w[s] * float(v)
             total = total + w[s] * term
-        total = total / sum(w)
-        out = {k: v / sum(w) for k, v in sums.items()}
+        total = total / total_weight
+        out = {k: v / total_weight for k, v in sums.items()}
         if cfg.imu > 0 and poses.translation is not None:
             imu, parts = imu_term(cfg, batch, poses)
             total = total + imu

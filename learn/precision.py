@@ -10,6 +10,7 @@ fp32 nonetheless (see ``RunConfig.precision``): one measured short run collapsed
 
 from __future__ import annotations
 
+from contextlib import AbstractContextManager
 from functools import cache
 from pathlib import Path
 
@@ -49,3 +50,13 @@ def autocast_dtype(precision: Precision, device: torch.device) -> torch.dtype | 
     if device.type == "cuda":
         return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
     return torch.bfloat16 if device.type == "cpu" and cpu_has_bf16() else None
+
+
+def autocast(device: torch.device, dtype: torch.dtype | None) -> AbstractContextManager:
+    """``torch.autocast`` to ``dtype`` on ``device``'s type; a no-op context for None (fp32)."""
+    return torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None)
+
+
+def precision_name(dtype: torch.dtype | None) -> str:
+    """"fp32" for None, else the dtype's short name ("bfloat16", "float16")."""
+    return "fp32" if dtype is None else str(dtype).removeprefix("torch.")

@@ -34,7 +34,7 @@ from learn.data.dataset import DatasetConfig, DepthDataset
 from learn.distributed import DistEnv, max_over_processes, mean_over_processes, setup_distributed, wrap_ddp
 from learn.networks.pose_net import PoseNet
 from learn.objective import Objective, PoseInputs
-from learn.precision import autocast_dtype
+from learn.precision import autocast, autocast_dtype
 from learn.runlog import RunLogger
 
 
@@ -274,8 +274,7 @@ class Training:
         if self.train_pose is not None:
             self.train_pose.train()
         lidar = batch.sparse_depth if self.spec.needs_lidar else None
-        with torch.autocast(self.device.type, dtype=self.autocast_dtype or torch.float32,
-                            enabled=self.autocast_dtype is not None):
+        with autocast(self.device, self.autocast_dtype):
             disps = self.train_model(batch.image_aug, lidar)
             poses = self._poses(batch)
         disps = [d.float() for d in disps]

@@ -64,25 +64,33 @@ def synth_odometry(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
-def trained_checkpoint(real_drive_path: Path, tmp_path_factory) -> Path:
+def real_pose_cache(real_drive_path: Path, tmp_path_factory) -> Path:
+    """The pose cache of the real drive: 4 beams, sources at -1 and +1 (what the training configs use)."""
+    from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
+    from geoservice.posecache import PoseCache
+
+    path = tmp_path_factory.mktemp("real_poses") / "poses.sqlite"
+    params = PoseBuildParams(beams=4, offsets=(-1, 1))
+    with PoseCache(path, params.to_dict()) as cache:
+        build_poses([plan_drive(open_drive(real_drive_path), params)], cache, params, workers=2)
+    return path
+
+
+@pytest.fixture(scope="session")
+def trained_checkpoint(real_drive_path: Path, real_pose_cache: Path, tmp_path_factory) -> Path:
     """A LiDARTouch Monodepth2-L (PnP poses, photometric + masked 4-beam LiDAR) trained on the real
     drive for 100 steps at 96x320 (about two minutes on 2 CPU cores); its last checkpoint.
 
     Batches of 4 make such a short run noisy: measured at the LiDAR pixels of frames 5, 10, 25, 45,
     the median relative error was 5-8 % after 100 and 110 steps but 19-25 % after 120 (recovering
     to 7-12 % at 130), so the step count is part of what this fixture is."""
-    from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
-    from geoservice.posecache import PoseCache
     from learn.config import load_config
     from learn.trainer import Training, build_dataset, with_resolution
 
     out = tmp_path_factory.mktemp("trained")
     drive = open_drive(real_drive_path)
-    params = PoseBuildParams(beams=4, offsets=(-1, 1))
-    with PoseCache(out / "poses.sqlite", params.to_dict()) as cache:
-        build_poses([plan_drive(drive, params)], cache, params, workers=2)
     cfg = with_resolution(load_config(REPO / "configs" / "lidartouch_monodepth2l.yaml",
                                       ["optim.max_steps=100", "optim.lr=2e-4", "data.batch_size=4",
                                        "run.checkpoint_every=50", "data.cache_images=true"]), 96, 320)
-    result = Training.create(cfg, build_dataset(cfg, [drive], out / "poses.sqlite"), out / "run").run()
+    result = Training.create(cfg, build_dataset(cfg, [drive], real_pose_cache), out / "run").run()
     return result.last

@@ -26,18 +26,6 @@ STEPS = {"s2d": 100, "nlspn": 80, "san": 80}
 FRAME = 10
 
 
-@pytest.fixture(scope="module")
-def pose_cache(real_drive, tmp_path_factory) -> Path:
-    from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
-    from geoservice.posecache import PoseCache
-
-    path = tmp_path_factory.mktemp("poses") / "poses.sqlite"
-    params = PoseBuildParams(beams=4, offsets=(-1, 1))
-    with PoseCache(path, params.to_dict()) as cache:
-        build_poses([plan_drive(real_drive, params)], cache, params, workers=2)
-    return path
-
-
 def train_short(arch: str, drive, poses: Path, out: Path) -> Path:
     from learn.config import load_config
     from learn.trainer import Training, build_dataset, with_resolution
@@ -51,8 +39,9 @@ def train_short(arch: str, drive, poses: Path, out: Path) -> Path:
 
 
 @pytest.mark.parametrize("arch", sorted(STEPS))
-def test_each_network_answers_depth_near_its_lidar(arch: str, real_drive, pose_cache: Path, tmp_path: Path) -> None:
-    checkpoint = train_short(arch, real_drive, pose_cache, tmp_path / "run")
+def test_each_network_answers_depth_near_its_lidar(arch: str, real_drive, real_pose_cache: Path,
+                                                   tmp_path: Path) -> None:
+    checkpoint = train_short(arch, real_drive, real_pose_cache, tmp_path / "run")
     lidar = frame_sparse_depth(real_drive, FRAME, SparsifyParams(beams=4))[0].depth
     files = {"image": image_upload(real_drive, FRAME), **lidar_uploads(real_drive, FRAME)}
     with serve_in_background(Settings(checkpoint=checkpoint, compute_threads=2)) as url, \

@@ -159,8 +159,9 @@ def test_pooled_points_back_project_the_pixel_of_the_return() -> None:
     sparse[0, 0, 5, 3] = 12.0        # same 2x2 cell at stride 2: the farther one is kept
     sparse[0, 0, 1, 7] = 4.0
     K = torch.tensor([[[100.0, 0, 3.5], [0, 50.0, 3.5], [0, 0, 1]]])
-    cells, xyz = pooled_points(sparse, K, 2)
+    cells, batch, xyz = pooled_points(sparse, K, 2)
     assert cells.tolist() == [3, 2 * 4 + 1]     # (y=0, x=3) and (y=2, x=1) in the 4 x 4 map
+    assert batch.tolist() == [0, 0]
     torch.testing.assert_close(xyz[0], torch.tensor([(7 - 3.5) * 4 / 100, (1 - 3.5) * 4 / 50, 4.0]))
     torch.testing.assert_close(xyz[1], torch.tensor([(3 - 3.5) * 12 / 100, (5 - 3.5) * 12 / 50, 12.0]))
 

@@ -42,7 +42,7 @@ def sparse_to_inverse_depth(sparse_depth: Tensor) -> Tensor:
 
 
 def normalise_image(image: Tensor) -> Tensor:
-    """(B, 3, H, W) in [0, 1] -> the network's zero-centred input."""
+    """(B, C, H, W) images in [0, 1] (C = 3, or 6 for a stacked pair) -> the networks' zero-centred input."""
     return (image - IMAGE_MEAN) / IMAGE_STD
 
 

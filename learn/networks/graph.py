@@ -66,13 +66,13 @@ class PointGraph:
         return d * self.valid[..., None]
 
 
-def pooled_points(sparse_depth: Tensor, K: Tensor, stride: int) -> tuple[Tensor, Tensor]:
+def pooled_points(sparse_depth: Tensor, K: Tensor, stride: int) -> tuple[Tensor, Tensor, Tensor]:
     """The points of a sparse depth map max-pooled by ``stride``, back-projected at their own pixels.
 
     sparse_depth: (B, 1, H, W) metres, 0 = none; K: (B, 3, 3) intrinsics at (H, W).
-    Returns cells (M,) int64 flat index into (B, H / stride, W / stride) and xyz (M, 3) metres, camera
-    frame: the pooled return (the farthest of its cell, as ACMNet's max-pooling) back-projected from
-    the full-resolution pixel it came from.
+    Returns cells (M,) int64 flat index into (B, H / stride, W / stride), batch (M,) int64 the batch
+    element of each, and xyz (M, 3) metres, camera frame: the pooled return (the farthest of its cell,
+    as ACMNet's max-pooling) back-projected from the full-resolution pixel it came from.
     """
     b, _, _, w = sparse_depth.shape
     pooled, where = F.max_pool2d(sparse_depth, stride, stride, return_indices=True)
@@ -86,12 +86,11 @@ def pooled_points(sparse_depth: Tensor, K: Tensor, stride: int) -> tuple[Tensor,
     Kb = K[cell_batch]
     x = (u - Kb[:, 0, 2]) * z / Kb[:, 0, 0]
     y = (v - Kb[:, 1, 2]) * z / Kb[:, 1, 1]
-    return cells, torch.stack([x, y, z], dim=1)
+    return cells, cell_batch, torch.stack([x, y, z], dim=1)
 
 
 def point_graph(sparse_depth: Tensor, K: Tensor, stride: int, k: int) -> PointGraph:
     """:func:`pooled_points` at ``stride`` and their k-NN graph (:func:`knn`)."""
-    cells, xyz = pooled_points(sparse_depth, K, stride)
-    per_image = sparse_depth.shape[-2] // stride * (sparse_depth.shape[-1] // stride)
-    neighbours, valid = knn(xyz, torch.div(cells, per_image, rounding_mode="floor"), k)
+    cells, batch, xyz = pooled_points(sparse_depth, K, stride)
+    neighbours, valid = knn(xyz, batch, k)
     return PointGraph(cells, xyz, neighbours, valid)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from learn.networks.base import IMAGE_MEAN, IMAGE_STD
+from learn.networks.base import normalise_image
 from learn.networks.resnet import ResNetEncoder
 from learn.warping import pose_vec_to_matrix
 
@@ -53,7 +53,7 @@ class PoseNet(nn.Module):
         if image_t.shape != image_s.shape or image_t.dim() != 4 or image_t.shape[1] != 3:
             raise ValueError(f"need two (B, 3, H, W) images of one shape, got {tuple(image_t.shape)} "
                              f"and {tuple(image_s.shape)}")
-        pair = (torch.cat([image_t, image_s], dim=1) - IMAGE_MEAN) / IMAGE_STD
+        pair = normalise_image(torch.cat([image_t, image_s], dim=1))
         out = self.output_scale * self.decoder(self.encoder(pair)[-1])
         return out[:, :3], out[:, 3:]
 
