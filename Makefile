@@ -9,7 +9,7 @@ BIN := $(VENV)/bin
 TORCH ?= torch==2.13.0
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint install clean
+.PHONY: demo test lint install clean image image-run
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -26,6 +26,14 @@ demo: $(STAMP)
 # pytest exits 5 when it collects no tests: that is a failure too.
 test: $(STAMP)
 	$(BIN)/python -m pytest -q; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no tests" >&2; exit 1; fi; exit $$rc
+
+# The service image, with podman or docker (see container/build.sh: BASE=..., IMAGE=...).
+image:
+	container/build.sh
+
+# Run it: DATA=drives folder, CHECKPOINT=model.pt, LIDARTOUCH_API_KEYS=... (see container/run.sh).
+image-run:
+	container/run.sh
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

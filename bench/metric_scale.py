@@ -22,8 +22,8 @@ vehicle masks, on frames it never trained on and, beside them, on its training f
                                  [--skip-real] [--skip-synthetic] [--steps N] [--precision auto|fp32|bf16]
 
 Settings for short CPU runs (all models): batch 4, lr 5e-4 with the official step schedule (x0.1 when
-half the budget is spent, so the checkpoint is not a noisy high-lr step), fp32 unless --precision
-says otherwise (bf16 + channels-last made Monodepth2-L collapse on the real drive: see learn/config.py).
+half the budget is spent, so the checkpoint is not a noisy high-lr step), the trainer's precision
+(auto: bf16 + channels-last where the CPU computes bf16) unless --precision says otherwise.
 Without the LiDAR dilation, a few
 hundred steps leave the multi-scale network metric only on the LiDAR rows (scale ratio 1.19 synthetic,
 1.65 real at 240 s); with it, 0.99-1.17 synthetic and 0.98 real. The goals (every LiDARTouch network
@@ -203,8 +203,9 @@ def main() -> None:
     ap.add_argument("--skip-real", action="store_true")
     ap.add_argument("--skip-synthetic", action="store_true")
     ap.add_argument("--steps", type=int, help="train this many steps instead of --budget seconds (bit-reproducible)")
-    ap.add_argument("--precision", default="fp32", choices=["auto", "fp32", "bf16"],
-                    help="training precision (default fp32, the trainer's; the others with channels-last)")
+    ap.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"],
+                    help="training precision (default auto, the trainer's: bf16 + channels-last where the CPU "
+                         "computes bf16; fp32 without channels-last)")
     args = ap.parse_args()
     args.models = [m for m in args.models.split(",") if m]
     unknown = set(args.models) - set(MODELS)

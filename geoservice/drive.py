@@ -104,6 +104,10 @@ def _image_size(path: Path) -> tuple[int, int] | None:
         return None if img is None else (img.shape[1], img.shape[0])
 
 
+# The parts of KITTI's data_depth_annotated tree, each holding <date>_drive_NNNN_sync folders.
+ANNOTATED_PARTS = ("train", "val")
+
+
 class Drive:
     """A sequence of camera frames and LiDAR sweeps on disk, with calibration and optional OXTS."""
 
@@ -111,8 +115,11 @@ class Drive:
     digits: int = 10
     image_folder: str = ""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, depth_root: Path | None = None) -> None:
         self.path = Path(path)
+        # KITTI ships its improved ground truth in a separate tree (data_depth_annotated); None: the
+        # drive's own proj_depth/ folder.
+        self.depth_root = None if depth_root is None else Path(depth_root)
 
     # --- identity -------------------------------------------------------------------------------
     @property
@@ -193,7 +200,13 @@ class Drive:
 
     # --- ground truth images ---------------------------------------------------------------------
     def depth_gt_path(self, frame: int) -> Path:
-        return self.path / "proj_depth" / "groundtruth" / self.image_folder / f"{frame:0{self.digits}d}.png"
+        """The frame's dense ground-truth PNG: under the drive, or with a ``depth_root`` under the
+        annotated tree's ``{train,val}/<drive>/`` (the one that exists; train's when neither does)."""
+        rel = Path("proj_depth") / "groundtruth" / self.image_folder / f"{frame:0{self.digits}d}.png"
+        if self.depth_root is None:
+            return self.path / rel
+        found = [p for p in (self.depth_root / part / self.path.name / rel for part in ANNOTATED_PARTS) if p.exists()]
+        return found[0] if found else self.depth_root / ANNOTATED_PARTS[0] / self.path.name / rel
 
     def instance_path(self, frame: int) -> Path:
         return self.path / "instances" / self.image_folder / f"{frame:0{self.digits}d}.png"
@@ -303,19 +316,24 @@ def find_drives(root: str | Path) -> list[Drive]:
     return out
 
 
-def open_drive(path: str | Path) -> Drive:
-    """Open a KITTI raw drive folder, an odometry sequence folder, or a root holding exactly one of them."""
+def open_drive(path: str | Path, depth_root: str | Path | None = None) -> Drive:
+    """Open a KITTI raw drive folder, an odometry sequence folder, or a root holding exactly one of them.
+
+    ``depth_root``: KITTI's annotated depth tree (``data_depth_annotated``, holding ``train/`` and
+    ``val/``), where the drive's improved ground truth lies; None: the drive's own ``proj_depth/``.
+    """
     p = Path(path)
     if not p.exists():
         raise DataError(p, "drive folder not found")
     if not p.is_dir():
         raise DataError(p, "not a folder (expected a KITTI raw drive or odometry sequence)")
     if _is_raw(p):
-        return RawDrive(p)
+        return RawDrive(p, depth_root)
     if _is_odometry(p):
-        return OdometryDrive(p)
+        return OdometryDrive(p, depth_root)
     found = find_drives(p)
     if len(found) == 1:
+        found[0].depth_root = None if depth_root is None else Path(depth_root)
         return found[0]
     if len(found) > 1:
         raise DataError(p, f"holds {len(found)} drives; name one of them: "

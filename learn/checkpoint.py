@@ -71,13 +71,15 @@ class ModelSpec:
 @dataclass
 class TrainState:
     """What resuming a run needs besides the weights: the step, the optimiser and scheduler states,
-    the best mean loss so far and the last loss."""
+    the best score so far (lower is better) and what it scores, and the last loss."""
 
     step: int
     optimizer: dict
     scheduler: dict
     best_loss: float
     loss: float
+    # "train_loss": the mean training loss of a checkpoint interval; "val_abs_rel": the validation AbsRel.
+    best_by: str = "train_loss"
 
 
 @dataclass

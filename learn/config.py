@@ -37,6 +37,10 @@ class DataConfig(_Section):
     batch_size: int = Field(4, gt=0, description="global batch (split over DDP processes)")
     num_workers: int = Field(0, ge=0)
     cache_images: bool = Field(False, description="keep the resized images in memory (small drives)")
+    cache_dir: str | None = Field(None, description="folder where each frame, decoded at the training size, and "
+                                                    "its N-beam LiDAR returns are kept for every worker and epoch "
+                                                    "(lidartouch train: RUN/frame_cache unless set; ~0.37 MB a "
+                                                    "frame at 192x640)")
 
     @field_validator("height", "width")
     @classmethod
@@ -102,13 +106,14 @@ class OptimConfig(_Section):
 class RunConfig(_Section):
     seed: int = 0
     device: str = "auto"
-    # fp32 by default: with bf16 + channels-last, LiDARTouch-Monodepth2-L trained on frames 0-34 of the
-    # real drive (bench/metric_scale.py --skip-synthetic --models md2l, 240 s) collapsed to 0.3 m depth
-    # (AbsRel 0.968 on frames 36-50) where fp32 reached AbsRel 0.226, scale 1.023.
-    precision: Precision = Field("fp32", description="fp32 | auto (bf16 autocast where the CPU or GPU computes "
-                                                     "bf16 natively, else fp32) | bf16 | fp16 (CUDA)")
-    channels_last: bool = Field(False, description="channels-last memory format for the networks (faster convs "
-                                                   "with bf16)")
+    # auto by default: bf16 autocast + channels-last where the hardware computes bf16 (2-3x faster steps
+    # on an AMX CPU). With the depth decoder kept in fp32 (learn.networks.depth_decoder), bf16 trains
+    # LiDARTouch-Monodepth2-L on the real drive as fp32 does (bench/metric_scale.py --skip-synthetic
+    # --models md2l --steps 200: AbsRel 0.224 against 0.226 on frames never trained on).
+    precision: Precision = Field("auto", description="auto (bf16 autocast where the CPU or GPU computes bf16 "
+                                                     "natively, else fp32) | fp32 | bf16 | fp16 (CUDA)")
+    channels_last: bool = Field(True, description="channels-last memory format for the networks (faster convs, "
+                                                  "most of all with bf16)")
     log_every: int = Field(10, gt=0)
     checkpoint_every: int = Field(100, gt=0)
     image_every: int = Field(200, gt=0)

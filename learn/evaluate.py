@@ -1,4 +1,4 @@
-"""Evaluation of a checkpoint on a drive: Eigen metrics (metric and median-rescaled) and CDR.
+"""Evaluation of a checkpoint on drives or a split: Eigen metrics (metric and median-rescaled) and CDR.
 
 Predictions are made exactly as ``lidartouch predict`` makes them (the image at its own size, its
 N-beam LiDAR when the model takes it), then compared with the ground truth of each frame: the
@@ -7,33 +7,53 @@ drive's KITTI depth PNGs, or else its 64-beam scan projected into the image (cam
 
 from __future__ import annotations
 
+import csv
+import io
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from geoservice.drive import Drive
 from geoservice.errors import DataError
+from geoservice.fileio import atomic_write_text
 from geoservice.sparsify import SparsifyParams, frame_sparse_depth
 from learn.evaluation.cdr import CDRAccumulator
-from learn.evaluation.ground_truth import ground_truth_depth
-from learn.evaluation.metrics import MetricsAccumulator, MetricsSummary
+from learn.evaluation.ground_truth import find_ground_truth
+from learn.evaluation.metrics import METRIC_NAMES, DepthMetrics, MetricsAccumulator, MetricsSummary
 from learn.inference import DepthPredictor
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """One evaluated frame: its metrics without rescaling (None: no valid ground-truth pixel)."""
+
+    drive: str
+    frame: int
+    gt_source: str
+    metrics: DepthMetrics | None
 
 
 @dataclass
 class Evaluation:
+    """metric / rescaled: the Eigen metrics averaged over the frames with ground truth; frames: how
+    many were predicted; no_gt: (drive, frame) of those without any ground truth (not averaged)."""
+
     metric: MetricsSummary
     rescaled: MetricsSummary
     cdr: dict[float, float]
     cdr_masks: int
     frames: int
     gt_sources: dict[str, int] = field(default_factory=dict)
+    per_frame: list[FrameResult] = field(default_factory=list)
+    no_gt: list[tuple[str, int]] = field(default_factory=list)
 
     def as_dict(self) -> dict:
         return {"metric": self.metric.as_dict(), "rescaled": self.rescaled.as_dict(),
                 "cdr": {f"{k:.1f}": v for k, v in self.cdr.items()}, "cdr_masks": self.cdr_masks,
-                "frames": self.frames, "gt_sources": self.gt_sources}
+                "frames": self.frames, "gt_sources": self.gt_sources,
+                "no_ground_truth": [{"drive": d, "frame": f} for d, f in self.no_gt]}
 
 
 def predict_frame(predictor: DepthPredictor, drive: Drive, frame: int) -> np.ndarray:
@@ -44,24 +64,57 @@ def predict_frame(predictor: DepthPredictor, drive: Drive, frame: int) -> np.nda
     return predictor.predict(drive.image(frame), sparse)
 
 
-def evaluate_drive(predictor: DepthPredictor, drive: Drive, frames: Sequence[int] | None = None,
-                   gt_source: str = "auto", progress: Callable[[int], None] | None = None) -> Evaluation:
-    """Metrics over ``frames`` (default: every frame with an image and a scan)."""
-    if frames is None:
-        frames = sorted(set(drive.image_frames) & set(drive.scan_frames))
-    if not frames:
-        raise DataError(drive.path, "has no frame with both an image and a scan to evaluate")
+def evaluate_frames(predictor: DepthPredictor, items: Sequence[tuple[Drive, int]], gt_source: str = "auto",
+                    progress: Callable[[int], None] | None = None) -> Evaluation:
+    """Metrics over the (drive, frame) ``items``, in order. A frame whose requested ground truth is
+    not on disk (``improved`` without its PNG) is predicted nowhere and listed in ``no_gt``; one whose
+    ground truth has no valid pixel in the crop is counted as skipped by the summaries."""
+    if not items:
+        raise ValueError("no frame to evaluate")
     metric = MetricsAccumulator(rescale=False)
     rescaled = MetricsAccumulator(rescale=True)
     cdr = CDRAccumulator()
     sources: dict[str, int] = {}
-    for f in frames:
-        pred = predict_frame(predictor, drive, f)
-        gt, kind = ground_truth_depth(drive, f, gt_source)
-        sources[kind] = sources.get(kind, 0) + 1
-        metric.update(pred, gt)
-        rescaled.update(pred, gt)
-        cdr.add(pred, gt, drive.instances(f), key=f)
+    rows: list[FrameResult] = []
+    no_gt: list[tuple[str, int]] = []
+    for drive, f in items:
+        gt, kind = find_ground_truth(drive, f, gt_source)
+        if gt is None:
+            no_gt.append((drive.name, f))
+        else:
+            pred = predict_frame(predictor, drive, f)
+            sources[kind] = sources.get(kind, 0) + 1
+            rows.append(FrameResult(drive.name, f, kind, metric.update(pred, gt)[0]))
+            rescaled.update(pred, gt)
+            cdr.add(pred, gt, drive.instances(f), key=(drive.name, f))
         if progress:
             progress(1)
-    return Evaluation(metric.result(), rescaled.result(), cdr.curve(), len(cdr.ratios), len(frames), sources)
+    return Evaluation(metric.result(), rescaled.result(), cdr.curve(), len(cdr.ratios), len(rows), sources,
+                      rows, no_gt)
+
+
+def evaluate_drive(predictor: DepthPredictor, drive: Drive, frames: Sequence[int] | None = None,
+                   gt_source: str = "auto", progress: Callable[[int], None] | None = None) -> Evaluation:
+    """Metrics over ``frames`` of one drive (default: every frame with an image and a scan)."""
+    if frames is None:
+        frames = sorted(set(drive.image_frames) & set(drive.scan_frames))
+    if not frames:
+        raise DataError(drive.path, "has no frame with both an image and a scan to evaluate")
+    return evaluate_frames(predictor, [(drive, f) for f in frames], gt_source, progress)
+
+
+def write_per_frame_csv(path: str | Path, evaluation: Evaluation) -> None:
+    """One row per evaluated frame (drive, frame, ground truth, the metrics without rescaling, the
+    scale ratio, valid pixels; empty metrics where the frame had no valid pixel), then the frames
+    without ground truth."""
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["drive", "frame", "gt", *METRIC_NAMES, "scale_ratio", "valid_pixels"])
+    for r in evaluation.per_frame:
+        m = r.metrics
+        values = [""] * (len(METRIC_NAMES) + 2) if m is None else [
+            *(f"{getattr(m, k):.6f}" for k in METRIC_NAMES), f"{m.scale_ratio:.6f}", m.valid_pixels]
+        w.writerow([r.drive, r.frame, r.gt_source, *values])
+    for d, f in evaluation.no_gt:
+        w.writerow([d, f, "none", *([""] * (len(METRIC_NAMES) + 2))])
+    atomic_write_text(path, buf.getvalue())

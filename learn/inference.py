@@ -17,29 +17,36 @@ import torch.nn.functional as F
 
 from geoservice.errors import DataError
 from geoservice.types import SparseDepth
-from learn.checkpoint import Checkpoint, load_checkpoint
+from learn.checkpoint import Checkpoint, ModelSpec, load_checkpoint
 from learn.data.resize import resize_image, resize_sparse_depth, sparse_map_to_points
-from learn.networks.base import disp_to_depth
+from learn.networks.base import DepthNet, disp_to_depth
 
 
 class DepthPredictor:
     """A loaded checkpoint. ``predict`` is serialised by a lock, so one instance may be shared by threads."""
 
-    def __init__(self, ckpt: Checkpoint, device: str = "cpu", source: str = "") -> None:
-        self.spec = ckpt.spec
+    def __init__(self, model: DepthNet, spec: ModelSpec, device: str | torch.device = "cpu", step: int = 0,
+                 source: str = "") -> None:
+        """Predict with ``model`` (built from ``spec``) on ``device``, in eval mode (a training run
+        validates its own network this way; call ``model.train()`` afterwards)."""
+        self.spec = spec
         self.device = torch.device(device)
-        self.model = self.spec.build()
-        self.model.load_state_dict(ckpt.model)
-        self.model.to(self.device).eval()
-        self.step = 0 if ckpt.state is None else ckpt.state.step
+        self.model = model.to(self.device).eval()
+        self.step = step
         self.source = source
         self._lock = threading.Lock()
+
+    @classmethod
+    def from_checkpoint(cls, ckpt: Checkpoint, device: str = "cpu", source: str = "") -> DepthPredictor:
+        model = ckpt.spec.build()
+        model.load_state_dict(ckpt.model)
+        return cls(model, ckpt.spec, device, 0 if ckpt.state is None else ckpt.state.step, source)
 
     @classmethod
     def load(cls, checkpoint_path: str | Path, device: str = "cpu") -> DepthPredictor:
         ckpt = load_checkpoint(checkpoint_path, map_location="cpu")
         try:
-            return cls(ckpt, device, str(checkpoint_path))
+            return cls.from_checkpoint(ckpt, device, str(checkpoint_path))
         except (KeyError, RuntimeError, ValueError) as exc:
             raise DataError(checkpoint_path, f"checkpoint does not match its network ({exc.__class__.__name__})"
                             ) from None

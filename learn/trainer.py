@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -23,6 +23,7 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
+from geoservice.drive import Drive
 from geoservice.errors import DataError
 from geoservice.fileio import atomic_write_text
 from geoservice.sparsify import SparsifyParams
@@ -32,6 +33,9 @@ from learn.data.augment import JitterParams
 from learn.data.batch import Batch, collate
 from learn.data.dataset import DatasetConfig, DepthDataset
 from learn.distributed import DistEnv, max_over_processes, mean_over_processes, setup_distributed, wrap_ddp
+from learn.evaluate import evaluate_frames
+from learn.evaluation.metrics import METRIC_NAMES
+from learn.inference import DepthPredictor
 from learn.networks.pose_net import PoseNet
 from learn.objective import Objective, PoseInputs
 from learn.precision import autocast, autocast_dtype
@@ -44,7 +48,7 @@ def dataset_config(cfg: TrainConfig, train: bool = True) -> DatasetConfig:
                          flip_prob=cfg.data.flip_prob if train else 0.0,
                          jitter=JitterParams() if cfg.data.jitter and train else None,
                          gt_source="auto", seed=cfg.run.seed, train_gt=cfg.loss.supervised_gt and train,
-                         cache_images=cfg.data.cache_images)
+                         cache_images=cfg.data.cache_images, cache_dir=cfg.data.cache_dir)
 
 
 def lr_factor(cfg: TrainConfig, step: int, total_steps: int, steps_per_epoch: int,
@@ -154,7 +158,8 @@ class Training:
 
     def __init__(self, cfg: TrainConfig, dataset: DepthDataset, out: str | Path, env: DistEnv, model: nn.Module,
                  pose_net: nn.Module | None = None, resume: Checkpoint | None = None,
-                 progress: Callable[[int, int], None] | None = None) -> None:
+                 progress: Callable[[int, int], None] | None = None,
+                 validation: Sequence[tuple[Drive, int]] | None = None) -> None:
         if cfg.data.batch_size % env.world:
             raise ValueError(f"data.batch_size {cfg.data.batch_size} is not divisible by {env.world} processes")
         n = len(dataset)
@@ -176,6 +181,10 @@ class Training:
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, lambda s: lr_factor(cfg, s, self.total_steps, self.steps_per_epoch, self._time_fraction))
         self.step = 0
+        # With validation frames, best.pt is the checkpoint of the lowest validation AbsRel (no
+        # rescaling); without, of the lowest mean training loss of a checkpoint interval.
+        self.validation = list(validation or [])
+        self.best_by = "val_abs_rel" if self.validation else "train_loss"
         self.best_loss = math.inf
         self.ckpt_dir = self.out / "checkpoints"
         if resume is not None:
@@ -189,17 +198,20 @@ class Training:
 
     @classmethod
     def create(cls, cfg: TrainConfig, dataset: DepthDataset, out: str | Path, env: DistEnv | None = None,
-               progress: Callable[[int, int], None] | None = None) -> Training:
+               progress: Callable[[int, int], None] | None = None,
+               validation: Sequence[tuple[Drive, int]] | None = None) -> Training:
         """A run of ``cfg`` on ``dataset`` into ``out``: this process's place in a ``torchrun`` launch
         (:func:`learn.distributed.setup_distributed`, unless ``env`` is given), networks initialised
-        from ``run.seed``, and the run's last checkpoint to resume from, if any."""
+        from ``run.seed``, and the run's last checkpoint to resume from, if any. ``validation``:
+        (drive, frame) evaluated at every checkpoint (Eigen metrics, no rescaling), which then picks
+        best.pt."""
         env = env if env is not None else setup_distributed(cfg.run.device)
         seed_everything(cfg.run.seed)
         model = ModelSpec.of(cfg).build()
         pose_net = PoseNet(18, cfg.pose.output_scale) if cfg.pose.source == "posenet" else None
         last = Path(out) / "checkpoints" / "last.pt"
         resume = load_checkpoint(last, map_location=env.device) if last.exists() else None
-        return cls(cfg, dataset, out, env, model, pose_net, resume, progress)
+        return cls(cfg, dataset, out, env, model, pose_net, resume, progress, validation)
 
     # --- checkpoints ---------------------------------------------------------------------------
     def _restore(self, ckpt: Checkpoint, path: Path) -> None:
@@ -215,7 +227,8 @@ class Training:
         self.optimizer.load_state_dict(ckpt.state.optimizer)
         self.scheduler.load_state_dict(ckpt.state.scheduler)
         self.step = ckpt.state.step
-        self.best_loss = ckpt.state.best_loss
+        # A run resumed with (or without) validation scores its checkpoints anew.
+        self.best_loss = ckpt.state.best_loss if ckpt.state.best_by == self.best_by else math.inf
 
     def _recalibrate_batchnorm(self) -> None:
         """Population statistics for the batch norms, from a fixed set of batches, before a checkpoint.
@@ -247,7 +260,8 @@ class Training:
         path = self.ckpt_dir / name
         if self.env.is_main:
             state = TrainState(step=self.step, optimizer=self.optimizer.state_dict(),
-                               scheduler=self.scheduler.state_dict(), best_loss=self.best_loss, loss=loss)
+                               scheduler=self.scheduler.state_dict(), best_loss=self.best_loss, loss=loss,
+                               best_by=self.best_by)
             save_checkpoint(path, Checkpoint(
                 spec=self.spec, config=self.cfg.model_dump(), model=self.model.state_dict(),
                 pose_net=None if self.pose_net is None else self.pose_net.state_dict(), state=state))
@@ -301,7 +315,8 @@ class Training:
         sampler = _Batches(len(self.dataset), cfg.data.batch_size, cfg.run.seed, self.step, self.total_steps,
                            self.env.rank, self.env.world)
         loader = DataLoader(_EpochIndexed(self.dataset), batch_sampler=sampler, collate_fn=collate,
-                            num_workers=cfg.data.num_workers, persistent_workers=False)
+                            num_workers=cfg.data.num_workers, persistent_workers=False,
+                            pin_memory=self.device.type == "cuda")
         t0 = time.perf_counter()
         first_step = self.step
         window: list[float] = []
@@ -324,7 +339,7 @@ class Training:
                                                              self.env)
                 out_of_time = self._time_fraction >= 1.0
                 if self.step % cfg.run.checkpoint_every == 0 or self.step == self.total_steps or out_of_time:
-                    window = self._checkpoint(window, last_loss)
+                    window = self._checkpoint(window, last_loss, logger)
                 if out_of_time:
                     break
         finally:
@@ -335,22 +350,36 @@ class Training:
         return TrainResult(self.step, last_loss, self.ckpt_dir / "last.pt", best if best.exists() else None, seconds,
                            done * cfg.data.batch_size / seconds if seconds > 0 and done else 0.0)
 
-    def _checkpoint(self, window: list[float], last_loss: float) -> list[float]:
-        """Write last.pt (and best.pt when the interval's mean loss is the lowest so far); a new window."""
+    def _checkpoint(self, window: list[float], last_loss: float, logger: RunLogger) -> list[float]:
+        """Write last.pt (and best.pt when this checkpoint scores best so far); a new window."""
         self._recalibrate_batchnorm()
-        # "best" is the lowest mean training loss over a checkpoint interval (lower is better).
-        mean = float(np.mean(window)) if window else math.inf
-        if mean < self.best_loss:
-            self.best_loss = mean
-            self._save("best.pt", mean)
+        score = self._score(window, logger)
+        if score < self.best_loss:
+            self.best_loss = score
+            self._save("best.pt", last_loss)
         self._save("last.pt", last_loss)
         return []
 
+    def _score(self, window: list[float], logger: RunLogger) -> float:
+        """Lower is better: the validation AbsRel (logged with the other metrics as val/...), or the
+        interval's mean training loss. Every process computes it, so all agree on best.pt."""
+        if not self.validation:
+            return float(np.mean(window)) if window else math.inf
+        predictor = DepthPredictor(self.model, self.spec, self.device, self.step)
+        ev = evaluate_frames(predictor, self.validation)
+        self.model.train()
+        m = ev.metric
+        logger.scalars(self.step, {**{f"val/{k}": getattr(m, k) for k in METRIC_NAMES},
+                                   "val/scale": m.scale_ratio_median, "val/frames": float(m.count)})
+        return m.abs_rel if m.count else math.inf
 
-def build_dataset(cfg: TrainConfig, drives: list[str | Path], pose_source=None, train: bool = True) -> DepthDataset:
-    """The training dataset of ``drives``; ``pose_source``: a pose cache path, a PoseCache, or any
-    object with the cache's ``get(drive, target, source, method)`` (e.g. the HTTP pose client)."""
-    return DepthDataset(drives, dataset_config(cfg, train), pose_cache=pose_source, train=train)
+
+def build_dataset(cfg: TrainConfig, drives: Sequence[str | Path | Drive], pose_source=None, train: bool = True,
+                  samples: Sequence[tuple[int, int]] | None = None) -> DepthDataset:
+    """The training dataset of ``drives`` (``samples``: its (drive index, target) pairs, default every
+    valid target); ``pose_source``: a pose cache path, a PoseCache, or any object with the cache's
+    ``get(drive, target, source, method)`` (e.g. the HTTP pose client)."""
+    return DepthDataset(drives, dataset_config(cfg, train), samples, pose_cache=pose_source, train=train)
 
 
 def with_resolution(cfg: TrainConfig, height: int | None, width: int | None) -> TrainConfig:

@@ -254,7 +254,7 @@ def test_inference_feeds_the_network_what_training_fed_it(drive):
     KITTI PNG) only has pixel centres, which land elsewhere."""
     # 320x96 -> 192x64: not a whole ratio, where pixel centres and sub-pixel positions part
     spec = ModelSpec(arch="monodepth2l", num_layers=18, min_depth=0.1, max_depth=100.0, height=64, width=192, beams=4)
-    predictor = DepthPredictor(Checkpoint(spec, {}, spec.build().state_dict()))
+    predictor = DepthPredictor.from_checkpoint(Checkpoint(spec, {}, spec.build().state_dict()))
     sample = DepthDataset([drive], DatasetConfig(height=64, width=192), train=False)[0]
     sd, _ = frame_sparse_depth(drive, int(sample.frame), SparsifyParams(beams=4))
     image, lidar = predictor.inputs(drive.image(int(sample.frame)), sd)
@@ -263,3 +263,29 @@ def test_inference_feeds_the_network_what_training_fed_it(drive):
     _, from_map = predictor.inputs(drive.image(int(sample.frame)), sd.depth)
     assert not torch.equal(from_map[0], sample.sparse_depth)
     assert predictor.predict(drive.image(int(sample.frame)), sd).shape == (96, 320)
+
+
+def test_frame_cache_gives_the_samples_made_without_it(drive, pose_cache, tmp_path):
+    """Samples read back from the disk frame cache (by a DataLoader worker, then in this process) are
+    the samples made from the PNGs and scans; a damaged entry is made again, not trusted."""
+    from dataclasses import replace
+
+    from torch.utils.data import DataLoader
+
+    path, _ = pose_cache
+    plain = DepthDataset([drive], CFG, pose_cache=path)
+    cached = DepthDataset([drive], replace(CFG, cache_dir=str(tmp_path / "frames")), pose_cache=path)
+    filled = list(DataLoader(cached, batch_size=None, num_workers=1))   # a worker fills the cache
+    images = sorted((tmp_path / "frames").rglob("image_160x48/*.npy"))
+    lidar = sorted((tmp_path / "frames").rglob("lidar_b4_rall_m0/*.npz"))
+    assert [p.stem for p in images] == [f"{f:010d}" for f in range(4)] and len(lidar) == 2
+    images[1].write_bytes(images[1].read_bytes()[:50])    # a truncated entry
+    lidar[0].write_bytes(b"not a zip")
+    for i in range(len(plain)):
+        a, b = plain[i], cached[i]
+        for x in (a, b, filled[i]):
+            assert x.flipped == a.flipped
+        for k in ("image", "image_aug", "sources", "sources_aug", "sparse_depth", "K", "T", "pose_valid"):
+            assert torch.equal(getattr(a, k), getattr(b, k)), k
+            assert torch.equal(getattr(a, k), getattr(filled[i], k)), k
+    assert np.load(images[1]).shape == (48, 160, 3)       # remade

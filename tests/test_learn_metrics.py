@@ -103,9 +103,9 @@ def test_accumulator_divides_by_valid_images():
 
 def test_ground_truth_sources(small_drive):
     gt, src = ground_truth_depth(small_drive, 1)
-    assert src == "png" and gt.shape == (64, 160) and gt.dtype == np.float32
-    scan_gt, src = ground_truth_depth(small_drive, 1, "scan")
-    assert src == "scan" and scan_gt.shape == gt.shape
+    assert src == "improved" and gt.shape == (64, 160) and gt.dtype == np.float32
+    scan_gt, src = ground_truth_depth(small_drive, 1, "velodyne")
+    assert src == "velodyne" and scan_gt.shape == gt.shape
     c = small_drive.calibration
     expected = sparse_depth(small_drive.scan(1).xyz, c.T_cam_velo, c.K, c.image_size).depth
     np.testing.assert_array_equal(scan_gt, expected)
@@ -119,7 +119,7 @@ def test_ground_truth_sources(small_drive):
 
 def test_real_drive_falls_back_to_scan(real_drive):
     gt, src = ground_truth_depth(real_drive, 0)
-    assert src == "scan" and gt.shape == (375, 1242)
+    assert src == "velodyne" and gt.shape == (375, 1242)
     assert (gt > 0).sum() > 10000
     with pytest.raises(DataError):
-        ground_truth_depth(real_drive, 0, "png")
+        ground_truth_depth(real_drive, 0, "improved")

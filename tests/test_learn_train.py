@@ -174,7 +174,7 @@ def test_predict_and_evaluate_cli(tiny_drive, tmp_path, capsys) -> None:
     assert main(["evaluate", "--checkpoint", str(ckpt), "--drive", str(tiny_drive), "--json", "--out",
                  str(tmp_path / "eval")]) == 0
     res = json.loads(capsys.readouterr().out)
-    assert res["frames"] == 6 and res["gt_sources"] == {"png": 6}
+    assert res["frames"] == 6 and res["gt_sources"] == {"improved": 6}
     assert res["metric"]["count"] == 6 and res["metric"]["abs_rel"] > 0
     assert set(res["cdr"]) == {f"{t / 10:.1f}" for t in range(1, 11)}
     assert (tmp_path / "eval" / "cdr.png").exists() and (tmp_path / "eval" / "cdr.csv").exists()

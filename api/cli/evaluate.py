@@ -1,53 +1,97 @@
-"""``lidartouch evaluate``: Eigen metrics and CDR of a checkpoint on a drive."""
+"""``lidartouch evaluate``: Eigen metrics and CDR of a checkpoint on a drive or on a KITTI split."""
 
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
-from api.cli.common import print_json, print_table, progress_bar
+from api.cli.common import CommandError, print_json, print_table, progress_bar
 from geoservice.drive import open_drive
-from learn.evaluate import evaluate_drive
+from learn.data.splits import samples_from_split
+from learn.evaluate import Evaluation, evaluate_drive, evaluate_frames, write_per_frame_csv
 from learn.evaluation.cdr import plot_cdr, write_cdr_csv
+from learn.evaluation.ground_truth import GT_SOURCES
 from learn.evaluation.metrics import METRIC_NAMES
 from learn.inference import DepthPredictor
 
+# The paper's Table 3 headings of METRIC_NAMES.
+TABLE_HEADINGS = ("AbsRel", "SqRel", "RMSE", "RMSElog", "d1", "d2", "d3")
+
 
 def configure(p: argparse.ArgumentParser) -> None:
-    p.description = ("Predict every frame of a drive (with its LiDAR when the model takes it) and compare with the "
-                     "ground truth: KITTI depth PNGs when the drive has them, else its 64-beam scan projected into "
-                     "the image. Garg crop, 1e-3 < gt < 80 m. Prints the Eigen metrics without and with per-image "
-                     "median rescaling, the median scale ratio, and CDR(tau) from the drive's instance masks.")
-    p.add_argument("--checkpoint", required=True)
-    p.add_argument("--drive", required=True)
-    p.add_argument("--gt", choices=["auto", "png", "scan"], default="auto", help="ground truth (default auto)")
+    p.description = ("Predict frames (with their LiDAR when the model takes it) and compare with the ground truth: "
+                     "every frame of --drive, or exactly the frames of --split under --kitti-root (the Eigen test "
+                     "split: ../shared/data/splits/eigen_test_files.txt or the filtered one). Ground truth: "
+                     "'improved' = KITTI's annotated depth PNGs (in the drive's proj_depth/, or under --gt-root's "
+                     "train/ and val/ as KITTI ships them), 'velodyne' = the frame's 64-beam scan projected into the "
+                     "image (camera z, the original Eigen protocol), 'auto' = improved where the frame has it. Garg "
+                     "crop, 1e-3 < gt < 80 m, averaged over frames with ground truth (the others are counted and "
+                     "listed). Prints the Eigen metrics without rescaling (metric models) and with per-image median "
+                     "rescaling, the median scale ratio, and CDR(tau) where instance masks exist.")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--drive", help="evaluate every frame of this drive that has an image and a scan")
+    src.add_argument("--kitti-root", help="KITTI raw root holding date/drive folders (with --split)")
+    p.add_argument("--checkpoint", required=True, help="a checkpoint (.pt) written by train")
+    p.add_argument("--split", help="split file (Eigen 'date/drive/image_02/data/N.png' lines) of the frames to "
+                                   "evaluate, with --kitti-root")
+    p.add_argument("--gt-root", help="KITTI's annotated depth tree (data_depth_annotated, holding train/ and val/)")
+    p.add_argument("--gt", choices=GT_SOURCES, default="auto", help="ground truth (default auto)")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--out", help="folder for cdr.csv and cdr.png")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--out", help="folder for per_frame.csv, and cdr.csv and cdr.png where instance masks exist")
+    p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--quiet", "-q", action="store_true")
     p.set_defaults(func=run)
 
 
-def print_depth_evaluation(result) -> None:
+def print_depth_evaluation(result: Evaluation) -> None:
     rows = []
-    for label, s in (("metric", result.metric), ("rescaled", result.rescaled)):
+    for label, s in (("metric", result.metric), ("median-rescaled", result.rescaled)):
         rows.append([label, *(f"{getattr(s, k):.3f}" for k in METRIC_NAMES), f"{s.scale_ratio_median:.3f}", s.count])
-    print_table(rows, ["", *METRIC_NAMES, "scale", "images"])
-    cdr = result.cdr
-    print(f"CDR over {result.cdr_masks} masks: " + ", ".join(f"{t:.1f}: {100 * v:.1f}%" for t, v in cdr.items()))
+    print_table(rows, ["", *TABLE_HEADINGS, "scale", "frames"])
+    if result.cdr_masks:
+        print(f"CDR over {result.cdr_masks} masks: "
+              + ", ".join(f"{t:.1f}: {100 * v:.1f}%" for t, v in result.cdr.items()))
+    if result.no_gt:
+        listed = ", ".join(f"{d} {f}" for d, f in result.no_gt[:5])
+        print(f"{len(result.no_gt)} frames without ground truth, not evaluated: {listed}"
+              + (", ..." if len(result.no_gt) > 5 else ""))
+
+
+def _evaluate(args, predictor: DepthPredictor) -> Evaluation:
+    quiet = args.quiet or args.json
+    if args.drive:
+        if args.split:
+            raise CommandError("--split goes with --kitti-root, not --drive")
+        drive = open_drive(args.drive, args.gt_root)
+        n = len(set(drive.image_frames) & set(drive.scan_frames))
+        with progress_bar(n, "evaluate", quiet) as advance:
+            return evaluate_drive(predictor, drive, None, args.gt, advance)
+    if not args.split:
+        raise CommandError("--kitti-root needs --split")
+    found = samples_from_split(args.split, args.kitti_root, (), args.gt_root)
+    line = found.report(f"split {args.split}")
+    if line:
+        print(f"lidartouch evaluate: warning: {line}", file=sys.stderr)
+    if not found.samples:
+        raise CommandError(f"none of the frames of {args.split} is under {args.kitti_root}")
+    with progress_bar(len(found.samples), "evaluate", quiet) as advance:
+        return evaluate_frames(predictor, found.items, args.gt, advance)
 
 
 def run(args: argparse.Namespace) -> int:
     predictor = DepthPredictor.load(args.checkpoint, args.device)
-    drive = open_drive(args.drive)
-    frames = sorted(set(drive.image_frames) & set(drive.scan_frames))
-    with progress_bar(len(frames), "evaluate", args.quiet or args.json) as advance:
-        result = evaluate_drive(predictor, drive, frames, args.gt, advance)
+    result = _evaluate(args, predictor)
+    if not result.frames:
+        raise CommandError(f"none of the {len(result.no_gt)} frames has {args.gt} ground truth "
+                           f"(first: {result.no_gt[0][0]} {result.no_gt[0][1]}); see --gt and --gt-root")
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        write_cdr_csv(out / "cdr.csv", {Path(args.checkpoint).stem: result.cdr})
-        plot_cdr(out / "cdr.png", {Path(args.checkpoint).stem: result.cdr})
+        write_per_frame_csv(out / "per_frame.csv", result)
+        if result.cdr_masks:
+            write_cdr_csv(out / "cdr.csv", {Path(args.checkpoint).stem: result.cdr})
+            plot_cdr(out / "cdr.png", {Path(args.checkpoint).stem: result.cdr})
     if args.json:
         print_json(result.as_dict())
     else:

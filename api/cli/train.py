@@ -4,13 +4,17 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 from api.cli.common import CommandError, print_table, progress_bar
-from geoservice.drive import open_drive
+from geoservice.drive import Drive, open_drive
+from geoservice.fileio import atomic_write_text
 from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
 from geoservice.posecache import PoseCache
 from learn.config import ConfigError, TrainConfig, load_config
+from learn.data.splits import samples_from_split
 from learn.trainer import Training, build_dataset, with_resolution
 
 
@@ -21,7 +25,18 @@ def configure(p: argparse.ArgumentParser) -> None:
                      "RUN/tensorboard. Run it again with the same --out to resume exactly where it stopped. "
                      "Under torchrun (--nproc-per-node K) it trains with DDP.")
     p.add_argument("--config", help="YAML config (default: LiDARTouch Monodepth2-L, PnP poses, masked L4)")
-    p.add_argument("--drive", action="append", required=True, help="training drive folder (repeat for several)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--drive", action="append", help="training drive folder (repeat for several): every frame "
+                                                       "with its image, scan and source frames is a target")
+    src.add_argument("--kitti-root", help="KITTI raw root holding date/drive folders: the targets are exactly the "
+                                          "frames of --split (e.g. ../shared/data/splits/eigen_train_files.txt)")
+    p.add_argument("--split", help="split file of the training targets, with --kitti-root; a listed frame whose "
+                                   "image, scan or source frames are missing is skipped and reported")
+    p.add_argument("--val-split", help="split file of validation frames under --kitti-root, evaluated at every "
+                                       "checkpoint (Eigen metrics, no rescaling; val/... in the logs); best.pt is "
+                                       "then the checkpoint of the lowest validation AbsRel")
+    p.add_argument("--gt-root", help="KITTI's annotated depth tree (train/ and val/) for the validation ground "
+                                     "truth; without it, each drive's proj_depth/ or its projected scan")
     p.add_argument("--out", required=True, help="run folder (resumed when it holds a checkpoint)")
     p.add_argument("--pose-cache", help="pose cache (SQLite) for a PnP config; built into RUN/poses.sqlite if "
                                         "not given")
@@ -40,14 +55,20 @@ def make_config(args) -> TrainConfig:
         extra = list(args.set)
         if args.max_steps:
             extra.append(f"optim.max_steps={args.max_steps}")
-        cfg = load_config(args.config, extra)
-        return with_resolution(cfg, args.height, args.width)
+        cfg = with_resolution(load_config(args.config, extra), args.height, args.width)
     except (ConfigError, ValueError) as exc:
         raise CommandError(str(exc).splitlines()[0]) from None
+    if cfg.data.cache_dir is None:
+        # Decoded frames and LiDAR returns on disk: every later epoch and worker reads them back.
+        data = cfg.data.model_copy(update={"cache_dir": str(Path(args.out) / "frame_cache")})
+        cfg = cfg.model_copy(update={"data": data})
+    return cfg
 
 
-def pose_source_for(cfg: TrainConfig, drives: list, out: Path, pose_cache: str | None, workers: int, quiet: bool):
-    """What the dataset reads poses from: a cache file (built first if needed), the service, or nothing."""
+def pose_source_for(cfg: TrainConfig, drives: list, out: Path, pose_cache: str | None, workers: int, quiet: bool,
+                    targets: list[list[int]] | None = None):
+    """What the dataset reads poses from: a cache file (built first if needed, for ``targets`` per
+    drive, default every frame), the service, or nothing."""
     if cfg.pose.source in ("posenet", "none"):
         return None
     if cfg.pose.source == "service":
@@ -60,7 +81,7 @@ def pose_source_for(cfg: TrainConfig, drives: list, out: Path, pose_cache: str |
         return Path(pose_cache)
     path = out / "poses.sqlite"
     params = PoseBuildParams(beams=cfg.data.beams, offsets=tuple(cfg.data.source_offsets))
-    plans = [plan_drive(d, params) for d in drives]
+    plans = [plan_drive(d, params, None if targets is None else targets[i]) for i, d in enumerate(drives)]
     out.mkdir(parents=True, exist_ok=True)
     with PoseCache(path, params.to_dict()) as cache, \
             progress_bar(sum(len(p.requested) for p in plans), "poses", quiet) as advance:
@@ -68,16 +89,68 @@ def pose_source_for(cfg: TrainConfig, drives: list, out: Path, pose_cache: str |
     return path
 
 
+@dataclass
+class Targets:
+    """The training drives, their (drive index, frame) targets (None: every valid frame), the
+    validation frames, and the line reporting what a split lists but lacks."""
+
+    drives: list[Drive]
+    samples: list[tuple[int, int]] | None
+    validation: list[tuple[Drive, int]]
+    report: str | None = None
+
+    def frames_per_drive(self) -> list[list[int]] | None:
+        if self.samples is None:
+            return None
+        out: list[list[int]] = [[] for _ in self.drives]
+        for i, f in self.samples:
+            out[i].append(f)
+        return out
+
+
+def targets_of(args, cfg: TrainConfig) -> Targets:
+    if args.drive:
+        if args.split or args.val_split:
+            raise CommandError("--split and --val-split go with --kitti-root, not --drive")
+        return Targets([open_drive(d, args.gt_root) for d in args.drive], None, [])
+    if not args.split:
+        raise CommandError("--kitti-root needs --split")
+    found = samples_from_split(args.split, args.kitti_root, tuple(cfg.data.source_offsets), args.gt_root)
+    if not found.samples:
+        raise CommandError(f"none of the frames of {args.split} can be trained on under {args.kitti_root}"
+                           + (f" ({found.report('split')})" if found.report("split") else ""))
+    validation: list[tuple[Drive, int]] = []
+    reports = [found.report(f"split {args.split}")]
+    if args.val_split:
+        val = samples_from_split(args.val_split, args.kitti_root, (), args.gt_root)
+        if not val.samples:
+            raise CommandError(f"none of the frames of {args.val_split} is under {args.kitti_root}")
+        validation = val.items
+        reports.append(val.report(f"validation split {args.val_split}"))
+    return Targets(found.drives, found.samples, validation, "; ".join(r for r in reports if r) or None)
+
+
+def _write_skipped(out: Path, targets: Targets, main: bool) -> None:
+    if targets.report is None:
+        return
+    print(f"lidartouch train: warning: {targets.report}", file=sys.stderr)
+    if main:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out / "skipped.txt", targets.report + "\n")
+
+
 def run(args: argparse.Namespace) -> int:
     cfg = make_config(args)
     out = Path(args.out)
-    drives = [open_drive(d) for d in args.drive]
-    source = pose_source_for(cfg, drives, out, args.pose_cache, args.workers, args.quiet)
+    targets = targets_of(args, cfg)
+    source = pose_source_for(cfg, targets.drives, out, args.pose_cache, args.workers, args.quiet,
+                             targets.frames_per_drive())
     try:
-        dataset = build_dataset(cfg, drives, source)
-        training = Training.create(cfg, dataset, out)
+        dataset = build_dataset(cfg, targets.drives, source, samples=targets.samples)
+        training = Training.create(cfg, dataset, out, validation=targets.validation)
     except ValueError as exc:
         raise CommandError(str(exc)) from None
+    _write_skipped(out, targets, training.env.is_main)
     start = training.step
     with progress_bar(training.total_steps, "train", args.quiet or not training.env.is_main) as advance:
         if start:
@@ -85,10 +158,8 @@ def run(args: argparse.Namespace) -> int:
         training.progress = lambda step, total: advance(1)
         result = training.run()
     if training.env.is_main:
-        print_table([["steps", f"{result.steps} (from {start})"], ["last loss", f"{result.loss:.4f}"],
-                     ["samples / s", f"{result.samples_per_second:.2f}"], ["time", f"{result.seconds:.1f} s"],
-                     ["last checkpoint", result.last], ["best checkpoint", result.best or "-"]], ["train", ""])
+        print_table([["targets", len(dataset)], ["steps", f"{result.steps} (from {start})"],
+                     ["last loss", f"{result.loss:.4f}"], ["samples / s", f"{result.samples_per_second:.2f}"],
+                     ["time", f"{result.seconds:.1f} s"], ["last checkpoint", result.last],
+                     ["best checkpoint", f"{result.best or '-'} (by {training.best_by})"]], ["train", ""])
     return 0
-
-
-

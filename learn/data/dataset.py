@@ -39,7 +39,8 @@ from learn.data.augment import (
     sample_jitter,
 )
 from learn.data.batch import Batch
-from learn.data.resize import resize_image, resize_sparse_depth
+from learn.data.frame_cache import FrameCache
+from learn.data.resize import resize_image, resize_returns
 from learn.evaluation.ground_truth import GT_SOURCES, ground_truth_depth
 
 
@@ -47,7 +48,9 @@ from learn.evaluation.ground_truth import GT_SOURCES, ground_truth_depth
 class DatasetConfig:
     """What a sample holds. ``height``/``width``: training resolution, px. ``pose_method``: which
     poses of the cache to read ("pnp", "filtered", "smoothed"). ``gt_source``: ground truth in
-    evaluation ("auto", "png", "scan"; None for none)."""
+    evaluation ("auto", "improved", "velodyne"; None for none). ``cache_images``: keep the resized
+    images in this process's memory; ``cache_dir``: keep them and the LiDAR returns on disk, for every
+    worker and epoch (:class:`learn.data.frame_cache.FrameCache`)."""
 
     height: int = 192
     width: int = 640
@@ -60,6 +63,7 @@ class DatasetConfig:
     seed: int = 0
     train_gt: bool = False
     cache_images: bool = False
+    cache_dir: str | None = None
 
     def __post_init__(self) -> None:
         if self.height < 1 or self.width < 1:
@@ -135,11 +139,12 @@ class DepthDataset(Dataset):
         self._camera_poses: dict[int, dict[int, np.ndarray] | None] = {}
         self._imu_poses: dict[int, dict[int, np.ndarray] | None] = {}
         self._images: dict[tuple[int, int], tuple[np.ndarray, tuple[int, int]]] = {}
+        self._frames: FrameCache | None = None
 
     def __getstate__(self) -> dict:
         # The SQLite connection cannot cross processes; workers reopen the cache.
         state = self.__dict__.copy()
-        for k in ("_cache", "_cache_pid", "_camera_poses", "_imu_poses", "_images"):
+        for k in ("_cache", "_cache_pid", "_camera_poses", "_imu_poses", "_images", "_frames"):
             state.pop(k, None)
         return state
 
@@ -231,8 +236,7 @@ class DepthDataset(Dataset):
             raise DataError(drive.image_path(t), f"image is {w0}x{h0} but the calibration says {calib.image_size}")
         K = scale_intrinsics(calib.K, (w0, h0), size)
         images = _to_tensor([im for im, _ in resized])
-        sd, _ = frame_sparse_depth(drive, t, cfg.sparsify, self._motion_poses(di))
-        depth = resize_sparse_depth(sd, (w0, h0), size)
+        depth = resize_returns(*self._returns(di, t), (w0, h0), size)
         T, pose_ok = self.poses(di, t)
         imu, imu_ok = self.imu_translations(di, t)
 
@@ -260,17 +264,40 @@ class DepthDataset(Dataset):
             sample.gt_depth = torch.from_numpy(self._ground_truth(drive, t, (h0, w0)))[None]
         return sample
 
+    def _frame_cache(self) -> FrameCache | None:
+        cfg = self.config
+        if cfg.cache_dir is None:
+            return None
+        if self._frames is None:
+            self._frames = FrameCache(cfg.cache_dir, (cfg.width, cfg.height), cfg.sparsify)
+        return self._frames
+
     def _resized_image(self, di: int, frame: int) -> tuple[np.ndarray, tuple[int, int]]:
         """A frame at the training resolution and its original (height, width); kept in memory with
-        ``config.cache_images`` (decoding a KITTI PNG costs more than a small training step)."""
+        ``config.cache_images`` (decoding a KITTI PNG costs more than a small training step), on disk
+        with ``config.cache_dir``."""
         key = (di, frame)
         if key in self._images:
             return self._images[key]
-        raw = self.drives[di].image(frame)
-        out = (resize_image(raw, (self.config.width, self.config.height)), raw.shape[:2])
+        drive = self.drives[di]
+        disk = self._frame_cache()
+        if disk is not None:
+            w0, h0 = drive.calibration.image_size
+            out = (disk.image(drive, frame), (h0, w0))
+        else:
+            raw = drive.image(frame)
+            out = (resize_image(raw, (self.config.width, self.config.height)), raw.shape[:2])
         if self.config.cache_images:
             self._images[key] = out
         return out
+
+    def _returns(self, di: int, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """(M, 2) sub-pixel coordinates in the full-size image and (M,) metres of the frame's N-beam LiDAR."""
+        disk = self._frame_cache()
+        if disk is not None:
+            return disk.lidar(self.drives[di], frame, self._motion_poses(di))
+        sd, _ = frame_sparse_depth(self.drives[di], frame, self.config.sparsify, self._motion_poses(di))
+        return sd.uv, sd.z
 
     def _ground_truth(self, drive: Drive, frame: int, shape: tuple[int, int]) -> np.ndarray:
         """(H, W) float32 metres; zeros where the requested source has nothing for this frame, so

@@ -31,7 +31,13 @@ def resize_sparse_depth(sd: SparseDepth, size: tuple[int, int], new_size: tuple[
     Never interpolates: each return lands in the pixel of its scaled sub-pixel coordinate and keeps
     its depth; where several land in one pixel the nearest wins.
     """
-    return zbuffer(resize_pixels(sd.uv, size, new_size), sd.z, new_size).depth
+    return resize_returns(sd.uv, sd.z, size, new_size)
+
+
+def resize_returns(uv: np.ndarray, z: np.ndarray, size: tuple[int, int], new_size: tuple[int, int]) -> np.ndarray:
+    """As :func:`resize_sparse_depth`, from the returns alone: (M, 2) float64 sub-pixel coordinates in
+    an image of ``size`` and (M,) metres."""
+    return zbuffer(resize_pixels(uv, size, new_size), z, new_size).depth
 
 
 def sparse_map_to_points(depth: np.ndarray) -> SparseDepth:

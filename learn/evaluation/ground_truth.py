@@ -1,5 +1,5 @@
-"""Ground-truth depth for evaluation: the KITTI (improved) depth PNG of a frame, or the full 64-beam
-scan projected into the image (the original Eigen protocol).
+"""Ground-truth depth for evaluation: KITTI's improved (annotated) depth PNG of a frame, or the full
+64-beam scan projected into the image (the original Eigen protocol).
 
 Both are (H, W) float32 metres at the drive's image size, 0 where there is no ground truth. The scan
 version uses camera z and keeps the nearest return per pixel (not velodyne x, a known pitfall).
@@ -13,7 +13,8 @@ from geoservice.drive import Drive
 from geoservice.errors import DataError
 from geoservice.projection import sparse_depth
 
-GT_SOURCES = ("auto", "png", "scan")
+# auto: the improved ground truth where the frame has it, else the projected scan.
+GT_SOURCES = ("auto", "improved", "velodyne")
 
 
 def scan_ground_truth(drive: Drive, frame: int) -> np.ndarray:
@@ -25,17 +26,24 @@ def scan_ground_truth(drive: Drive, frame: int) -> np.ndarray:
 
 
 def ground_truth_depth(drive: Drive, frame: int, source: str = "auto") -> tuple[np.ndarray, str]:
-    """(H, W) float32 metres of ground truth and where it came from ("png" or "scan").
+    """(H, W) float32 metres of ground truth and where it came from ("improved" or "velodyne").
 
-    ``auto`` takes the depth PNG when the drive has one for the frame, else the projected scan.
-    DataError when the requested source is missing.
+    ``auto`` takes the improved depth PNG when the frame has one (under the drive, or under the
+    drive's ``depth_root``), else the projected scan. DataError when the requested source is missing.
     """
+    gt, kind = find_ground_truth(drive, frame, source)
+    if gt is None:
+        raise DataError(drive.depth_gt_path(frame), "no improved ground-truth depth PNG for this frame")
+    return gt, kind
+
+
+def find_ground_truth(drive: Drive, frame: int, source: str = "auto") -> tuple[np.ndarray | None, str]:
+    """As :func:`ground_truth_depth`, with None for an ``improved`` PNG that is not on disk (an
+    evaluation counts and lists such frames instead of failing on them)."""
     if source not in GT_SOURCES:
         raise ValueError(f"source must be one of {GT_SOURCES}, not {source!r}")
-    if source in ("auto", "png"):
+    if source in ("auto", "improved"):
         gt = drive.depth_gt(frame)
-        if gt is not None:
-            return gt, "png"
-        if source == "png":
-            raise DataError(drive.depth_gt_path(frame), "no ground-truth depth PNG for this frame")
-    return scan_ground_truth(drive, frame), "scan"
+        if gt is not None or source == "improved":
+            return gt, "improved"
+    return scan_ground_truth(drive, frame), "velodyne"

@@ -1,0 +1,94 @@
+"""What a training sample costs to make once and nothing after: each frame decoded and resized to the
+training size, and its N-beam LiDAR returns, kept on disk for every DataLoader worker and epoch.
+
+A KITTI sample decodes three 1242x375 PNGs and projects a scan (~76 ms in one process); read back
+from this cache it costs a few small file reads. Files are written atomically, so concurrent workers
+(and DDP processes) can fill the same cache, and a killed run leaves only whole entries. An entry
+that cannot be read back is made again.
+
+Layout under the cache root, per drive (``date/drive`` or ``sequences/NN``):
+``image_<W>x<H>/<frame>.npy`` ((H, W, 3) uint8 RGB) and ``lidar_<key>/<frame>.npz`` (the kept
+returns' sub-pixel ``uv`` (M, 2) float64 in the full-size image and ``z`` (M,) float32 metres),
+where ``key`` names the sparsification parameters.
+"""
+
+from __future__ import annotations
+
+import io
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from geoservice.drive import Drive
+from geoservice.errors import DataError
+from geoservice.fileio import atomic_write_bytes
+from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from learn.data.resize import resize_image
+
+
+def sparsify_key(params: SparsifyParams) -> str:
+    """A folder name that changes whenever the returns a frame gives would change."""
+    rings = "all" if params.rings is None else "-".join(str(r) for r in params.rings)
+    return f"b{params.beams}_r{rings}_m{int(params.motion_compensation)}"
+
+
+def _npy_bytes(array: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, array, allow_pickle=False)
+    return buf.getvalue()
+
+
+def _npz_bytes(**arrays: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+class FrameCache:
+    """Resized images and LiDAR returns of frames, under ``root``. ``size``: (width, height), px."""
+
+    def __init__(self, root: str | Path, size: tuple[int, int], sparsify: SparsifyParams) -> None:
+        self.root = Path(root)
+        self.size = (int(size[0]), int(size[1]))
+        self.sparsify = sparsify
+
+    def image_path(self, drive: Drive, frame: int) -> Path:
+        w, h = self.size
+        return self.root / drive.name / f"image_{w}x{h}" / f"{frame:010d}.npy"
+
+    def lidar_path(self, drive: Drive, frame: int) -> Path:
+        return self.root / drive.name / f"lidar_{sparsify_key(self.sparsify)}" / f"{frame:010d}.npz"
+
+    def image(self, drive: Drive, frame: int) -> np.ndarray:
+        """(H, W, 3) uint8 RGB at the cache's size. DataError when the image on disk is not of the
+        size its calibration says (checked when the entry is made)."""
+        path = self.image_path(drive, frame)
+        try:
+            out = np.load(path, allow_pickle=False)
+            if out.shape == (self.size[1], self.size[0], 3) and out.dtype == np.uint8:
+                return out
+        except (OSError, ValueError, EOFError):
+            pass
+        raw = drive.image(frame)
+        h0, w0 = raw.shape[:2]
+        if drive.calibration.image_size != (w0, h0):
+            raise DataError(drive.image_path(frame), f"image is {w0}x{h0} but the calibration says "
+                                                     f"{drive.calibration.image_size}")
+        out = resize_image(raw, self.size)
+        atomic_write_bytes(path, _npy_bytes(out), durable=False)
+        return out
+
+    def lidar(self, drive: Drive, frame: int, imu_poses: dict[int, np.ndarray] | None = None
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """(M, 2) float64 sub-pixel coordinates in the full-size image and (M,) float32 metres of the
+        frame's kept N-beam returns (as :func:`geoservice.sparsify.frame_sparse_depth` gives them)."""
+        path = self.lidar_path(drive, frame)
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                return f["uv"], f["z"]
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile):
+            pass
+        sd, _ = frame_sparse_depth(drive, frame, self.sparsify, imu_poses)
+        atomic_write_bytes(path, _npz_bytes(uv=sd.uv, z=sd.z), durable=False)
+        return sd.uv, sd.z
