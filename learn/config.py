@@ -73,6 +73,10 @@ class PoseConfig(_Section):
     method: PoseMethod = "smoothed"
     service_url: str | None = None
     service_api_key: str | None = None
+    service_batch: int = Field(256, ge=1, le=4096, description="pairs per request to the pose service (fetched "
+                                                                "the first time one of them is needed)")
+    service_retries: int = Field(2, ge=0, le=10, description="retries of a request that found no server (0.5 s, "
+                                                              "then doubling, apart)")
     output_scale: float = Field(0.01, gt=0, description="pose network output scale (0.1 official)")
     translation_scale: float = Field(1.0, gt=0, description="PnP scale trick of Table 5 (*): 0.1 divides the "
                                                              "translation in training; depth is x10 at inference")

@@ -1,8 +1,10 @@
 """Poses from the lidartouch HTTP service instead of a pose cache file.
 
 :class:`HttpPoseSource` has the ``get`` of :class:`geoservice.posecache.PoseCache`, so the trainer
-reads poses through ``GET /v1/poses`` of a running ``lidartouch serve`` exactly as it reads them from
-a file. Plain ``urllib``: the learning module does not depend on the web stack.
+reads poses from a running ``lidartouch serve`` exactly as it reads them from a file. A dataset that
+announces its pairs (:meth:`HttpPoseSource.expect`) has them fetched in blocks through ``POST
+/v1/poses/batch`` on first use and kept for the process; other pairs go through ``GET /v1/poses``.
+Plain ``urllib``: the learning module does not depend on the web stack.
 """
 
 from __future__ import annotations
@@ -23,13 +25,14 @@ from geoservice.types import POSE_METHODS, PoseMethod, PoseStatus, RelativePose
 class HttpPoseSource:
     """Relative poses served by ``base_url`` (e.g. ``http://127.0.0.1:8000``).
 
-    ``get`` returns None when the service has no such pose (404: unknown drive or frames); any other
-    failure (unreachable server, refused key, server error) raises DataError naming the URL. A
-    connection error is retried ``retries`` times, ``backoff_s`` apart, doubling.
+    ``get`` returns None when the service has no such pose (404: unknown frames; a pair the cache lacks);
+    an unknown drive of announced pairs, an unreachable server, a refused key or a server error raise
+    DataError naming the URL. A connection error is retried ``retries`` times, ``backoff_s`` apart,
+    doubling. ``block``: announced pairs fetched per request.
     """
 
     def __init__(self, base_url: str, api_key: str | None = None, method: str = "smoothed", timeout_s: float = 120.0,
-                 retries: int = 2, backoff_s: float = 0.5) -> None:
+                 retries: int = 2, backoff_s: float = 0.5, block: int = 256) -> None:
         if not base_url.startswith(("http://", "https://")):
             raise ValueError(f"base_url must start with http:// or https://, got {base_url!r}")
         self.base_url = base_url.rstrip("/")
@@ -38,6 +41,18 @@ class HttpPoseSource:
         self.timeout_s = timeout_s
         self.retries = retries
         self.backoff_s = backoff_s
+        self.block = max(1, int(block))
+        # Announced pairs per drive, in order, and the block of each; fetched poses, per (drive, t, s, method).
+        self._blocks: dict[str, dict[tuple[int, int], int]] = {}
+        self._pairs: dict[str, list[tuple[int, int]]] = {}
+        self._memo: dict[tuple[str, int, int, str], RelativePose | None] = {}
+
+    def expect(self, drive: str, pairs: list[tuple[int, int]]) -> None:
+        """Announce the (target, source) pairs of ``drive`` that will be asked for: each is then fetched
+        with the others of its block of ``block`` pairs, in one request, the first time one is asked."""
+        ordered = sorted({(int(t), int(s)) for t, s in pairs})
+        self._pairs[drive] = ordered
+        self._blocks[drive] = {p: i // self.block for i, p in enumerate(ordered)}
 
     def __repr__(self) -> str:
         return f"HttpPoseSource({self.base_url!r}, method={self.method!r})"
@@ -56,14 +71,19 @@ class HttpPoseSource:
                                         "method": method})
         return f"{self.base_url}/v1/poses?{query}"
 
-    def _fetch(self, url: str) -> dict | None:
+    def _fetch(self, url: str, body: dict | None = None) -> dict | None:
         headers = {"Accept": "application/json"}
         if self.api_key:
             headers["X-API-Key"] = self.api_key
+        data = None
+        if body is not None:
+            data = json.dumps(body).encode("utf-8")
+            headers["Content-Type"] = "application/json"
         delay = self.backoff_s
         for attempt in range(self.retries + 1):
             try:
-                with urllib.request.urlopen(urllib.request.Request(url, headers=headers), timeout=self.timeout_s) as r:
+                request = urllib.request.Request(url, data=data, headers=headers)
+                with urllib.request.urlopen(request, timeout=self.timeout_s) as r:
                     return json.loads(r.read().decode("utf-8"))
             except urllib.error.HTTPError as exc:
                 if exc.code == 404:
@@ -81,9 +101,28 @@ class HttpPoseSource:
 
     def get(self, drive: str, target: int, source: int, method: str | None = None) -> RelativePose | None:
         """The pose T (target camera -> source camera) of a pair, or None when the service has none."""
-        url = self._url(drive, target, source, method or self.method)
-        body = self._fetch(url)
-        return None if body is None else pose_from_json(body, int(target), int(source))
+        method = method or self.method
+        key = (drive, int(target), int(source), method)
+        if key in self._memo:
+            return self._memo[key]
+        block = self._blocks.get(drive, {}).get((int(target), int(source)))
+        if block is None:
+            body = self._fetch(self._url(drive, target, source, method))
+            return None if body is None else pose_from_json(body, int(target), int(source))
+        self._fetch_block(drive, block, method)
+        return self._memo[key]
+
+    def _fetch_block(self, drive: str, block: int, method: str) -> None:
+        pairs = self._pairs[drive][block * self.block:(block + 1) * self.block]
+        url = f"{self.base_url}/v1/poses/batch"
+        body = self._fetch(url, {"drive": drive, "pairs": [list(p) for p in pairs], "method": method})
+        if body is None:
+            raise DataError(url, f"the pose service does not know the drive {drive!r}")
+        poses = body.get("poses")
+        if not isinstance(poses, list) or len(poses) != len(pairs):
+            raise DataError(url, "the pose service answered a batch that does not match the pairs asked")
+        for (t, s), p in zip(pairs, poses, strict=True):
+            self._memo[(drive, t, s, method)] = None if p is None else pose_from_json(p, t, s)
 
 
 def _detail(exc: urllib.error.HTTPError) -> str:

@@ -74,7 +74,8 @@ def pose_source_for(cfg: TrainConfig, drives: list, out: Path, pose_cache: str |
     if cfg.pose.source == "service":
         from learn.pose_client import HttpPoseSource
 
-        return HttpPoseSource(cfg.pose.service_url, cfg.pose.service_api_key, cfg.pose.method)
+        return HttpPoseSource(cfg.pose.service_url, cfg.pose.service_api_key, cfg.pose.method,
+                              retries=cfg.pose.service_retries, block=cfg.pose.service_batch)
     if pose_cache:
         if not Path(pose_cache).exists():
             raise CommandError(f"--pose-cache {pose_cache} does not exist")

@@ -121,6 +121,16 @@ class PoseLookup:
             raise NotFound(f"no {method} pose of {drive.name} {target}->{source} in the pose cache")
         return drive.name, self.compute(drive, target, source), False
 
+    def lookup_many(self, name: str, pairs: list[tuple[int, int]], method: PoseMethod
+                    ) -> tuple[str, list[RelativePose | None]]:
+        """(drive name, cached pose or None per pair), from the cache only. NotFound for a drive that
+        is neither in the cache nor under the data root."""
+        if self.drive_record(name) is None:
+            name = self.resolve(name).name
+        with self._lock:
+            cache = self._open()
+            return name, [None if cache is None else cache.get(name, t, s, method) for t, s in pairs]
+
     def compute(self, drive: Drive, target: int, source: int) -> RelativePose:
         """The raw PnP pose of one pair, as a build with the cache's parameters computes it."""
         missing = [f"image {f}" for f in (target, source) if f not in set(drive.image_frames)]

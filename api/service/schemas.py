@@ -56,6 +56,33 @@ class CachedPoseOut(PoseOut):
     cached: bool = Field(description="true: read from the pose cache; false: computed now (raw PnP)")
 
 
+class PosePairsIn(BaseModel):
+    """Many pairs of one drive at once, read from the pose cache only (a trainer's batch)."""
+
+    model_config = ConfigDict(extra="forbid")
+    drive: str = Field(min_length=1, max_length=512, description="drive name as in the cache (date/drive, "
+                                                                  "sequences/NN) or its path under the data root")
+    pairs: list[tuple[int, int]] = Field(min_length=1, max_length=4096,
+                                         description="[target, source] frame pairs, target != source, frames >= 0")
+    method: PoseMethod = Field("smoothed", description="which pose of the cache")
+
+    @field_validator("pairs")
+    @classmethod
+    def _pairs(cls, v: list[tuple[int, int]]) -> list[tuple[int, int]]:
+        for t, s in v:
+            if t < 0 or s < 0 or t > 10_000_000 or s > 10_000_000:
+                raise ValueError(f"frames must lie in 0..10000000, got [{t}, {s}]")
+            if t == s:
+                raise ValueError(f"target and source must differ, got [{t}, {s}]")
+        return v
+
+
+class CachedPosesOut(BaseModel):
+    drive: str
+    poses: list[CachedPoseOut | None] = Field(description="one per requested pair, in order; null where the "
+                                                           "cache has no pose of the pair")
+
+
 class LidarCounts(BaseModel):
     rings: int = Field(description="rings found in the scan from the azimuth wrap")
     points: int

@@ -131,6 +131,11 @@ class DepthDataset(Dataset):
             if t not in valid[i]:
                 raise DataError(self.drives[i].path, f"frame {t} lacks its image, scan or a source frame "
                                                      f"(offsets {self.config.source_offsets})")
+        # A remote pose source fetches the pairs it is told of in blocks (learn.pose_client.HttpPoseSource).
+        if self.pose_source is not None and hasattr(self.pose_source, "expect"):
+            for i, drive in enumerate(self.drives):
+                self.pose_source.expect(drive.name, [(t, t + o) for di, t in self.samples if di == i
+                                                     for o in self.config.source_offsets])
         self._reset_caches()
 
     def _reset_caches(self) -> None:

@@ -1,4 +1,5 @@
-"""``POST /v1/pose`` (the pose of an uploaded pair) and ``GET /v1/poses`` (cached, or computed on a miss)."""
+"""``POST /v1/pose`` (the pose of an uploaded pair), ``GET /v1/poses`` (cached, or computed on a miss) and
+``POST /v1/poses/batch`` (many cached pairs of a drive at once)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from fastapi import APIRouter, Depends, File, HTTPException, Query, Request, Upl
 from api.service import inputs, uploads
 from api.service.fields import Beams, beams_or_all, geometry_fields
 from api.service.inputs import GeometryUploads
-from api.service.schemas import UPLOAD_ERRORS, CachedPoseOut, ErrorOut, PoseOut
+from api.service.schemas import UPLOAD_ERRORS, CachedPoseOut, CachedPosesOut, ErrorOut, PoseOut, PosePairsIn
 from api.service.state import ServiceState, State
 from api.service.uploads import require_multipart
 from geoservice.errors import DataError
@@ -82,5 +83,21 @@ async def get_pose(request: Request, state: State,
         request.state.compute_s = time.perf_counter() - t0 - getattr(request.state, "queue_s", 0.0)
         state.metrics.compute.labels("pose").observe(request.state.compute_s)
     state.metrics.pose_lookups.labels("cache" if cached else "computed").inc()
+    return _served(state, p, name, target, source, cached)
+
+
+def _served(state: ServiceState, p: RelativePose, drive: str, target: int, source: int, cached: bool
+            ) -> CachedPoseOut:
+    """A pose as the service answers it: server paths in its reason redacted."""
     out = PoseOut.of(p).model_dump() | {"reason": state.redact(p.reason)}
-    return CachedPoseOut(**out, drive=name, target=target, source=source, cached=cached)
+    return CachedPoseOut(**out, drive=drive, target=target, source=source, cached=cached)
+
+
+@router.post("/poses/batch", response_model=CachedPosesOut,
+             summary="the cached poses of many pairs of a drive (null where the cache has none)",
+             responses={404: {"model": ErrorOut, "description": "unknown drive"},
+                        422: {"model": ErrorOut, "description": "invalid body"}})
+async def get_poses(request: Request, state: State, body: PosePairsIn) -> CachedPosesOut:
+    name, poses = await state.compute(request, state.poses.lookup_many, body.drive, body.pairs, body.method)
+    return CachedPosesOut(drive=name, poses=[None if p is None else _served(state, p, name, t, s, True)
+                                             for (t, s), p in zip(body.pairs, poses, strict=True)])
