@@ -5,8 +5,8 @@
    brute-force kNN with Lowe's ratio 0.8, keypoints truncated to int, target depth dilated 4x4,
    back-projection with K, solvePnPRansac (100 iterations, 2 px, EPnP), success also needs
    |t| > 0.15 m. Against lidartouch (SIFT once per frame, sub-pixel keypoints, nearest return,
-   mutual check, LM refinement; then translation-median rejection and GTSAM smoothing), in one process
-   on the same machine, and lidartouch with 2 worker processes.
+   mutual check, LM refinement; then translation-median rejection and GTSAM smoothing) with its default
+   settings, in process and as the whole `lidartouch poses build` command (start-up included).
 2. GTSAM smoothing of a 4,541-pose trajectory (KITTI odometry 00 ground truth) from +-1 and +-2
    relative poses with noise added.
 
@@ -15,6 +15,9 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -78,7 +81,8 @@ def real_drive_table() -> None:
 
     # Other load on the machine slows whichever recipe runs at that moment: the recipes take turns,
     # ROUNDS times, and each keeps its fastest round.
-    official_times, timings = [], {1: [], 2: []}
+    official_times, timings = [], {"in process": [], "command": []}
+    command = [str(Path(sys.executable).parent / "lidartouch"), "poses", "build", "--drive", str(drive.path), "-q"]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for rnd in range(ROUNDS):
@@ -89,17 +93,20 @@ def real_drive_table() -> None:
                 status = PoseStatus.OK if T is not None else PoseStatus.RANSAC_FAILED
                 official.append((drive.name, RelativePose(t, s, T, status)))
             official_times.append((time.perf_counter() - t0) / len(plan.requested))
-            for workers in (1, 2):
-                cache = PoseCache(Path(tmp) / f"c{workers}_{rnd}.sqlite", params.to_dict())
-                t0 = time.perf_counter()
-                build_poses([plan], cache, params, workers=workers)
-                timings[workers].append((time.perf_counter() - t0) / len(plan.requested))
-                if workers == 1 and rnd == 0:
-                    rows.append(fmt_row("official recipe (P_rect_02)", summarize(*pair_errors(official, reference))))
-                    for method in POSE_METHODS:
-                        rows.append(fmt_row(f"lidartouch {method}",
-                                            summarize(*pair_errors(cache.poses(drive.name, method), reference))))
-                cache.close()
+            cache = PoseCache(Path(tmp) / f"c{rnd}.sqlite", params.to_dict())
+            t0 = time.perf_counter()
+            build_poses([plan], cache, params, workers=os.cpu_count() or 1)
+            timings["in process"].append((time.perf_counter() - t0) / len(plan.requested))
+            if rnd == 0:
+                rows.append(fmt_row("official recipe (P_rect_02)", summarize(*pair_errors(official, reference))))
+                for method in POSE_METHODS:
+                    rows.append(fmt_row(f"lidartouch {method}",
+                                        summarize(*pair_errors(cache.poses(drive.name, method), reference))))
+            cache.close()
+            t0 = time.perf_counter()
+            subprocess.run([*command, "--cache", str(Path(tmp) / f"cmd{rnd}.sqlite")], check=True,
+                           stdout=subprocess.DEVNULL)
+            timings["command"].append((time.perf_counter() - t0) / len(plan.requested))
     t_official = min(official_times)
     timings = {w: min(v) for w, v in timings.items()}
     print(f"real drive {drive.name}: {len(plan.requested)} pairs (offsets -1,+1), 4 beams, reference OXTS")
@@ -108,9 +115,12 @@ def real_drive_table() -> None:
     print(f"\ntime per pair (fastest of {ROUNDS} alternating rounds; each round: official, then lidartouch):")
     print(f"{'recipe':48s} {'ms/pair':>8s} {'speed-up':>8s}")
     print(f"{'official (SIFT(1000) twice per pair, 1 process)':48s} {1000 * t_official:8.0f} {1.0:8.1f}")
-    print(f"{'lidartouch whole build, 1 process':48s} {1000 * timings[1]:8.0f} {t_official / timings[1]:8.1f}")
-    print(f"{'lidartouch whole build, 2 worker processes':48s} {1000 * timings[2]:8.0f} {t_official / timings[2]:8.1f}")
-    print("(whole build = features, matching, PnP, rejection, GTSAM smoothing with covariances, cache writes)")
+    for key, label in (("in process", "lidartouch build_poses, in process"),
+                       ("command", "lidartouch poses build, whole command")):
+        print(f"{label:48s} {1000 * timings[key]:8.0f} {t_official / timings[key]:8.1f}")
+    print(f"(build = features, matching, PnP, rejection, GTSAM smoothing with covariances, cache writes, default "
+          f"settings ({os.cpu_count()} workers); the whole command adds the interpreter's start-up and imports; "
+          "the official recipe's time leaves out its depth maps, made beforehand)")
 
 
 def gtsam_table() -> None:

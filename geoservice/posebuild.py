@@ -210,6 +210,18 @@ def _in_ray_worker() -> bool:
     return ray is not None and ray.is_initialized() and ray.get_runtime_context().worker.mode == ray.WORKER_MODE
 
 
+# Targets per chunk at most (a chunk is also the unit a killed build loses).
+MAX_CHUNK = 64
+
+
+def local_processes(targets: int, workers: int) -> int:
+    """Worker processes for a local build of ``targets`` targets: 1 (this process, the features on
+    threads) unless every worker gets more than one full chunk. A spawned worker pays its start-up
+    (an interpreter importing OpenCV and GTSAM) and the frames at chunk borders are computed twice:
+    on the real drive's 98 pairs, the whole command took 6.8 s with 2 processes, 5.2 s with one."""
+    return workers if targets > workers * MAX_CHUNK else 1
+
+
 def chunk_pairs(pairs: list[tuple[int, int]], workers: int, size: int | None = None) -> list[list[tuple[int, int]]]:
     """Split pairs into chunks of consecutive targets."""
     targets = sorted({t for t, _ in pairs})
@@ -218,7 +230,7 @@ def chunk_pairs(pairs: list[tuple[int, int]], workers: int, size: int | None = N
     if size is None:
         # Frames at chunk borders are computed twice, so chunks are large: one per worker, at most 64
         # targets (a chunk is also the unit a killed build loses).
-        size = min(64, max(8, math.ceil(len(targets) / max(1, workers))))
+        size = min(MAX_CHUNK, max(8, math.ceil(len(targets) / max(1, workers))))
     chunks = []
     for i in range(0, len(targets), size):
         block = set(targets[i:i + size])
@@ -299,7 +311,8 @@ def build_poses(plans: list[DrivePlan], cache: PoseCache, params: PoseBuildParam
             progress(len([p for p in plan.requested if p in done]))
         if todo:
             _ = plan.drive.calibration  # a broken calibration fails the drive once, not every pair
-        chunks = chunk_pairs(todo, workers, chunk_size)
+        procs = workers if executor == "ray" else local_processes(len({t for t, _ in todo}), workers)
+        chunks = chunk_pairs(todo, procs, chunk_size)
         requested = set(plan.requested)
 
         def write(results: list[RelativePose], requested=requested, name=name) -> None:
@@ -307,7 +320,7 @@ def build_poses(plans: list[DrivePlan], cache: PoseCache, params: PoseBuildParam
             if progress:
                 progress(sum((p.target, p.source) in requested for p in results))
 
-        _run_chunks([(str(plan.drive.path), c, params) for c in chunks], write, workers, executor, ray_address)
+        _run_chunks([(str(plan.drive.path), c, params) for c in chunks], write, procs, executor, ray_address)
         finalize_drive(cache, plan, params)
         reports.append(_report(cache, plan, time.perf_counter() - t0, len(todo)))
     return reports

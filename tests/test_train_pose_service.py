@@ -99,7 +99,7 @@ def test_service_poses_train_as_the_cache_file_does_and_a_lost_service_is_resume
 
 
 def test_training_refuses_a_service_that_is_down_or_lacks_the_drive(drive_and_cache, tmp_path, capsys) -> None:
-    drive, cache = drive_and_cache
+    drive, _ = drive_and_cache
     args = ["train", "--config", CONFIG, "--drive", str(drive), *COMMON, "--set", "pose.service_retries=0"]
     assert main([*args, "--out", str(tmp_path / "down"), *_service("http://127.0.0.1:9")]) == 2
     err = capsys.readouterr().err.strip()
