@@ -8,6 +8,7 @@ size (bilinear, as in Monodepth2's evaluation) and turned into metres.
 
 from __future__ import annotations
 
+import os
 import threading
 from pathlib import Path
 
@@ -18,35 +19,68 @@ import torch.nn.functional as F
 from geoservice.errors import DataError
 from geoservice.types import SparseDepth
 from learn.checkpoint import Checkpoint, ModelSpec, load_checkpoint
+from learn.config import Precision
 from learn.data.resize import resize_image, resize_sparse_depth, sparse_map_to_points
 from learn.networks.base import DepthNet, disp_to_depth
+from learn.networks.depth_decoder import DepthDecoder
+from learn.precision import autocast, autocast_dtype, precision_name
+
+
+def use_available_cpus() -> int:
+    """Set torch's threads to the CPUs this process may run on (its affinity: a container's cpuset,
+    taskset), not the machine's count, which oversubscribes a confined process; returns the count."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        n = os.cpu_count() or 1
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+    return n
 
 
 class DepthPredictor:
     """A loaded checkpoint. ``predict`` is serialised by a lock, so one instance may be shared by threads."""
 
     def __init__(self, model: DepthNet, spec: ModelSpec, device: str | torch.device = "cpu", step: int = 0,
-                 source: str = "") -> None:
+                 source: str = "", precision: Precision = "fp32") -> None:
         """Predict with ``model`` (built from ``spec``) on ``device``, in eval mode (a training run
-        validates its own network this way; call ``model.train()`` afterwards)."""
+        validates its own network this way, in fp32; call ``model.train()`` afterwards).
+
+        ``precision``: "fp32", or "auto" / "bf16" / "fp16": channels-last and autocast to that dtype
+        where the device computes it (the fast path of ``predict``, ``evaluate`` and the service; the
+        network and its decoder converted in place)."""
         self.spec = spec
         self.device = torch.device(device)
+        self.dtype = autocast_dtype(precision, self.device)
         self.model = model.to(self.device).eval()
+        if self.dtype is not None:
+            self.model = self.model.to(memory_format=torch.channels_last)
+            for m in self.model.modules():
+                if isinstance(m, DepthDecoder):
+                    m.fp32_under_autocast = False
         self.step = step
         self.source = source
         self._lock = threading.Lock()
 
-    @classmethod
-    def from_checkpoint(cls, ckpt: Checkpoint, device: str = "cpu", source: str = "") -> DepthPredictor:
-        model = ckpt.spec.build()
-        model.load_state_dict(ckpt.model)
-        return cls(model, ckpt.spec, device, 0 if ckpt.state is None else ckpt.state.step, source)
+    @property
+    def precision(self) -> str:
+        """What the network computes in: "fp32", "bfloat16" or "float16"."""
+        return precision_name(self.dtype)
 
     @classmethod
-    def load(cls, checkpoint_path: str | Path, device: str = "cpu") -> DepthPredictor:
+    def from_checkpoint(cls, ckpt: Checkpoint, device: str = "cpu", source: str = "",
+                        precision: Precision = "fp32") -> DepthPredictor:
+        model = ckpt.spec.build()
+        model.load_state_dict(ckpt.model)
+        return cls(model, ckpt.spec, device, 0 if ckpt.state is None else ckpt.state.step, source, precision)
+
+    @classmethod
+    def load(cls, checkpoint_path: str | Path, device: str = "cpu", precision: Precision = "fp32") -> DepthPredictor:
         ckpt = load_checkpoint(checkpoint_path, map_location="cpu")
+        if torch.device(device).type == "cpu":
+            use_available_cpus()
         try:
-            return cls.from_checkpoint(ckpt, device, str(checkpoint_path))
+            return cls.from_checkpoint(ckpt, device, str(checkpoint_path), precision)
         except (KeyError, RuntimeError, ValueError) as exc:
             raise DataError(checkpoint_path, f"checkpoint does not match its network ({exc.__class__.__name__})"
                             ) from None
@@ -57,7 +91,7 @@ class DepthPredictor:
 
     @property
     def info(self) -> dict:
-        return {**self.spec.as_dict(), "step": self.step, "checkpoint": self.source}
+        return {**self.spec.as_dict(), "step": self.step, "checkpoint": self.source, "precision": self.precision}
 
     def inputs(self, image: np.ndarray, sparse: SparseDepth | np.ndarray | None = None
                ) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -92,7 +126,8 @@ class DepthPredictor:
         h0, w0 = image.shape[:2]
         x, lidar = self.inputs(image, sparse)
         with self._lock, torch.inference_mode():
-            disp = self.model(x.to(self.device), None if lidar is None else lidar.to(self.device))[0]
-            disp = F.interpolate(disp, size=(h0, w0), mode="bilinear", align_corners=False)
+            with autocast(self.device, self.dtype):
+                disp = self.model(x.to(self.device), None if lidar is None else lidar.to(self.device))[0]
+            disp = F.interpolate(disp.float(), size=(h0, w0), mode="bilinear", align_corners=False)
             depth = disp_to_depth(disp, self.spec.min_depth, self.spec.max_depth) * self.spec.depth_scale
         return depth[0, 0].float().cpu().numpy()

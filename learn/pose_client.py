@@ -18,6 +18,7 @@ import urllib.request
 
 import numpy as np
 
+from geoservice import jsonio
 from geoservice.errors import DataError
 from geoservice.types import POSE_METHODS, PoseMethod, PoseStatus, RelativePose
 
@@ -77,7 +78,7 @@ class HttpPoseSource:
             headers["X-API-Key"] = self.api_key
         data = None
         if body is not None:
-            data = json.dumps(body).encode("utf-8")
+            data = jsonio.dumps(body).encode("utf-8")
             headers["Content-Type"] = "application/json"
         delay = self.backoff_s
         for attempt in range(self.retries + 1):

@@ -1,4 +1,6 @@
-"""Property-based requests generated from the OpenAPI schema (schemathesis) never get a 5xx."""
+"""The OpenAPI document is the service's contract: schemathesis runs every check (status codes,
+response schemas, positive and negative data, authentication, stateful links) against the real
+service, with and without API keys, and finds no failure."""
 
 from __future__ import annotations
 
@@ -13,7 +15,9 @@ import pytest
 from api.service.client_demo import serve_in_background
 from api.service.settings import Settings
 
-EXAMPLES = 20  # per operation and phase: the run stays well under a minute on two cores
+EXAMPLES = 10  # per operation and phase: each run stays under a minute on two cores
+REPO = Path(__file__).resolve().parents[1]
+ERROR_OUT = "#/components/schemas/ErrorOut"
 
 
 def _checkpoint(request) -> Path | None:
@@ -24,21 +28,47 @@ def _checkpoint(request) -> Path | None:
         return None
 
 
-def test_schemathesis_finds_no_server_error(request, data_root, tmp_path) -> None:
+@pytest.mark.parametrize("keys", [(), ("a-key",)], ids=["no keys", "with keys"])
+def test_schemathesis_finds_no_failure(request, data_root, tmp_path, keys) -> None:
     cli = shutil.which("schemathesis", path=str(Path(sys.executable).parent)) or shutil.which("schemathesis")
     if cli is None:
         pytest.skip("schemathesis is not installed (pip install 'lidartouch[dev]')")
     checkpoint = _checkpoint(request)
     settings = Settings(data_root=data_root, pose_cache=tmp_path / "poses.sqlite", checkpoint=checkpoint,
-                        job_workers=1, max_upload_mb=4)
+                        job_workers=1, max_upload_mb=4, api_keys=keys)
     with serve_in_background(settings) as url:
-        cmd = [cli, "run", f"{url}/openapi.json", "--checks", "not_a_server_error", "--max-examples", str(EXAMPLES),
-               "--seed", "5", "--workers", "1", "--no-shrink", "--request-timeout", "60",
-               "--phases", "examples,coverage,fuzzing,stateful", "--max-failures", "5"]
+        cmd = [cli, "--config-file", str(REPO / "schemathesis.toml"), "run", f"{url}/openapi.json", "--checks", "all",
+               "--max-examples", str(EXAMPLES), "--seed", "5", "--workers", "1", "--no-shrink",
+               "--request-timeout", "60", "--phases", "examples,coverage,fuzzing,stateful", "--max-failures", "5"]
+        if keys:
+            cmd += ["-H", f"X-API-Key: {keys[0]}"]
         if checkpoint is None:
             cmd += ["--exclude-path", "/v1/depth"]
-        run = subprocess.run(cmd, capture_output=True, text=True, timeout=240, cwd=tmp_path)  # its cache there
+        run = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)  # its cache there
         assert httpx.get(f"{url}/healthz").status_code == 200
     tail = run.stdout[-4000:]
     assert run.returncode == 0, tail
-    assert "generated" in tail and " passed" in tail
+    assert "generated" in tail and " passed" in tail and "failure" not in tail
+
+
+def test_the_document_declares_what_the_service_does(tmp_path) -> None:
+    from api.service.app import create_app
+
+    open_doc = create_app(Settings()).openapi()
+    keyed = create_app(Settings(api_keys=("k",))).openapi()
+    assert "securitySchemes" not in open_doc["components"]
+    assert all("security" not in op for item in open_doc["paths"].values() for op in item.values())
+    assert keyed["paths"]["/v1/poses"]["get"]["security"] == [{"APIKeyHeader": []}]
+    assert "401" in keyed["paths"]["/v1/poses"]["get"]["responses"]
+    assert "security" not in keyed["paths"]["/healthz"]["get"]
+    schemas = open_doc["components"]["schemas"]
+    assert "HTTPValidationError" not in schemas and set(schemas["ErrorOut"]["properties"]) == {"detail", "errors"}
+    for item in open_doc["paths"].values():
+        for op in item.values():
+            for code, answer in op["responses"].items():
+                if code.startswith("4"):
+                    assert answer["content"]["application/json"]["schema"] == {"$ref": ERROR_OUT}
+    body = schemas["Body_depth_v1_depth_post"]
+    assert body["properties"]["scan"]["format"] == "binary" and "anyOf" not in body["properties"]["scan"]
+    assert body["dependentRequired"]["scan"] == ["calib"]
+    assert body["dependentSchemas"]["scan"]["properties"]["sparse_depth"] is False

@@ -59,3 +59,11 @@ def int_list(text: str) -> tuple[int, ...]:
         return tuple(int(v) for v in text.split(",") if v.strip())
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+
+
+def add_inference_options(p: argparse.ArgumentParser) -> None:
+    """--device and --precision of the commands that run a depth network."""
+    p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 (default cpu)")
+    p.add_argument("--precision", choices=["auto", "fp32", "bf16", "fp16"], default="auto",
+                   help="auto (default): channels-last + bf16 autocast where the device computes bf16 natively, "
+                        "else fp32; fp32: the reference path")

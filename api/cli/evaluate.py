@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from api.cli.common import CommandError, print_json, print_table, progress_bar
+from api.cli.common import CommandError, add_inference_options, print_json, print_table, progress_bar
 from geoservice.drive import open_drive
 from learn.data.splits import samples_from_split
 from learn.evaluate import Evaluation, evaluate_drive, evaluate_frames, write_per_frame_csv
@@ -37,7 +37,7 @@ def configure(p: argparse.ArgumentParser) -> None:
                                    "evaluate, with --kitti-root")
     p.add_argument("--gt-root", help="KITTI's annotated depth tree (data_depth_annotated, holding train/ and val/)")
     p.add_argument("--gt", choices=GT_SOURCES, default="auto", help="ground truth (default auto)")
-    p.add_argument("--device", default="cpu")
+    add_inference_options(p)
     p.add_argument("--out", help="folder for per_frame.csv, and cdr.csv and cdr.png where instance masks exist")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--quiet", "-q", action="store_true")
@@ -80,7 +80,7 @@ def _evaluate(args, predictor: DepthPredictor) -> Evaluation:
 
 
 def run(args: argparse.Namespace) -> int:
-    predictor = DepthPredictor.load(args.checkpoint, args.device)
+    predictor = DepthPredictor.load(args.checkpoint, args.device, args.precision)
     result = _evaluate(args, predictor)
     if not result.frames:
         raise CommandError(f"none of the {len(result.no_gt)} frames has {args.gt} ground truth "

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from api.cli.common import CommandError
+from api.cli.common import CommandError, add_inference_options
 from geoservice.calibration import load_calibration
 from geoservice.depth_png import write_depth_png
 from geoservice.fileio import read_image, write_png
@@ -30,12 +30,12 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output depth PNG")
     p.add_argument("--preview", action="store_true",
                    help="also write OUT with .preview.png: the image, the LiDAR input and the depth stacked")
-    p.add_argument("--device", default="cpu")
+    add_inference_options(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    predictor = DepthPredictor.load(args.checkpoint, args.device)
+    predictor = DepthPredictor.load(args.checkpoint, args.device, args.precision)
     image = read_image(args.image)
     h, w = image.shape[:2]
     sparse = None

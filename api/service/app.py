@@ -8,6 +8,7 @@ from fastapi import Depends, FastAPI
 
 from api.service.errors import install_error_handlers
 from api.service.metrics import MetricsMiddleware
+from api.service.openapi import install_contract
 from api.service.routers import depth, health, jobs, poses, sparse_depth
 from api.service.security import ApiKeyMiddleware, require_api_key
 from api.service.settings import Settings, load_settings
@@ -36,6 +37,7 @@ def create_app(settings: Settings) -> FastAPI:
     app = FastAPI(title="lidartouch", description=DESCRIPTION, version=package_version(), lifespan=lifespan)
     app.state.service = state
     install_error_handlers(app)
+    install_contract(app, settings)
     app.include_router(health.router)
     secured = [Depends(require_api_key)]
     for module in (depth, sparse_depth, poses, jobs):

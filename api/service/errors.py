@@ -11,8 +11,11 @@ import logging
 import uuid
 
 from fastapi import FastAPI, Request
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Route
 
 from api.service.pose_lookup import NotFound
 from api.service.security import PathError
@@ -54,7 +57,21 @@ def _unexpected(request: Request, exc: Exception) -> JSONResponse:
     return JSONResponse({"detail": f"internal error (reference {ref} in the server log)"}, status_code=500)
 
 
+async def _http_error(request: Request, exc: StarletteHTTPException):
+    """FastAPI's answer, except that a 405 lists in ``Allow`` every method of the path (Starlette lists
+    those of the first route of the path only, e.g. POST for GET + POST /v1/pose-jobs)."""
+    if exc.status_code != 405:
+        return await http_exception_handler(request, exc)
+    methods: set[str] = set()
+    for route in request.app.routes:
+        if isinstance(route, Route) and route.methods and route.path_regex.match(request.url.path):
+            methods |= route.methods
+    return JSONResponse({"detail": "Method Not Allowed"}, status_code=405,
+                        headers={"Allow": ", ".join(sorted(methods))})
+
+
 def install_error_handlers(app: FastAPI) -> None:
+    app.add_exception_handler(StarletteHTTPException, _http_error)
     app.add_exception_handler(RequestValidationError, _validation)
     app.add_exception_handler(DataError, _data_error)
     app.add_exception_handler(PathError, _path_error)

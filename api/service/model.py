@@ -25,11 +25,11 @@ class DepthModel:
         self._lock = threading.Lock()
 
     @classmethod
-    def load(cls, checkpoint: Path, device: str = "cpu") -> DepthModel:
+    def load(cls, checkpoint: Path, device: str = "cpu", precision: str = "auto") -> DepthModel:
         """ValueError / DataError with the predictor's message for a file that is not a checkpoint."""
         from learn.inference import DepthPredictor
 
-        return cls(DepthPredictor.load(checkpoint, device=device), checkpoint)
+        return cls(DepthPredictor.load(checkpoint, device=device, precision=precision), checkpoint)
 
     @property
     def needs_lidar(self) -> bool:

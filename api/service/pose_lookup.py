@@ -13,12 +13,14 @@ import threading
 from collections import OrderedDict
 from pathlib import Path
 
+import numpy as np
+
 from api.service.security import PathError, confine
 from geoservice.drive import Drive, open_drive
 from geoservice.errors import DataError
 from geoservice.posebuild import PoseBuildParams, compute_chunk
 from geoservice.posecache import DriveRecord, PoseCache
-from geoservice.types import PoseMethod, RelativePose
+from geoservice.types import PoseMethod, PoseStatus, RelativePose
 
 
 class NotFound(LookupError):
@@ -43,6 +45,11 @@ def resolve_under_root(root: Path, name: str) -> tuple[Drive, str]:
             continue
         return drive, drive.path.relative_to(root.resolve()).as_posix()
     raise NotFound(f"drive {name!r} not found under the data root")
+
+
+def identity_pose(frame: int, method: PoseMethod) -> RelativePose:
+    """The pose of a frame relative to itself."""
+    return RelativePose(frame, frame, np.eye(4), PoseStatus.OK, method=method, reason="the same frame")
 
 
 class PoseLookup:
@@ -108,7 +115,13 @@ class PoseLookup:
 
     def lookup(self, name: str, target: int, source: int, method: PoseMethod, compute: bool = True
                ) -> tuple[str, RelativePose, bool]:
-        """(drive name, pose, from the cache?) of a pair. NotFound when it is neither cached nor computable."""
+        """(drive name, pose, from the cache?) of a pair. NotFound when it is neither cached nor computable.
+        A frame against itself is the identity (of a drive and frame that exist)."""
+        if target == source:
+            drive = self.resolve(name)
+            if target not in set(drive.image_frames):
+                raise NotFound(f"{drive.name} has no image {target}")
+            return drive.name, identity_pose(target, method), False
         pose = self.cached(name, target, source, method)
         if pose is not None:
             return name, pose, True
@@ -129,7 +142,8 @@ class PoseLookup:
             name = self.resolve(name).name
         with self._lock:
             cache = self._open()
-            return name, [None if cache is None else cache.get(name, t, s, method) for t, s in pairs]
+            return name, [identity_pose(t, method) if t == s else (None if cache is None else
+                                                                   cache.get(name, t, s, method)) for t, s in pairs]
 
     def compute(self, drive: Drive, target: int, source: int) -> RelativePose:
         """The raw PnP pose of one pair, as a build with the cache's parameters computes it."""

@@ -4,16 +4,27 @@ from __future__ import annotations
 
 import math
 from datetime import UTC, datetime
+from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictBool, field_validator
 
 from api.service.jobs import JobState
 from geoservice.posebuild import Smoother
 from geoservice.types import PoseMethod, PoseStatus, RelativePose
 
 
+class ValidationProblem(BaseModel):
+    loc: list[str] = Field(description="where: the part of the request and the field")
+    msg: str
+    type: str
+
+
 class ErrorOut(BaseModel):
+    """Every error answer of the service."""
+
     detail: str = Field(description="what is wrong, in one line")
+    errors: list[ValidationProblem] | None = Field(None, description="request validation errors: every problem "
+                                                                     "(absent for other errors)")
 
 
 # The error answers of the endpoints that take uploads (for their OpenAPI ``responses``).
@@ -56,25 +67,40 @@ class CachedPoseOut(PoseOut):
     cached: bool = Field(description="true: read from the pose cache; false: computed now (raw PnP)")
 
 
+def _json_integer(v):
+    """A JSON Schema integer: a number with no fraction (2.0 too), never a string or a boolean
+    (pydantic's lax int takes "2" and true, strict int refuses 2.0)."""
+    if isinstance(v, str | bool):
+        raise ValueError("must be an integer (a JSON number), not a string or a boolean")
+    return v
+
+
+def json_int(**constraints):
+    """An integer field type of a JSON body with ``constraints`` (ge, le) in its schema."""
+    return Annotated[int, Field(**constraints), BeforeValidator(_json_integer)]
+
+
+Frame = json_int(ge=0, le=10_000_000)
+# A drive under the data root or in the cache: relative, "/"-separated names of at most 255 bytes that
+# start with neither "." nor "~" (no "..", no hidden or home paths), no backslash or NUL. The server's
+# path confinement (api.service.security.confine) enforces the same; the pattern says it in the schema.
+DRIVE_PATTERN = r"^[^/\\.~\x00][^/\\\x00]{0,254}(/[^/\\.\x00][^/\\\x00]{0,254})*$"
+DriveName = Annotated[str, Field(min_length=1, max_length=512, pattern=DRIVE_PATTERN)]
+# A source offset of a pose job: non-zero, at most 100 frames away.
+Offset = Annotated[int, Field(ge=-100, le=100, json_schema_extra={"not": {"const": 0}}),
+                   BeforeValidator(_json_integer)]
+
+
 class PosePairsIn(BaseModel):
     """Many pairs of one drive at once, read from the pose cache only (a trainer's batch)."""
 
     model_config = ConfigDict(extra="forbid")
-    drive: str = Field(min_length=1, max_length=512, description="drive name as in the cache (date/drive, "
+    drive: DriveName = Field(description="drive name as in the cache (date/drive, "
                                                                   "sequences/NN) or its path under the data root")
-    pairs: list[tuple[int, int]] = Field(min_length=1, max_length=4096,
-                                         description="[target, source] frame pairs, target != source, frames >= 0")
+    pairs: list[tuple[Frame, Frame]] = Field(min_length=1, max_length=4096,
+                                             description="[target, source] frame pairs (a frame against itself: "
+                                                         "the identity)")
     method: PoseMethod = Field("smoothed", description="which pose of the cache")
-
-    @field_validator("pairs")
-    @classmethod
-    def _pairs(cls, v: list[tuple[int, int]]) -> list[tuple[int, int]]:
-        for t, s in v:
-            if t < 0 or s < 0 or t > 10_000_000 or s > 10_000_000:
-                raise ValueError(f"frames must lie in 0..10000000, got [{t}, {s}]")
-            if t == s:
-                raise ValueError(f"target and source must differ, got [{t}, {s}]")
-        return v
 
 
 class CachedPosesOut(BaseModel):
@@ -144,14 +170,16 @@ class PoseJobRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    drive: str = Field(min_length=1, max_length=512, examples=["kitti_raw/2011_09_26/2011_09_26_drive_0009_sync"],
-                       description="path of the drive relative to the data root, or its name (date/drive)")
-    offsets: list[int] = Field([-1, 1], min_length=1, max_length=16, description="source offsets of the pairs")
-    graph_offsets: list[int] = Field([], max_length=16, description="extra offsets for the pose graph only")
-    beams: int = Field(4, ge=1, le=256, description="LiDAR beams kept for the 3D points")
+    drive: DriveName = Field(examples=["kitti_raw/2011_09_26/2011_09_26_drive_0009_sync"],
+                             description="path of the drive relative to the data root, or its name (date/drive)")
+    offsets: list[Offset] = Field([-1, 1], min_length=1, max_length=16, json_schema_extra={"uniqueItems": True},
+                                  description="source offsets of the pairs")
+    graph_offsets: list[Offset] = Field([], max_length=16, json_schema_extra={"uniqueItems": True},
+                                        description="extra offsets for the pose graph only")
+    beams: json_int(ge=1, le=256) = Field(4, description="LiDAR beams kept for the 3D points")
     smooth: Smoother = "gtsam"
-    oxts_priors: bool = False
-    workers: int | None = Field(None, ge=1, le=256, description="worker processes (capped by the server)")
+    oxts_priors: StrictBool = False
+    workers: json_int(ge=1, le=256) | None = Field(None, description="worker processes (capped by the server)")
 
     @field_validator("offsets", "graph_offsets")
     @classmethod

@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import os
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
@@ -44,6 +44,9 @@ class Settings(BaseModel):
 
     checkpoint: Path | None = Field(None, description="depth network checkpoint; unset: no /v1/depth")
     device: str = Field("cpu", pattern=r"^(cpu|cuda(:\d+)?|mps)$", description="torch device of the model")
+    precision: Literal["auto", "fp32", "bf16", "fp16"] = Field(
+        "auto", description="the depth network's arithmetic: auto = channels-last + bf16 autocast where the device "
+                            "computes bf16 natively, else fp32")
     data_root: Path | None = Field(None, description="folder holding the drives that pose jobs may read")
     pose_cache: Path | None = Field(None, description="SQLite pose cache served by /v1/poses, written by jobs")
     jobs_db: Path | None = Field(None, description="SQLite job store (default: <pose_cache>.jobs.sqlite)")

@@ -42,11 +42,15 @@ class DepthDecoder(nn.Module):
     (H, W) is twice the size of features[0]. Level i of the decoder upsamples to stride 2^i, so scale s is
     the output of level s.
 
-    The decoder always computes in fp32, under autocast too (the encoders run in bf16 there): with
-    the decoder in bf16, LiDARTouch-Monodepth2-L stopped learning on the real drive (median disparity
-    at the LiDAR pixels stuck at 0.24 over 30 steps, a test AbsRel of 0.97 after 200 steps, against
-    0.23 in fp32); with it in fp32, bf16 training follows the fp32 run.
+    In training the decoder computes in fp32, under autocast too (the encoders run in bf16 there):
+    with the decoder in bf16, LiDARTouch-Monodepth2-L stopped learning on the real drive (median
+    disparity at the LiDAR pixels stuck at 0.24 over 30 steps, a test AbsRel of 0.97 after 200 steps,
+    against 0.23 in fp32); with it in fp32, bf16 training follows the fp32 run. Inference may set
+    ``fp32_under_autocast = False`` (the predictions differ from fp32 by a fraction of a percent:
+    bench/inference.py).
     """
+
+    fp32_under_autocast: bool = True
 
     def __init__(self, num_ch_enc: list[int] | tuple[int, ...]) -> None:
         super().__init__()
@@ -63,6 +67,8 @@ class DepthDecoder(nn.Module):
         self.dispconv = nn.ModuleList(Conv3x3(DECODER_CHANNELS[s], 1) for s in range(NUM_SCALES))
 
     def forward(self, features: list[Tensor]) -> list[Tensor]:
+        if not self.fp32_under_autocast:
+            return self._decode(features)
         with torch.autocast(features[-1].device.type, enabled=False):
             return self._decode([f.float() for f in features])
 

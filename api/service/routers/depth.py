@@ -65,12 +65,11 @@ async def depth(request: Request, state: State,
                 geo: Annotated[GeometryUploads, Depends(geometry_fields)],
                 beams: Beams = 4,
                 format: Annotated[Literal["png", "npy", "json"], Query(description="answer format")] = "png",
-                preview: Annotated[bool, Query(description="a colourised PNG instead of the depth values")] = False,
+                preview: Annotated[bool, Query(description="a colourised PNG instead of the depth values (format is "
+                                                                     "then not used)")] = False,
                 ) -> Response:
     if state.model is None:
         raise HTTPException(503, "this server has no depth model (start it with LIDARTOUCH_CHECKPOINT)")
-    if preview and format != "png":
-        raise HTTPException(422, "preview=true answers a PNG: leave format out (or format=png)")
     image_bytes = await uploads.read_file(image, "image", uploads.IMAGE)
     answer = await state.compute(request, _predict, state, image_bytes, geo, beams_or_all(beams), format, preview)
     request.state.compute_s = answer.model_s

@@ -12,7 +12,15 @@ from fastapi import APIRouter, Depends, File, HTTPException, Query, Request, Upl
 from api.service import inputs, uploads
 from api.service.fields import Beams, beams_or_all, geometry_fields
 from api.service.inputs import GeometryUploads
-from api.service.schemas import UPLOAD_ERRORS, CachedPoseOut, CachedPosesOut, ErrorOut, PoseOut, PosePairsIn
+from api.service.schemas import (
+    DRIVE_PATTERN,
+    UPLOAD_ERRORS,
+    CachedPoseOut,
+    CachedPosesOut,
+    ErrorOut,
+    PoseOut,
+    PosePairsIn,
+)
 from api.service.state import ServiceState, State
 from api.service.uploads import require_multipart
 from geoservice.errors import DataError
@@ -67,7 +75,7 @@ async def pose(request: Request, state: State, image_target: ImageFile, image_so
             responses={404: {"model": ErrorOut, "description": "unknown drive or frame"},
                        422: {"model": ErrorOut, "description": "invalid parameters"}})
 async def get_pose(request: Request, state: State,
-                   drive: Annotated[str, Query(min_length=1, max_length=512,
+                   drive: Annotated[str, Query(min_length=1, max_length=512, pattern=DRIVE_PATTERN,
                                                description="drive name as in the cache (date/drive, sequences/NN) "
                                                            "or its path relative to the data root")],
                    target: Annotated[int, Query(ge=0, le=10_000_000)],
@@ -75,8 +83,6 @@ async def get_pose(request: Request, state: State,
                    method: Annotated[PoseMethod, Query(description="which pose of the cache")] = "smoothed",
                    compute: Annotated[bool, Query(description="compute the raw PnP pose on a cache miss")] = True,
                    ) -> CachedPoseOut:
-    if target == source:
-        raise HTTPException(422, "target and source must differ")
     t0 = time.perf_counter()
     name, p, cached = await state.compute(request, state.poses.lookup, drive, target, source, method, compute)
     if not cached:

@@ -1,0 +1,93 @@
+"""Depth inference speed, per path: eager fp32 (the reference) against the default fast path of
+`predict`, `evaluate` and the service (`--precision auto`: channels-last + bf16 autocast where the CPU
+computes bf16 natively), for Monodepth2-L and the other networks, at 96x320, 192x640 and 384x1280.
+
+Per row: ms per frame of the whole `DepthPredictor.predict` of a real 1242x375 frame with its 4-beam
+LiDAR (resize, network, upsampling, depth), of the network alone at the training size, and the relative
+depth difference of the path to eager fp32 (median and p99 over the frame's pixels). Networks are
+initialised from a fixed seed (speed and the fp32 agreement do not need trained weights). Median of
+--repeat runs after a warm-up, one process, every path on the same frame.
+
+    python bench/inference.py [--archs monodepth2l,s2d,...] [--sizes 96x320,192x640,384x1280] [--repeat 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+import torch
+from common import real_drive_path
+
+from geoservice.drive import open_drive
+from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from learn.checkpoint import Checkpoint, ModelSpec
+from learn.config import load_config
+from learn.inference import DepthPredictor, use_available_cpus
+from learn.networks.depth_net import ARCHS, DISPLAY_NAMES
+from learn.precision import autocast
+
+PATHS = (("eager fp32", "fp32"), ("default (auto)", "auto"))
+
+
+def median_ms(fn, repeat: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        times.append(1000 * (time.perf_counter() - t))
+    return statistics.median(times)
+
+
+def predictor(arch: str, h: int, w: int, precision: str) -> DepthPredictor:
+    cfg = load_config(None, [f"model.arch={arch}", f"data.height={h}", f"data.width={w}"])
+    spec = ModelSpec.of(cfg)
+    torch.manual_seed(0)
+    return DepthPredictor.from_checkpoint(Checkpoint(spec, {}, spec.build().state_dict()), "cpu", "", precision)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--archs", default=",".join(ARCHS))
+    ap.add_argument("--sizes", default="96x320,192x640,384x1280")
+    ap.add_argument("--repeat", type=int, default=5)
+    args = ap.parse_args()
+    threads = use_available_cpus()
+    drive = open_drive(real_drive_path())
+    image = drive.image(10)
+    sparse = frame_sparse_depth(drive, 10, SparsifyParams(beams=4))[0]
+    print(f"frame {drive.name} 10 ({image.shape[1]}x{image.shape[0]}) with 4-beam LiDAR; CPU, {threads} threads; "
+          f"median of {args.repeat}")
+    print("x fp32: the eager fp32 network alone over the path's whole predict (> 1: the whole predict is faster)")
+    print(f"{'network':14} {'size':9} {'path':15} {'predict ms':>10} {'network ms':>10} {'x fp32':>7} "
+          f"{'diff med %':>10} {'diff p99 %':>10}")
+    for arch in args.archs.split(","):
+        for size in args.sizes.split(","):
+            h, w = (int(v) for v in size.split("x"))
+            ref = None
+            fp32_network_ms = None
+            for label, precision in PATHS:
+                p = predictor(arch, h, w, precision)
+                x, lidar = p.inputs(image, sparse)
+                lidar = lidar if p.needs_lidar else None
+
+                def network(p=p, x=x, lidar=lidar):
+                    with torch.inference_mode(), autocast(p.device, p.dtype):
+                        p.model(x, lidar)
+
+                whole = median_ms(lambda p=p: p.predict(image, sparse), args.repeat)
+                net = median_ms(network, args.repeat)
+                depth = p.predict(image, sparse)
+                if ref is None:
+                    ref, fp32_network_ms = depth, net
+                rel = 100 * np.abs(depth - ref) / ref
+                print(f"{DISPLAY_NAMES[arch]:14} {size:9} {label:15} {whole:10.1f} {net:10.1f} "
+                      f"{fp32_network_ms / whole:7.2f} {np.median(rel):10.3f} {np.percentile(rel, 99):10.3f}",
+                      flush=True)
+
+
+if __name__ == "__main__":
+    main()
