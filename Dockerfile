@@ -59,7 +59,9 @@ USER 10001:10001
 WORKDIR /var/lib/lidartouch
 VOLUME ["/var/lib/lidartouch"]
 EXPOSE 8000
+# PORT: the port `serve` listens on when it is not 8000 (container/run.sh sets both).
+ENV PORT=8000
 HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 \
-    CMD ["python3", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4)"]
+    CMD ["python3", "-c", "import os, urllib.request; urllib.request.urlopen(f\"http://127.0.0.1:{os.environ['PORT']}/healthz\", timeout=4)"]
 ENTRYPOINT ["lidartouch"]
 CMD ["serve", "--host", "0.0.0.0", "--port", "8000"]

@@ -1,6 +1,7 @@
 """Depth inference speed, per path: eager fp32 (the reference) against the default fast path of
 `predict`, `evaluate` and the service (`--precision auto`: channels-last + bf16 autocast where the CPU
-computes bf16 natively), for Monodepth2-L and the other networks, at 96x320, 192x640 and 384x1280.
+computes bf16 natively) and the same through torch.compile (`--compile`), for Monodepth2-L and the
+other networks, at 96x320, 192x640 and 384x1280.
 
 Per row: ms per frame of the whole `DepthPredictor.predict` of a real 1242x375 frame with its 4-beam
 LiDAR (resize, network, upsampling, depth), of the network alone at the training size, and the relative
@@ -29,7 +30,7 @@ from learn.inference import DepthPredictor, use_available_cpus
 from learn.networks.depth_net import ARCHS, DISPLAY_NAMES
 from learn.precision import autocast
 
-PATHS = (("eager fp32", "fp32"), ("default (auto)", "auto"))
+PATHS = (("eager fp32", "fp32", False), ("default (auto)", "auto", False), ("auto + compile", "auto", True))
 
 
 def median_ms(fn, repeat: int) -> float:
@@ -42,11 +43,12 @@ def median_ms(fn, repeat: int) -> float:
     return statistics.median(times)
 
 
-def predictor(arch: str, h: int, w: int, precision: str) -> DepthPredictor:
+def predictor(arch: str, h: int, w: int, precision: str, compiled: bool) -> DepthPredictor:
     cfg = load_config(None, [f"model.arch={arch}", f"data.height={h}", f"data.width={w}"])
     spec = ModelSpec.of(cfg)
     torch.manual_seed(0)
-    return DepthPredictor.from_checkpoint(Checkpoint(spec, {}, spec.build().state_dict()), "cpu", "", precision)
+    return DepthPredictor.from_checkpoint(Checkpoint(spec, {}, spec.build().state_dict()), "cpu", "", precision,
+                                          compiled)
 
 
 def main() -> None:
@@ -54,6 +56,7 @@ def main() -> None:
     ap.add_argument("--archs", default=",".join(ARCHS))
     ap.add_argument("--sizes", default="96x320,192x640,384x1280")
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--no-compile", action="store_true", help="leave out the torch.compile rows (~40 s each)")
     args = ap.parse_args()
     threads = use_available_cpus()
     drive = open_drive(real_drive_path())
@@ -69,14 +72,16 @@ def main() -> None:
             h, w = (int(v) for v in size.split("x"))
             ref = None
             fp32_network_ms = None
-            for label, precision in PATHS:
-                p = predictor(arch, h, w, precision)
+            for label, precision, compiled in PATHS:
+                if compiled and args.no_compile:
+                    continue
+                p = predictor(arch, h, w, precision, compiled)
                 x, lidar = p.inputs(image, sparse)
                 lidar = lidar if p.needs_lidar else None
 
                 def network(p=p, x=x, lidar=lidar):
                     with torch.inference_mode(), autocast(p.device, p.dtype):
-                        p.model(x, lidar)
+                        p.network(x, lidar)
 
                 whole = median_ms(lambda p=p: p.predict(image, sparse), args.repeat)
                 net = median_ms(network, args.repeat)

@@ -16,7 +16,7 @@ ENGINE=${ENGINE:-$(command -v podman || command -v docker || true)}
 [ -d "$DATA" ] || { echo "container/run.sh: DATA=$DATA is not a folder" >&2; exit 1; }
 set -- --detach --name "$NAME" --read-only --tmpfs /tmp -p "$PORT:$PORT" \
     -v lidartouch-state:/var/lib/lidartouch -v "$DATA:/data:ro" \
-    -e LIDARTOUCH_API_KEYS="${LIDARTOUCH_API_KEYS:-}"
+    -e LIDARTOUCH_API_KEYS="${LIDARTOUCH_API_KEYS:-}" -e PORT="$PORT"
 if [ -n "${CHECKPOINT:-}" ]; then
     [ -f "$CHECKPOINT" ] || { echo "container/run.sh: CHECKPOINT=$CHECKPOINT not found" >&2; exit 1; }
     set -- "$@" -v "$(cd "$(dirname "$CHECKPOINT")" && pwd)/$(basename "$CHECKPOINT"):/models/$(basename "$CHECKPOINT"):ro" \

@@ -42,13 +42,15 @@ class DepthPredictor:
     """A loaded checkpoint. ``predict`` is serialised by a lock, so one instance may be shared by threads."""
 
     def __init__(self, model: DepthNet, spec: ModelSpec, device: str | torch.device = "cpu", step: int = 0,
-                 source: str = "", precision: Precision = "fp32") -> None:
+                 source: str = "", precision: Precision = "fp32", compile: bool = False) -> None:
         """Predict with ``model`` (built from ``spec``) on ``device``, in eval mode (a training run
         validates its own network this way, in fp32; call ``model.train()`` afterwards).
 
         ``precision``: "fp32", or "auto" / "bf16" / "fp16": channels-last and autocast to that dtype
         where the device computes it (the fast path of ``predict``, ``evaluate`` and the service; the
-        network and its decoder converted in place)."""
+        network and its decoder converted in place). ``compile``: run the network through
+        ``torch.compile`` (measured on this project's 2-core CPU at 192x640: 46 against 62 ms per
+        forward in bf16, after a first call of about 40 s; worth it for long evaluations and servers)."""
         self.spec = spec
         self.device = torch.device(device)
         self.dtype = autocast_dtype(precision, self.device)
@@ -61,6 +63,7 @@ class DepthPredictor:
         self.step = step
         self.source = source
         self._lock = threading.Lock()
+        self.network = torch.compile(self.model) if compile else self.model
 
     @property
     def precision(self) -> str:
@@ -69,18 +72,19 @@ class DepthPredictor:
 
     @classmethod
     def from_checkpoint(cls, ckpt: Checkpoint, device: str = "cpu", source: str = "",
-                        precision: Precision = "fp32") -> DepthPredictor:
+                        precision: Precision = "fp32", compile: bool = False) -> DepthPredictor:
         model = ckpt.spec.build()
         model.load_state_dict(ckpt.model)
-        return cls(model, ckpt.spec, device, 0 if ckpt.state is None else ckpt.state.step, source, precision)
+        return cls(model, ckpt.spec, device, 0 if ckpt.state is None else ckpt.state.step, source, precision, compile)
 
     @classmethod
-    def load(cls, checkpoint_path: str | Path, device: str = "cpu", precision: Precision = "fp32") -> DepthPredictor:
+    def load(cls, checkpoint_path: str | Path, device: str = "cpu", precision: Precision = "fp32",
+             compile: bool = False) -> DepthPredictor:
         ckpt = load_checkpoint(checkpoint_path, map_location="cpu")
         if torch.device(device).type == "cpu":
             use_available_cpus()
         try:
-            return cls.from_checkpoint(ckpt, device, str(checkpoint_path), precision)
+            return cls.from_checkpoint(ckpt, device, str(checkpoint_path), precision, compile)
         except (KeyError, RuntimeError, ValueError) as exc:
             raise DataError(checkpoint_path, f"checkpoint does not match its network ({exc.__class__.__name__})"
                             ) from None
@@ -121,13 +125,18 @@ class DepthPredictor:
                              f"image, the image is {w0}x{h0}")
         return x, torch.from_numpy(resize_sparse_depth(sparse, (w0, h0), size))[None, None].float()
 
+    def warm_up(self) -> None:
+        """One forward on a blank input of the training size (a compiled network compiles now)."""
+        h, w = self.spec.height, self.spec.width
+        self.predict(np.zeros((h, w, 3), np.uint8), np.zeros((h, w), np.float32) if self.needs_lidar else None)
+
     def predict(self, image: np.ndarray, sparse: SparseDepth | np.ndarray | None = None) -> np.ndarray:
         """(H, W) float32 metres for an (H, W, 3) uint8 RGB image and its LiDAR (see :meth:`inputs`)."""
         h0, w0 = image.shape[:2]
         x, lidar = self.inputs(image, sparse)
         with self._lock, torch.inference_mode():
             with autocast(self.device, self.dtype):
-                disp = self.model(x.to(self.device), None if lidar is None else lidar.to(self.device))[0]
+                disp = self.network(x.to(self.device), None if lidar is None else lidar.to(self.device))[0]
             disp = F.interpolate(disp.float(), size=(h0, w0), mode="bilinear", align_corners=False)
             depth = disp_to_depth(disp, self.spec.min_depth, self.spec.max_depth) * self.spec.depth_scale
         return depth[0, 0].float().cpu().numpy()

@@ -67,3 +67,6 @@ def add_inference_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--precision", choices=["auto", "fp32", "bf16", "fp16"], default="auto",
                    help="auto (default): channels-last + bf16 autocast where the device computes bf16 natively, "
                         "else fp32; fp32: the reference path")
+    p.add_argument("--compile", action="store_true",
+                   help="run the network through torch.compile: ~1.35x faster per frame after a first frame that "
+                        "takes ~40 s on 2 cores (for evaluations of hundreds of frames)")

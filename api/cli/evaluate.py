@@ -80,7 +80,7 @@ def _evaluate(args, predictor: DepthPredictor) -> Evaluation:
 
 
 def run(args: argparse.Namespace) -> int:
-    predictor = DepthPredictor.load(args.checkpoint, args.device, args.precision)
+    predictor = DepthPredictor.load(args.checkpoint, args.device, args.precision, args.compile)
     result = _evaluate(args, predictor)
     if not result.frames:
         raise CommandError(f"none of the {len(result.no_gt)} frames has {args.gt} ground truth "

@@ -35,7 +35,7 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    predictor = DepthPredictor.load(args.checkpoint, args.device, args.precision)
+    predictor = DepthPredictor.load(args.checkpoint, args.device, args.precision, args.compile)
     image = read_image(args.image)
     h, w = image.shape[:2]
     sparse = None

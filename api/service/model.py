@@ -25,11 +25,16 @@ class DepthModel:
         self._lock = threading.Lock()
 
     @classmethod
-    def load(cls, checkpoint: Path, device: str = "cpu", precision: str = "auto") -> DepthModel:
-        """ValueError / DataError with the predictor's message for a file that is not a checkpoint."""
+    def load(cls, checkpoint: Path, device: str = "cpu", precision: str = "auto", compile: bool = False
+             ) -> DepthModel:
+        """ValueError / DataError with the predictor's message for a file that is not a checkpoint.
+        With ``compile``, the first (slow) compiled forward is made here, not in a request."""
         from learn.inference import DepthPredictor
 
-        return cls(DepthPredictor.load(checkpoint, device=device, precision=precision), checkpoint)
+        predictor = DepthPredictor.load(checkpoint, device=device, precision=precision, compile=compile)
+        if compile:
+            predictor.warm_up()
+        return cls(predictor, checkpoint)
 
     @property
     def needs_lidar(self) -> bool:

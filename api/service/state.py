@@ -40,7 +40,7 @@ class ServiceState:
         metrics = Metrics()
         model = None
         if settings.checkpoint is not None:
-            model = DepthModel.load(settings.checkpoint, settings.device, settings.precision)
+            model = DepthModel.load(settings.checkpoint, settings.device, settings.precision, settings.compile)
             log.info("depth model %s loaded on %s", settings.checkpoint.name, settings.device)
         metrics.model_loaded.set(1 if model is not None else 0)
         state = cls(settings=settings, metrics=metrics, model=model,
