@@ -93,7 +93,8 @@ def test_the_container_answers_depth_as_the_host_predicts_it(container, real_dri
                    files={"image": image_upload(real_drive, 10), **lidar_uploads(real_drive, 10)})
     assert r.status_code == 200, r.text
     got = np.load(io.BytesIO(r.content))
-    want = predict_frame(DepthPredictor.load(trained_checkpoint), real_drive, 10)
+    # As `lidartouch predict` computes it on the host: its default precision, the same as the service's.
+    want = predict_frame(DepthPredictor.load(trained_checkpoint, "cpu", "auto"), real_drive, 10)
     assert got.shape == want.shape
     assert np.max(np.abs(got - want) / want) < 1e-3
 
