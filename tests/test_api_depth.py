@@ -39,7 +39,8 @@ def test_the_service_answers_what_the_predictor_computes(client, frame, lidar, r
     from learn.inference import DepthPredictor
 
     scan_lidar = frame_sparse_depth(real_drive, 10, SparsifyParams(beams=4))[0]   # the returns, sub-pixel
-    want = DepthPredictor.load(trained_checkpoint).predict(real_drive.image(10), scan_lidar)
+    # The service's default precision is the predictor's "auto" (bf16 where the CPU has it).
+    want = DepthPredictor.load(trained_checkpoint, "cpu", "auto").predict(real_drive.image(10), scan_lidar)
     got = decode_depth_png(client.post("/v1/depth", files=frame).content)
     assert np.abs(got - np.clip(want, 0, 65535 / 256)).max() <= 0.5 / 256 + 1e-5
 
@@ -75,7 +76,8 @@ def test_depth_formats(client, frame, lidar) -> None:
     preview = client.post("/v1/depth", files=frame, params={"preview": "true"})
     img = cv2.imdecode(np.frombuffer(preview.content, np.uint8), cv2.IMREAD_UNCHANGED)
     assert preview.headers["content-type"] == "image/png" and img.shape == (375, 1242, 3)
-    assert client.post("/v1/depth", files=frame, params={"preview": "true", "format": "npy"}).status_code == 422
+    both = client.post("/v1/depth", files=frame, params={"preview": "true", "format": "npy"})
+    assert both.status_code == 200 and both.content == preview.content   # preview=true answers the preview
 
 
 def test_depth_from_a_sparse_depth_png(client, frame, lidar, real_drive) -> None:
@@ -122,3 +124,18 @@ def test_concurrent_depth_requests_are_served_off_the_event_loop(client, frame) 
     assert not errors and len(results) == 4
     assert all(r == results[0] for r in results)  # the locked model answers the same for the same frame
     assert answered_meanwhile > 0  # health checks were answered while the model was busy
+
+
+def test_the_default_fast_path_stays_within_a_percent_of_fp32(real_drive, trained_checkpoint) -> None:
+    from learn.evaluate import predict_frame
+    from learn.inference import DepthPredictor
+    from learn.precision import cpu_has_bf16
+
+    fp32 = DepthPredictor.load(trained_checkpoint, "cpu", "fp32")
+    fast = DepthPredictor.load(trained_checkpoint, "cpu", "auto")
+    assert fp32.precision == "fp32" and fast.precision == ("bfloat16" if cpu_has_bf16() else "fp32")
+    want, got = predict_frame(fp32, real_drive, 10), predict_frame(fast, real_drive, 10)
+    rel = np.abs(got - want) / want
+    assert np.percentile(rel, 99) < 0.01
+    if cpu_has_bf16():
+        assert rel.max() > 0   # it did compute in bf16

@@ -148,7 +148,9 @@ def test_poses_are_computed_on_a_cache_miss(client, real_drive_path) -> None:
     assert by_path["T"] == got["T"] and by_path["drive"] == NAME
     assert client.get("/v1/poses", params={"drive": NAME, "target": 20, "source": 21,
                                            "compute": "false"}).status_code == 404
-    assert client.get("/v1/poses", params={"drive": NAME, "target": 20, "source": 20}).status_code == 422
+    itself = client.get("/v1/poses", params={"drive": NAME, "target": 20, "source": 20}).json()
+    assert itself["T"] == np.eye(4).tolist() and itself["usable"] and not itself["cached"]   # the identity
+    assert client.get("/v1/poses", params={"drive": NAME, "target": 900, "source": 900}).status_code == 404
     missing = client.get("/v1/poses", params={"drive": NAME, "target": 20, "source": 900})
     assert missing.status_code == 404 and "image 900" in missing.json()["detail"]
     assert client.get("/v1/poses", params={"drive": "2011_09_26/nope", "target": 1, "source": 2}).status_code == 404

@@ -181,7 +181,7 @@ def test_evaluate_velodyne_ground_truth_agrees_with_a_plain_computation(data_roo
     got = json.loads(capsys.readouterr().out)
     assert got["frames"] == 4 and got["gt_sources"] == {"velodyne": 4}
 
-    predictor = DepthPredictor.load(ckpt)
+    predictor = DepthPredictor.load(ckpt, "cpu", "auto")   # what evaluate runs by default
     drive = open_drive(date / "2011_09_26_drive_0009_sync")
     sums = dict.fromkeys(("abs_rel", "sq_rel", "rmse", "rmse_log", "a1"), 0.0)
     for f in frames:

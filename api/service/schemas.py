@@ -83,9 +83,10 @@ def json_int(**constraints):
 Frame = json_int(ge=0, le=10_000_000)
 # A drive under the data root or in the cache: relative, "/"-separated names of at most 255 bytes that
 # start with neither "." nor "~" (no "..", no hidden or home paths), no backslash or NUL. The server's
-# path confinement (api.service.security.confine) enforces the same; the pattern says it in the schema.
+# path confinement (api.service.security.confine) enforces it, with the reason in words; the pattern
+# only says it in the schema.
 DRIVE_PATTERN = r"^[^/\\.~\x00][^/\\\x00]{0,254}(/[^/\\.\x00][^/\\\x00]{0,254})*$"
-DriveName = Annotated[str, Field(min_length=1, max_length=512, pattern=DRIVE_PATTERN)]
+DriveName = Annotated[str, Field(min_length=1, max_length=512, json_schema_extra={"pattern": DRIVE_PATTERN})]
 # A source offset of a pose job: non-zero, at most 100 frames away.
 Offset = Annotated[int, Field(ge=-100, le=100, json_schema_extra={"not": {"const": 0}}),
                    BeforeValidator(_json_integer)]

@@ -27,6 +27,7 @@ from learn.networks.base import (
     check_image,
     check_sparse,
     conv_bn_relu,
+    disparity_head,
     normalise_image,
     sparse_to_inverse_depth,
 )
@@ -166,5 +167,5 @@ class ACMNet(DepthNet):
                                                                    align_corners=False), skip[br]], dim=1))
                  for br in range(2)]
             x = list(self.fusions[level + 1](*x))
-        fused = torch.sigmoid(self.fused_head(torch.cat(x, dim=1)))
-        return [fused] + [torch.sigmoid(head(f)) for head, f in zip(self.branch_heads, x, strict=True)]
+        fused = disparity_head(self.fused_head, torch.cat(x, dim=1))
+        return [fused] + [disparity_head(head, f) for head, f in zip(self.branch_heads, x, strict=True)]

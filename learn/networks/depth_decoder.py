@@ -6,6 +6,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from learn.networks.base import disparity_head
+
 DECODER_CHANNELS = (16, 32, 64, 128, 256)
 NUM_SCALES = 4
 
@@ -82,5 +84,5 @@ class DepthDecoder(nn.Module):
                 x = torch.cat([x, features[i - 1]], dim=1)
             x = self.upconv1[i](x)
             if i < NUM_SCALES:
-                disps[i] = torch.sigmoid(self.dispconv[i](x))
+                disps[i] = disparity_head(self.dispconv[i], x)
         return [disps[s] for s in range(NUM_SCALES)]

@@ -26,6 +26,7 @@ from learn.networks.base import (
     check_image,
     check_sparse,
     conv_bn_relu,
+    disparity_head,
     normalise_image,
     sparse_to_inverse_depth,
 )
@@ -122,7 +123,7 @@ class NLSPN(DepthNet):
         """Initial depth (B, 1, H, W) metres, offsets (B, 16, H, W) px, affinity logits (B, 8, H, W)
         and confidence (B, 1, H, W) in (0, 1)."""
         features = self.backbone(normalise_image(image), sparse_to_inverse_depth(sparse_depth))
-        depth0 = self.depth(torch.sigmoid(self.init_head(features)))
+        depth0 = self.depth(disparity_head(self.init_head, features))
         guidance = self.guidance_head(features)
         offsets, logits = guidance[:, :2 * NEIGHBOURS], guidance[:, 2 * NEIGHBOURS:]
         return depth0, offsets, logits, torch.sigmoid(self.confidence_head(features))

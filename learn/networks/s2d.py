@@ -8,10 +8,16 @@ depth with a ReLU). Mono-scale: ``forward`` returns one full-resolution disparit
 
 from __future__ import annotations
 
-import torch
 from torch import Tensor
 
-from learn.networks.base import DepthNet, check_image, check_sparse, normalise_image, sparse_to_inverse_depth
+from learn.networks.base import (
+    DepthNet,
+    check_image,
+    check_sparse,
+    disparity_head,
+    normalise_image,
+    sparse_to_inverse_depth,
+)
 from learn.networks.depth_decoder import Conv3x3
 from learn.networks.fusion_backbone import FEATURE_CHANNELS, FusionBackbone
 
@@ -28,4 +34,4 @@ class S2D(DepthNet):
         check_image(image)
         sparse_depth = check_sparse(image, sparse_depth, "S2D")
         features = self.backbone(normalise_image(image), sparse_to_inverse_depth(sparse_depth))
-        return [torch.sigmoid(self.head(features))]
+        return [disparity_head(self.head, features)]

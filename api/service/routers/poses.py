@@ -75,7 +75,8 @@ async def pose(request: Request, state: State, image_target: ImageFile, image_so
             responses={404: {"model": ErrorOut, "description": "unknown drive or frame"},
                        422: {"model": ErrorOut, "description": "invalid parameters"}})
 async def get_pose(request: Request, state: State,
-                   drive: Annotated[str, Query(min_length=1, max_length=512, pattern=DRIVE_PATTERN,
+                   drive: Annotated[str, Query(min_length=1, max_length=512,
+                                               json_schema_extra={"pattern": DRIVE_PATTERN},
                                                description="drive name as in the cache (date/drive, sequences/NN) "
                                                            "or its path relative to the data root")],
                    target: Annotated[int, Query(ge=0, le=10_000_000)],
