@@ -6,11 +6,12 @@ for request validation), that every ``/v1`` call needs ``X-API-Key`` (only when 
 keys), and that an optional multipart field may be null (the service takes an absent field, and
 files only); and it leaves out which combinations of LiDAR and calibration fields work. This module
 rewrites those parts once per app, from the app's settings and model, and declares the 401 of the key
-check, the 413 of the body limit and the 400 of a body that is not JSON.
+check, the 413 of the body limit and the 400 of a body that cannot be parsed.
 """
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 from fastapi import FastAPI
@@ -47,7 +48,6 @@ GEOMETRY_RULES = {
                           "fy": ["fx", "cx", "cy"], "cx": ["fx", "fy", "cy"], "cy": ["fx", "fy", "cx"]},
     "dependentSchemas": {"scan": {"properties": {"sparse_depth": False, **_NO_INTRINSICS}},
                          "calib": {"properties": dict(_NO_INTRINSICS)}},
-    "allOf": [],
 }
 # What an operation needs beyond them: (path, what the body must hold).
 NEEDS = {
@@ -66,8 +66,8 @@ def _operation(op: dict, secured: bool, max_upload_mb: float) -> None:
         responses.setdefault("422", _error_response(INVALID))
     if op.get("requestBody"):
         responses.setdefault("413", _error_response(f"request larger than {max_upload_mb:g} MiB"))
-    if "application/json" in op.get("requestBody", {}).get("content", {}):
-        responses.setdefault("400", _error_response("the body is not JSON"))
+    if op.get("requestBody"):
+        responses.setdefault("400", _error_response("the body cannot be parsed (not JSON, broken multipart)"))
     if secured:
         op["security"] = [{_SCHEME: []}]
         responses.setdefault("401", _error_response(f"missing or invalid {API_KEY_HEADER}"))
@@ -93,12 +93,10 @@ def _multipart_rules(doc: dict, needs_lidar: bool) -> None:
                 continue
             _no_nulls(body)
             if "sparse_depth" in body.get("properties", {}):
-                body.update({k: (list(v) if isinstance(v, list) else dict(v)) for k, v in GEOMETRY_RULES.items()})
+                body.update(copy.deepcopy(GEOMETRY_RULES))
                 extra = NEEDS.get(path, []) + (LIDAR_NEEDED if path == "/v1/depth" and needs_lidar else [])
                 if extra:
-                    body["allOf"] = extra
-                else:
-                    body.pop("allOf")
+                    body["allOf"] = copy.deepcopy(extra)
 
 
 def contract(app: FastAPI, settings: Settings) -> dict[str, Any]:
