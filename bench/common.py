@@ -1,4 +1,4 @@
-"""Helpers shared by the benchmarks: where the real data is, and timing."""
+"""Helpers shared by the benchmarks: where the real data is, its pose cache, and timing."""
 
 from __future__ import annotations
 
@@ -31,3 +31,15 @@ def best_of(fn, repeat: int = 3) -> float:
         fn()
         best = min(best, time.perf_counter() - t)
     return best
+
+
+def build_pose_cache(drive, path: Path, workers: int = 2) -> Path:
+    """The pose cache of ``drive`` at ``path`` as the training configs use it: 4 beams, sources at -1
+    and +1."""
+    from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
+    from geoservice.posecache import PoseCache
+
+    params = PoseBuildParams(beams=4, offsets=(-1, 1))
+    with PoseCache(path, params.to_dict()) as cache:
+        build_poses([plan_drive(drive, params)], cache, params, workers=workers)
+    return path

@@ -18,12 +18,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from common import real_drive_path
+from common import build_pose_cache, real_drive_path
 from torch.utils.data import DataLoader
 
 from geoservice.drive import open_drive
-from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
-from geoservice.posecache import PoseCache
 from learn.config import load_config
 from learn.data.batch import collate
 from learn.trainer import build_dataset, with_resolution
@@ -49,9 +47,7 @@ def main() -> None:
     drive = open_drive(real_drive_path())
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        params = PoseBuildParams(beams=4, offsets=(-1, 1))
-        with PoseCache(tmp / "poses.sqlite", params.to_dict()) as cache:
-            build_poses([plan_drive(drive, params)], cache, params, workers=args.workers)
+        build_pose_cache(drive, tmp / "poses.sqlite", args.workers)
         counts = sorted({1, args.workers})
         print(f"{drive.name}, batch {args.batch}, samples/s through a DataLoader (one pass over the drive's "
               f"targets); {os.cpu_count()} CPUs")

@@ -41,11 +41,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from common import real_drive_path
+from common import build_pose_cache, real_drive_path
 
 from geoservice.drive import open_drive
-from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
-from geoservice.posecache import PoseCache
 from geoservice.synth.writer import write_synthetic_drive
 from geoservice.types import SparseDepth
 from learn.config import load_config
@@ -123,13 +121,6 @@ def train_for(key: str, drive, frames, cache: Path | None, out: Path, args) -> t
     return result.last, result.steps
 
 
-def pose_cache(drive, path: Path) -> Path:
-    params = PoseBuildParams(beams=4, offsets=(-1, 1))
-    with PoseCache(path, params.to_dict()) as cache:
-        build_poses([plan_drive(drive, params)], cache, params, workers=2)
-    return path
-
-
 def _cells(ev: Evaluation) -> str:
     m = ev.metric
     cdr = f"{100 * ev.cdr.get(0.5, float('nan')):5.1f}%" if ev.cdr_masks else "     -"
@@ -138,7 +129,7 @@ def _cells(ev: Evaluation) -> str:
 
 def table(title: str, train_drive, train_frames, test_drive, test_frames, args, tmp: Path) -> dict[str, Evaluation]:
     """Train every model of ``args.models`` and print its row; the held-out evaluations by model key."""
-    cache = pose_cache(train_drive, tmp / f"{title}.sqlite")
+    cache = build_pose_cache(train_drive, tmp / f"{title}.sqlite")
     budget = f"{args.steps} steps" if args.steps else f"{args.budget:.0f} s"
     train_eval = sorted(set(train_frames) & set(train_drive.scan_frames) & set(train_drive.image_frames))
     print(f"\n{title}: trained on {train_drive.name} frames {train_eval[0]}-{train_eval[-1]}, tested on "

@@ -18,11 +18,9 @@ import time
 from pathlib import Path
 
 import torch
-from common import real_drive_path
+from common import build_pose_cache, real_drive_path
 
 from geoservice.drive import open_drive
-from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
-from geoservice.posecache import PoseCache
 from learn.checkpoint import Checkpoint, save_checkpoint
 from learn.config import load_config
 from learn.data.batch import collate
@@ -78,9 +76,7 @@ def main() -> None:
     drive = open_drive(real_drive_path())
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        params = PoseBuildParams(beams=4, offsets=(-1, 1))
-        with PoseCache(tmp / "poses.sqlite", params.to_dict()) as cache:
-            build_poses([plan_drive(drive, params)], cache, params, workers=2)
+        build_pose_cache(drive, tmp / "poses.sqlite")
         cfg = with_resolution(load_config(CONFIG), args.height, args.width)
         dataset = build_dataset(cfg, [drive], tmp / "poses.sqlite")
         t0 = time.perf_counter()

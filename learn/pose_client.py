@@ -9,6 +9,7 @@ Plain ``urllib``: the learning module does not depend on the web stack.
 
 from __future__ import annotations
 
+import bisect
 import json
 import math
 import time
@@ -43,17 +44,21 @@ class HttpPoseSource:
         self.retries = retries
         self.backoff_s = backoff_s
         self.block = max(1, int(block))
-        # Announced pairs per drive, in order, and the block of each; fetched poses, per (drive, t, s, method).
-        self._blocks: dict[str, dict[tuple[int, int], int]] = {}
+        # Announced pairs per drive, sorted (block k = pairs k*block .. (k+1)*block - 1); fetched poses,
+        # per (drive, t, s, method).
         self._pairs: dict[str, list[tuple[int, int]]] = {}
         self._memo: dict[tuple[str, int, int, str], RelativePose | None] = {}
 
     def expect(self, drive: str, pairs: list[tuple[int, int]]) -> None:
         """Announce the (target, source) pairs of ``drive`` that will be asked for: each is then fetched
         with the others of its block of ``block`` pairs, in one request, the first time one is asked."""
-        ordered = sorted({(int(t), int(s)) for t, s in pairs})
-        self._pairs[drive] = ordered
-        self._blocks[drive] = {p: i // self.block for i, p in enumerate(ordered)}
+        self._pairs[drive] = sorted({(int(t), int(s)) for t, s in pairs})
+
+    def _block_of(self, drive: str, pair: tuple[int, int]) -> int | None:
+        """The block of an announced pair (None: not announced)."""
+        announced = self._pairs.get(drive, [])
+        i = bisect.bisect_left(announced, pair)
+        return i // self.block if i < len(announced) and announced[i] == pair else None
 
     def __repr__(self) -> str:
         return f"HttpPoseSource({self.base_url!r}, method={self.method!r})"
@@ -106,7 +111,7 @@ class HttpPoseSource:
         key = (drive, int(target), int(source), method)
         if key in self._memo:
             return self._memo[key]
-        block = self._blocks.get(drive, {}).get((int(target), int(source)))
+        block = self._block_of(drive, (int(target), int(source)))
         if block is None:
             body = self._fetch(self._url(drive, target, source, method))
             return None if body is None else pose_from_json(body, int(target), int(source))

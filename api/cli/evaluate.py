@@ -64,9 +64,9 @@ def _evaluate(args, predictor: DepthPredictor) -> Evaluation:
         if args.split:
             raise CommandError("--split goes with --kitti-root, not --drive")
         drive = open_drive(args.drive, args.gt_root)
-        n = len(set(drive.image_frames) & set(drive.scan_frames))
-        with progress_bar(n, "evaluate", quiet) as advance:
-            return evaluate_drive(predictor, drive, None, args.gt, advance)
+        frames = sorted(set(drive.image_frames) & set(drive.scan_frames))
+        with progress_bar(len(frames), "evaluate", quiet) as advance:
+            return evaluate_drive(predictor, drive, frames, args.gt, advance)
     if not args.split:
         raise CommandError("--kitti-root needs --split")
     found = samples_from_split(args.split, args.kitti_root, (), args.gt_root)

@@ -117,11 +117,11 @@ def targets_of(args, cfg: TrainConfig) -> Targets:
     if not args.split:
         raise CommandError("--kitti-root needs --split")
     found = samples_from_split(args.split, args.kitti_root, tuple(cfg.data.source_offsets), args.gt_root)
+    reports = [found.report(f"split {args.split}")]
     if not found.samples:
         raise CommandError(f"none of the frames of {args.split} can be trained on under {args.kitti_root}"
-                           + (f" ({found.report('split')})" if found.report("split") else ""))
+                           + (f" ({reports[0]})" if reports[0] else ""))
     validation: list[tuple[Drive, int]] = []
-    reports = [found.report(f"split {args.split}")]
     if args.val_split:
         val = samples_from_split(args.val_split, args.kitti_root, (), args.gt_root)
         if not val.samples:

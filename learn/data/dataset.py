@@ -133,9 +133,11 @@ class DepthDataset(Dataset):
                                                      f"(offsets {self.config.source_offsets})")
         # A remote pose source fetches the pairs it is told of in blocks (learn.pose_client.HttpPoseSource).
         if self.pose_source is not None and hasattr(self.pose_source, "expect"):
-            for i, drive in enumerate(self.drives):
-                self.pose_source.expect(drive.name, [(t, t + o) for di, t in self.samples if di == i
-                                                     for o in self.config.source_offsets])
+            pairs: list[list[tuple[int, int]]] = [[] for _ in self.drives]
+            for di, t in self.samples:
+                pairs[di] += [(t, t + o) for o in self.config.source_offsets]
+            for drive, wanted in zip(self.drives, pairs, strict=True):
+                self.pose_source.expect(drive.name, wanted)
         self._reset_caches()
 
     def _reset_caches(self) -> None:
@@ -144,12 +146,14 @@ class DepthDataset(Dataset):
         self._camera_poses: dict[int, dict[int, np.ndarray] | None] = {}
         self._imu_poses: dict[int, dict[int, np.ndarray] | None] = {}
         self._images: dict[tuple[int, int], tuple[np.ndarray, tuple[int, int]]] = {}
-        self._frames: FrameCache | None = None
+        cfg = self.config
+        self._frames = None if cfg.cache_dir is None else FrameCache(cfg.cache_dir, (cfg.width, cfg.height),
+                                                                       cfg.sparsify)
 
     def __getstate__(self) -> dict:
         # The SQLite connection cannot cross processes; workers reopen the cache.
         state = self.__dict__.copy()
-        for k in ("_cache", "_cache_pid", "_camera_poses", "_imu_poses", "_images", "_frames"):
+        for k in ("_cache", "_cache_pid", "_camera_poses", "_imu_poses", "_images"):
             state.pop(k, None)
         return state
 
@@ -269,14 +273,6 @@ class DepthDataset(Dataset):
             sample.gt_depth = torch.from_numpy(self._ground_truth(drive, t, (h0, w0)))[None]
         return sample
 
-    def _frame_cache(self) -> FrameCache | None:
-        cfg = self.config
-        if cfg.cache_dir is None:
-            return None
-        if self._frames is None:
-            self._frames = FrameCache(cfg.cache_dir, (cfg.width, cfg.height), cfg.sparsify)
-        return self._frames
-
     def _resized_image(self, di: int, frame: int) -> tuple[np.ndarray, tuple[int, int]]:
         """A frame at the training resolution and its original (height, width); kept in memory with
         ``config.cache_images`` (decoding a KITTI PNG costs more than a small training step), on disk
@@ -285,10 +281,9 @@ class DepthDataset(Dataset):
         if key in self._images:
             return self._images[key]
         drive = self.drives[di]
-        disk = self._frame_cache()
-        if disk is not None:
+        if self._frames is not None:
             w0, h0 = drive.calibration.image_size
-            out = (disk.image(drive, frame), (h0, w0))
+            out = (self._frames.image(drive, frame), (h0, w0))
         else:
             raw = drive.image(frame)
             out = (resize_image(raw, (self.config.width, self.config.height)), raw.shape[:2])
@@ -298,9 +293,8 @@ class DepthDataset(Dataset):
 
     def _returns(self, di: int, frame: int) -> tuple[np.ndarray, np.ndarray]:
         """(M, 2) sub-pixel coordinates in the full-size image and (M,) metres of the frame's N-beam LiDAR."""
-        disk = self._frame_cache()
-        if disk is not None:
-            return disk.lidar(self.drives[di], frame, self._motion_poses(di))
+        if self._frames is not None:
+            return self._frames.lidar(self.drives[di], frame, self._motion_poses(di))
         sd, _ = frame_sparse_depth(self.drives[di], frame, self.config.sparsify, self._motion_poses(di))
         return sd.uv, sd.z
 
