@@ -43,3 +43,18 @@ def build_pose_cache(drive, path: Path, workers: int = 2) -> Path:
     with PoseCache(path, params.to_dict()) as cache:
         build_poses([plan_drive(drive, params)], cache, params, workers=workers)
     return path
+
+
+def untrained_checkpoint(arch: str, height: int, width: int, path: Path) -> Path:
+    """A checkpoint of ``arch`` at ``height`` x ``width`` with seeded initial weights (speed needs no
+    training), written to ``path``."""
+    import torch
+
+    from learn.checkpoint import Checkpoint, ModelSpec, save_checkpoint
+    from learn.config import load_config
+
+    cfg = load_config(None, [f"model.arch={arch}", f"data.height={height}", f"data.width={width}"])
+    spec = ModelSpec.of(cfg)
+    torch.manual_seed(0)
+    save_checkpoint(path, Checkpoint(spec, cfg.model_dump(), spec.build().state_dict()))
+    return path

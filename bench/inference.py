@@ -1,7 +1,8 @@
 """Depth inference speed, per path: eager fp32 (the reference) against the default fast path of
 `predict`, `evaluate` and the service (`--precision auto`: channels-last + bf16 autocast where the CPU
-computes bf16 natively) and the same through torch.compile (`--compile`), for Monodepth2-L and the
-other networks, at 96x320, 192x640 and 384x1280.
+computes bf16 natively), the same through torch.compile (`--compile`) and the network exported to
+ONNX and run by ONNX Runtime (`lidartouch export`, CPU provider), for Monodepth2-L and the other
+networks, at 96x320, 192x640 and 384x1280.
 
 Per row: ms per frame of the whole `DepthPredictor.predict` of a real 1242x375 frame with its 4-beam
 LiDAR (resize, network, upsampling, depth), of the network alone at the training size, and the relative
@@ -10,13 +11,16 @@ initialised from a fixed seed (speed and the fp32 agreement do not need trained 
 --repeat runs after a warm-up, one process, every path on the same frame.
 
     python bench/inference.py [--archs monodepth2l,s2d,...] [--sizes 96x320,192x640,384x1280] [--repeat 5]
+                              [--no-compile] [--no-onnx]
 """
 
 from __future__ import annotations
 
 import argparse
 import statistics
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -26,11 +30,14 @@ from geoservice.drive import open_drive
 from geoservice.sparsify import SparsifyParams, frame_sparse_depth
 from learn.checkpoint import Checkpoint, ModelSpec
 from learn.config import load_config
+from learn.export import export_onnx
 from learn.inference import DepthPredictor, use_available_cpus
 from learn.networks.depth_net import ARCHS, DISPLAY_NAMES
 from learn.precision import autocast
 
-PATHS = (("eager fp32", "fp32", False), ("default (auto)", "auto", False), ("auto + compile", "auto", True))
+# (label, precision, compile, backend)
+PATHS = (("eager fp32", "fp32", False, "pytorch"), ("default (auto)", "auto", False, "pytorch"),
+         ("auto + compile", "auto", True, "pytorch"), ("onnxruntime", "fp32", False, "onnx"))
 
 
 def median_ms(fn, repeat: int) -> float:
@@ -43,12 +50,16 @@ def median_ms(fn, repeat: int) -> float:
     return statistics.median(times)
 
 
-def predictor(arch: str, h: int, w: int, precision: str, compiled: bool) -> DepthPredictor:
+def predictor(arch: str, h: int, w: int, precision: str, compiled: bool, backend: str, tmp: Path) -> DepthPredictor:
     cfg = load_config(None, [f"model.arch={arch}", f"data.height={h}", f"data.width={w}"])
     spec = ModelSpec.of(cfg)
     torch.manual_seed(0)
-    return DepthPredictor.from_checkpoint(Checkpoint(spec, {}, spec.build().state_dict()), "cpu", "", precision,
-                                          compiled)
+    ckpt = Checkpoint(spec, {}, spec.build().state_dict())
+    if backend == "onnx":
+        path = tmp / f"{arch}_{h}x{w}.onnx"
+        export_onnx(ckpt, path)
+        return DepthPredictor.load(path, "cpu", precision)
+    return DepthPredictor.from_checkpoint(ckpt, "cpu", "", precision, compiled)
 
 
 def main() -> None:
@@ -57,7 +68,13 @@ def main() -> None:
     ap.add_argument("--sizes", default="96x320,192x640,384x1280")
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--no-compile", action="store_true", help="leave out the torch.compile rows (~40 s each)")
+    ap.add_argument("--no-onnx", action="store_true", help="leave out the ONNX Runtime rows")
     args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        run(args, Path(tmp))
+
+
+def run(args: argparse.Namespace, tmp: Path) -> None:
     threads = use_available_cpus()
     drive = open_drive(real_drive_path())
     image = drive.image(10)
@@ -72,10 +89,10 @@ def main() -> None:
             h, w = (int(v) for v in size.split("x"))
             ref = None
             fp32_network_ms = None
-            for label, precision, compiled in PATHS:
-                if compiled and args.no_compile:
+            for label, precision, compiled, backend in PATHS:
+                if (compiled and args.no_compile) or (backend == "onnx" and args.no_onnx):
                     continue
-                p = predictor(arch, h, w, precision, compiled)
+                p = predictor(arch, h, w, precision, compiled, backend, tmp)
                 x, lidar = p.inputs(image, sparse)
                 lidar = lidar if p.needs_lidar else None
 

@@ -5,9 +5,15 @@ Starts ``lidartouch serve`` in a subprocess on a free loopback port (or uses --u
 latency p50/p99, errors (must be 0), the server's own split of each answer from its Server-Timing
 header (compute = the model or the geometry alone; API = the rest of the server's time: parsing the
 upload, decoding, encoding; transport = client latency minus the server's time), and the server's
-resident memory (from /metrics) before and after.
+resident memory (from /metrics) before and after. For depth, "outside %" is the client latency
+outside the model (everything but compute) over the model's time, at p50.
 
-    python bench/load.py --checkpoint RUN/checkpoints/last.pt [--clients 1,4] [--requests 40]
+With --onnx the checkpoint is also exported (`lidartouch export`) and a second server runs the .onnx
+(ONNX Runtime); its rows follow the PyTorch ones, one server at a time. --model ARCH@HxW serves an
+untrained network of that size (speed needs no training).
+
+    python bench/load.py --checkpoint RUN/checkpoints/last.pt [--onnx] [--clients 1,4] [--requests 40]
+    python bench/load.py --model monodepth2l@192x640 --onnx --only depth
     python bench/load.py --url http://127.0.0.1:8000 [--api-key KEY]
 """
 
@@ -18,13 +24,15 @@ import os
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import httpx
 import numpy as np
-from common import REPO, real_drive_path
+from common import REPO, real_drive_path, untrained_checkpoint
 
 from api.cli.common import print_table
 from api.service.client_demo import image_upload, lidar_uploads
@@ -147,41 +155,67 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--url", help="an already running server (default: start one)")
     ap.add_argument("--checkpoint", help="depth checkpoint for the server it starts (without one: no depth rows)")
+    ap.add_argument("--model", help="ARCH@HxW: an untrained network of that size instead of --checkpoint")
+    ap.add_argument("--onnx", action="store_true", help="also export the checkpoint and load a server on the .onnx")
     ap.add_argument("--api-key", help="X-API-Key to send")
     ap.add_argument("--clients", default="1,4", help="comma-separated numbers of concurrent clients (default 1,4)")
     ap.add_argument("--requests", type=int, default=40, help="requests per endpoint (default 40)")
     ap.add_argument("--compute-threads", type=int, help="LIDARTOUCH_COMPUTE_THREADS of the server it starts")
     ap.add_argument("--only", help="comma-separated endpoints to load (depth, pose, sparse-depth)")
     args = ap.parse_args()
-    client_counts = [int(n) for n in args.clients.split(",")]
-
-    proc = None
-    url = args.url
-    if url is None:
-        proc, url = start_server(args.checkpoint, args.compute_threads)
     headers = {"X-API-Key": args.api_key} if args.api_key else {}
-    try:
-        with httpx.Client(base_url=url, timeout=60, headers=headers) as c:
-            has_model = bool(c.get("/v1/models").json()["models"])
-            eps = endpoints(inputs(), has_model)
-            if args.only:
-                eps = [e for e in eps if e.name in args.only.split(",")]
-            rows = []
-            for ep in eps:
-                run_load(url, ep, 1, 2, headers)  # warm-up: first SIFT / first forward pass
-                for clients in client_counts:
-                    rows.append(_row(url, ep, clients, args.requests, headers, c))
-            print(f"server {url}  ({os.cpu_count()} CPUs here; model: {'yes' if has_model else 'none'}); "
-                  "compute = the model (depth) / SIFT + PnP (pose) / projection (sparse-depth); queue = waiting for "
-                  "a compute thread or the model; API = server time - queue - compute; transport = client - server")
-            print_table(rows, ["endpoint", "clients", "requests", "errors", "req/s", "p50 ms", "p99 ms",
-                               "compute p50 ms", "queue p50 ms", "API p50 ms", "transport p50 ms", "RSS before MB",
-                               "RSS after MB"])
-            return 1 if any(int(r[3]) for r in rows) else 0
-    finally:
-        if proc is not None:
-            proc.terminate()
-            proc.wait(60)
+    if args.url:
+        return report(load_server(args.url, args, headers), args.url)
+    with tempfile.TemporaryDirectory() as tmp:
+        checkpoint = args.checkpoint
+        if args.model:
+            arch, size = args.model.split("@")
+            h, w = (int(v) for v in size.split("x"))
+            checkpoint = str(untrained_checkpoint(arch, h, w, Path(tmp) / "model.pt"))
+        servers = [("pytorch", checkpoint)]
+        if args.onnx and checkpoint:
+            onnx_path = Path(tmp) / "model.onnx"
+            subprocess.run([sys.executable, "-m", "api.cli.main", "export", "--checkpoint", checkpoint, "--out",
+                            str(onnx_path)], cwd=REPO, check=True)
+            servers.append(("onnxruntime", str(onnx_path)))
+        rows = []
+        for backend, path in servers:
+            proc, url = start_server(path, args.compute_threads)
+            try:
+                rows += [[backend, *r] for r in load_server(url, args, headers)]
+            finally:
+                proc.terminate()
+                proc.wait(60)
+        return report(rows, "started here", backend_column=True)
+
+
+def load_server(url: str, args: argparse.Namespace, headers: dict) -> list[list]:
+    """The table rows of every endpoint and client count against the server at ``url``."""
+    client_counts = [int(n) for n in args.clients.split(",")]
+    with httpx.Client(base_url=url, timeout=60, headers=headers) as c:
+        has_model = bool(c.get("/v1/models").json()["models"])
+        eps = endpoints(inputs(), has_model)
+        if args.only:
+            eps = [e for e in eps if e.name in args.only.split(",")]
+        rows = []
+        for ep in eps:
+            run_load(url, ep, 1, 2, headers)  # warm-up: first SIFT / first forward pass
+            for clients in client_counts:
+                rows.append(_row(url, ep, clients, args.requests, headers, c))
+        return rows
+
+
+HEADER = ["endpoint", "clients", "requests", "errors", "req/s", "p50 ms", "p99 ms", "compute p50 ms", "queue p50 ms",
+          "API p50 ms", "transport p50 ms", "outside %", "RSS before MB", "RSS after MB"]
+
+
+def report(rows: list[list], where: str, backend_column: bool = False) -> int:
+    print(f"server {where}  ({os.cpu_count()} CPUs here); compute = the model (depth) / SIFT + PnP (pose) / "
+          "projection (sparse-depth); queue = waiting for a compute thread or the model; API = server time - queue - "
+          "compute; transport = client - server; outside % = (p50 - compute p50) / compute p50")
+    print_table(rows, (["backend"] if backend_column else []) + HEADER)
+    errors = HEADER.index("errors") + (1 if backend_column else 0)
+    return 1 if any(int(r[errors]) for r in rows) else 0
 
 
 def _row(url: str, ep: Endpoint, clients: int, requests: int, headers: dict, c: httpx.Client) -> list:
@@ -194,10 +228,11 @@ def _row(url: str, ep: Endpoint, clients: int, requests: int, headers: dict, c: 
     lat = [s.latency_s * 1000 for s in ok]
     api = [s.total_ms - s.queue_ms - s.compute_ms for s in ok]
     transport = [s.latency_s * 1000 - s.total_ms for s in ok]
+    compute = _p([s.compute_ms for s in ok], 50)
+    outside = 100 * (_p(lat, 50) - compute) / compute
     return [ep.name, clients, len(samples), len(samples) - len(ok), f"{len(ok) / wall:.2f}", f"{_p(lat, 50):.1f}",
-            f"{_p(lat, 99):.1f}", f"{_p([s.compute_ms for s in ok], 50):.1f}",
-            f"{_p([s.queue_ms for s in ok], 50):.1f}", f"{_p(api, 50):.1f}", f"{_p(transport, 50):.1f}",
-            f"{before:.0f}", f"{after:.0f}"]
+            f"{_p(lat, 99):.1f}", f"{compute:.1f}", f"{_p([s.queue_ms for s in ok], 50):.1f}", f"{_p(api, 50):.1f}",
+            f"{_p(transport, 50):.1f}", f"{outside:.0f}", f"{before:.0f}", f"{after:.0f}"]
 
 
 if __name__ == "__main__":

@@ -3,7 +3,9 @@
 The image is resized to the checkpoint's training resolution, the LiDAR returns are moved to the
 resized image without inventing points (as the training data are: see
 :func:`learn.data.resize.resize_sparse_depth`), the disparity of scale 0 is upsampled to the input
-size (bilinear, as in Monodepth2's evaluation) and turned into metres.
+size (bilinear, as in Monodepth2's evaluation) and turned into metres. The network is a PyTorch
+checkpoint's or an exported ONNX file's (``lidartouch export``, run by ONNX Runtime:
+:mod:`learn.onnx_network`); the rest of the path is the same for both.
 """
 
 from __future__ import annotations
@@ -21,8 +23,9 @@ from geoservice.types import SparseDepth
 from learn.checkpoint import Checkpoint, ModelSpec, load_checkpoint
 from learn.config import Precision
 from learn.data.resize import resize_image, resize_sparse_depth, sparse_map_to_points
-from learn.networks.base import DepthNet, disp_to_depth
+from learn.networks.base import DepthNet, cast_weights_for_autocast, disp_to_depth
 from learn.networks.depth_decoder import DepthDecoder
+from learn.onnx_network import OnnxNetwork, is_onnx_path
 from learn.precision import autocast, autocast_dtype, precision_name
 
 
@@ -41,10 +44,12 @@ def use_available_cpus() -> int:
 class DepthPredictor:
     """A loaded checkpoint. ``predict`` is serialised by a lock, so one instance may be shared by threads."""
 
-    def __init__(self, model: DepthNet, spec: ModelSpec, device: str | torch.device = "cpu", step: int = 0,
-                 source: str = "", precision: Precision = "fp32", compile: bool = False) -> None:
+    def __init__(self, model: DepthNet | OnnxNetwork, spec: ModelSpec, device: str | torch.device = "cpu",
+                 step: int = 0, source: str = "", precision: Precision = "fp32", compile: bool = False) -> None:
         """Predict with ``model`` (built from ``spec``) on ``device``, in eval mode (a training run
-        validates its own network this way, in fp32; call ``model.train()`` afterwards).
+        validates its own network this way, in fp32; call ``model.train()`` afterwards). An
+        :class:`OnnxNetwork` computes in fp32 on its own providers: precision "auto" or "fp32" only,
+        no ``compile``; ValueError otherwise.
 
         ``precision``: "fp32", or "auto" / "bf16" / "fp16": channels-last and autocast to that dtype
         where the device computes it (the fast path of ``predict``, ``evaluate`` and the service; the
@@ -52,18 +57,31 @@ class DepthPredictor:
         ``torch.compile`` (measured on this project's 2-core CPU at 192x640: 46 against 62 ms per
         forward in bf16, after a first call of about 40 s; worth it for long evaluations and servers)."""
         self.spec = spec
+        self.step = step
+        self.source = source
+        self._lock = threading.Lock()
+        if isinstance(model, OnnxNetwork):
+            if precision not in ("auto", "fp32") or compile:
+                raise ValueError("an ONNX model computes in fp32 as exported: use --precision auto or fp32, "
+                                 "without --compile")
+            self.device, self.dtype = torch.device("cpu"), None  # its inputs and outputs are CPU tensors
+            self.model = self.network = model
+            return
         self.device = torch.device(device)
         self.dtype = autocast_dtype(precision, self.device)
         self.model = model.to(self.device).eval()
         if self.dtype is not None:
             self.model = self.model.to(memory_format=torch.channels_last)
+            cast_weights_for_autocast(self.model, self.dtype)
             for m in self.model.modules():
                 if isinstance(m, DepthDecoder):
                     m.fp32_under_autocast = False
-        self.step = step
-        self.source = source
-        self._lock = threading.Lock()
         self.network = torch.compile(self.model) if compile else self.model
+
+    @property
+    def backend(self) -> str:
+        """What runs the network: "pytorch" or "onnxruntime"."""
+        return "onnxruntime" if isinstance(self.model, OnnxNetwork) else "pytorch"
 
     @property
     def precision(self) -> str:
@@ -80,6 +98,15 @@ class DepthPredictor:
     @classmethod
     def load(cls, checkpoint_path: str | Path, device: str = "cpu", precision: Precision = "fp32",
              compile: bool = False) -> DepthPredictor:
+        """A checkpoint, or an exported ``.onnx`` file (:mod:`learn.onnx_network`); DataError naming
+        the file when it is neither."""
+        if is_onnx_path(checkpoint_path):
+            threads = use_available_cpus()
+            try:
+                network = OnnxNetwork.load(checkpoint_path, device, threads)
+                return cls(network, network.spec, device, network.step, str(checkpoint_path), precision, compile)
+            except ValueError as exc:
+                raise DataError(checkpoint_path, str(exc)) from None
         ckpt = load_checkpoint(checkpoint_path, map_location="cpu")
         if torch.device(device).type == "cpu":
             use_available_cpus()
@@ -95,7 +122,8 @@ class DepthPredictor:
 
     @property
     def info(self) -> dict:
-        return {**self.spec.as_dict(), "step": self.step, "checkpoint": self.source, "precision": self.precision}
+        return {**self.spec.as_dict(), "step": self.step, "checkpoint": self.source, "backend": self.backend,
+                "precision": self.precision}
 
     def inputs(self, image: np.ndarray, sparse: SparseDepth | np.ndarray | None = None
                ) -> tuple[torch.Tensor, torch.Tensor | None]:

@@ -63,10 +63,11 @@ def int_list(text: str) -> tuple[int, ...]:
 
 def add_inference_options(p: argparse.ArgumentParser) -> None:
     """--device and --precision of the commands that run a depth network."""
-    p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 (default cpu)")
+    p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1 (default cpu; for a .onnx: "
+                                                   "ONNX Runtime's CPU or CUDA provider)")
     p.add_argument("--precision", choices=["auto", "fp32", "bf16", "fp16"], default="auto",
                    help="auto (default): channels-last + bf16 autocast where the device computes bf16 natively, "
-                        "else fp32; fp32: the reference path")
+                        "else fp32; fp32: the reference path (a .onnx computes in fp32)")
     p.add_argument("--compile", action="store_true",
                    help="run the network through torch.compile: ~1.35x faster per frame after a first frame that "
                         "takes ~40 s on 2 cores (for evaluations of hundreds of frames)")

@@ -32,7 +32,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--drive", help="evaluate every frame of this drive that has an image and a scan")
     src.add_argument("--kitti-root", help="KITTI raw root holding date/drive folders (with --split)")
-    p.add_argument("--checkpoint", required=True, help="a checkpoint (.pt) written by train")
+    p.add_argument("--checkpoint", required=True,
+                   help="a checkpoint (.pt) written by train, or a .onnx written by export (run by ONNX Runtime)")
     p.add_argument("--split", help="split file (Eigen 'date/drive/image_02/data/N.png' lines) of the frames to "
                                    "evaluate, with --kitti-root")
     p.add_argument("--gt-root", help="KITTI's annotated depth tree (data_depth_annotated, holding train/ and val/)")

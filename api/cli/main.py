@@ -26,6 +26,7 @@ COMMANDS = {
     "train": "train a depth network (Monodepth2 / Monodepth2-L) from camera + few-beam LiDAR",
     "evaluate": "Eigen metrics (metric and median-rescaled) and CDR of a checkpoint on a drive",
     "predict": "depth of one image with a trained checkpoint (KITTI depth PNG)",
+    "export": "export a checkpoint's depth network to ONNX (run by predict, evaluate and serve)",
     "serve": "run the HTTP API (depth, sparse depth, poses, pose jobs, health, metrics)",
     "demo": "run the whole pipeline on a synthetic drive it renders itself",
 }

@@ -23,7 +23,8 @@ def configure(p: argparse.ArgumentParser) -> None:
                      "calibration: --calib is a KITTI raw date folder, a calib_cam_to_cam.txt with "
                      "calib_velo_to_cam.txt beside it, or an odometry "
                      "calib.txt; the scan is reduced to the checkpoint's beams.")
-    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--checkpoint", required=True,
+                   help="a checkpoint (.pt) written by train, or a .onnx written by export (run by ONNX Runtime)")
     p.add_argument("--image", required=True, help="PNG or JPEG")
     p.add_argument("--scan", help="KITTI velodyne .bin of the same frame")
     p.add_argument("--calib", help="calibration (see above); needed with --scan")

@@ -1,13 +1,19 @@
-"""The depth network behind ``/v1/depth``: loaded once, called by one thread at a time.
+"""The depth network behind ``/v1/depth``: loaded once, run by one thread of its own.
 
 ``learn.inference`` (and with it torch) is imported only here and only when a checkpoint is
 configured, so a server without a model starts fast and serves the geometry endpoints.
+
+One thread loads the network and runs every prediction, whichever request thread asks. torch's
+OpenMP pool belongs to the thread that calls it: a second calling thread makes a second pool, and
+then the idle pool's threads and the busy one's share the CPUs (Monodepth2-L at 192x640 in bf16 on
+this project's 2-core CPU: 82 ms per frame from a request thread after loading in another, 50 ms
+with the loading and every prediction on one thread).
 """
 
 from __future__ import annotations
 
-import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -16,25 +22,40 @@ from geoservice.errors import DataError
 from geoservice.types import SparseDepth
 
 
-class DepthModel:
-    """A loaded :class:`learn.inference.DepthPredictor` behind a lock (the predictor is not thread-safe)."""
+def _load_predictor(checkpoint: Path, device: str, precision: str, compile: bool):
+    from learn.inference import DepthPredictor
 
-    def __init__(self, predictor, checkpoint: Path) -> None:
+    predictor = DepthPredictor.load(checkpoint, device=device, precision=precision, compile=compile)
+    if compile:
+        predictor.warm_up()
+    return predictor
+
+
+class DepthModel:
+    """A loaded :class:`learn.inference.DepthPredictor` and the one thread that runs it (its queue
+    serialises the requests)."""
+
+    def __init__(self, predictor, checkpoint: Path, thread: ThreadPoolExecutor | None = None) -> None:
         self.predictor = predictor
         self.checkpoint = Path(checkpoint)
-        self._lock = threading.Lock()
+        self._thread = thread or ThreadPoolExecutor(max_workers=1, thread_name_prefix="depth-model")
 
     @classmethod
     def load(cls, checkpoint: Path, device: str = "cpu", precision: str = "auto", compile: bool = False
              ) -> DepthModel:
-        """ValueError / DataError with the predictor's message for a file that is not a checkpoint.
-        With ``compile``, the first (slow) compiled forward is made here, not in a request."""
-        from learn.inference import DepthPredictor
+        """ValueError / DataError with the predictor's message for a file that is not a checkpoint (or an
+        exported .onnx). With ``compile``, the first (slow) compiled forward is made here, not in a request."""
+        thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="depth-model")
+        try:
+            predictor = thread.submit(_load_predictor, checkpoint, device, precision, compile).result()
+        except BaseException:
+            thread.shutdown(wait=False)
+            raise
+        return cls(predictor, checkpoint, thread)
 
-        predictor = DepthPredictor.load(checkpoint, device=device, precision=precision, compile=compile)
-        if compile:
-            predictor.warm_up()
-        return cls(predictor, checkpoint)
+    def close(self) -> None:
+        """Stop the model's thread (after the prediction it runs, if any)."""
+        self._thread.shutdown(wait=True)
 
     @property
     def needs_lidar(self) -> bool:
@@ -51,14 +72,17 @@ class DepthModel:
         :meth:`learn.inference.DepthPredictor.predict`), the seconds the network took, and the
         seconds spent waiting for it (another request had it)."""
         asked = time.perf_counter()
-        with self._lock:
-            t0 = time.perf_counter()
-            try:
-                depth = self.predictor.predict(image, sparse)
-            except ValueError as exc:  # the predictor's word on an input it cannot use
-                raise DataError("image", str(exc)) from None
-            seconds = time.perf_counter() - t0
+        try:
+            depth, t0, seconds = self._thread.submit(self._timed_predict, image, sparse).result()
+        except ValueError as exc:  # the predictor's word on an input it cannot use
+            raise DataError("image", str(exc)) from None
         depth = np.asarray(depth, dtype=np.float32)
         if depth.shape != image.shape[:2]:
             raise RuntimeError(f"the predictor returned a {depth.shape} map for a {image.shape[:2]} image")
         return depth, seconds, t0 - asked
+
+    def _timed_predict(self, image: np.ndarray, sparse: SparseDepth | np.ndarray | None
+                       ) -> tuple[np.ndarray, float, float]:
+        t0 = time.perf_counter()
+        depth = self.predictor.predict(image, sparse)
+        return depth, t0, time.perf_counter() - t0

@@ -42,7 +42,8 @@ class Settings(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    checkpoint: Path | None = Field(None, description="depth network checkpoint; unset: no /v1/depth")
+    checkpoint: Path | None = Field(None, description="depth network checkpoint (.pt), or a .onnx from lidartouch "
+                                                        "export (ONNX Runtime); unset: no /v1/depth")
     device: str = Field("cpu", pattern=r"^(cpu|cuda(:\d+)?|mps)$", description="torch device of the model")
     precision: Literal["auto", "fp32", "bf16", "fp16"] = Field(
         "auto", description="the depth network's arithmetic: auto = channels-last + bf16 autocast where the device "

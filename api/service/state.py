@@ -66,6 +66,8 @@ class ServiceState:
         self.poses.close()
         if self.jobs is not None:
             self.jobs.close()
+        if self.model is not None:
+            await to_thread.run_sync(self.model.close)
 
     async def compute(self, request: Request | None, fn: Callable[..., T], *args: Any) -> T:
         """Run ``fn(*args)`` in a worker thread, at most ``compute_threads`` at a time (off the event loop);

@@ -78,8 +78,6 @@ class CoAttentionPropagation(nn.Module):
         self.merge = nn.ModuleList(conv_bn_relu(2 * c, c) for _ in range(2))
 
     def forward(self, depth: Tensor, image: Tensor, graph: PointGraph) -> tuple[Tensor, Tensor]:
-        if graph.cells.numel() == 0:
-            return depth, image
         feats = [gather_points(depth, graph.cells), gather_points(image, graph.cells)]       # (M, C) each
         neigh = [f[graph.neighbours] for f in feats]                                          # (M, k, C)
         diffs = [n - f[:, None] for n, f in zip(neigh, feats, strict=True)]
@@ -146,6 +144,9 @@ class ACMNet(DepthNet):
         """(B, 3, 3) the normalised KITTI intrinsics at (height, width)."""
         scale = torch.tensor([width, height, 1.0], device=self.normalised_K.device).view(3, 1)
         return (self.normalised_K * scale).expand(batch, 3, 3)
+
+    def disparity_heads(self) -> list[nn.Module]:
+        return [self.fused_head, *self.branch_heads]
 
     def forward(self, image: Tensor, sparse_depth: Tensor | None = None) -> list[Tensor]:
         check_image(image)

@@ -13,7 +13,12 @@ NUM_SCALES = 4
 
 
 class Conv3x3(nn.Module):
-    """Reflection-padded 3x3 convolution (reflection avoids the dark border zero padding paints into depth)."""
+    """Reflection-padded 3x3 convolution (reflection avoids the dark border zero padding paints into depth).
+
+    The padding runs in its input's dtype: CPU autocast lists reflection_pad2d among the fp32 ops, so
+    under bf16 autocast it would cast every bf16 map to fp32 and the conv cast it back (a quarter of
+    Monodepth2-L's bf16 forward at 192x640 went to those copies).
+    """
 
     def __init__(self, in_channels: int, out_channels: int) -> None:
         super().__init__()
@@ -21,7 +26,9 @@ class Conv3x3(nn.Module):
         self.conv = nn.Conv2d(in_channels, out_channels, 3)
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.conv(self.pad(x))
+        with torch.autocast(x.device.type, enabled=False):
+            x = self.pad(x)
+        return self.conv(x)
 
 
 class ConvBlock(nn.Module):

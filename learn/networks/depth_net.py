@@ -41,6 +41,9 @@ class Monodepth2(DepthNet):
         self.encoder = ResNetEncoder(num_layers, in_channels=3)
         self.decoder = DepthDecoder(self.encoder.num_ch_enc)
 
+    def disparity_heads(self) -> list[nn.Module]:
+        return list(self.decoder.dispconv)
+
     def forward(self, image: Tensor, sparse_depth: Tensor | None = None) -> list[Tensor]:
         check_image(image)
         return self.decoder(self.encoder(normalise_image(image)))
@@ -60,6 +63,9 @@ class Monodepth2L(DepthNet):
         self.lidar_encoder = ResNetEncoder(18, in_channels=1, first_bn=False, maxpool=False)
         fused = [a + b for a, b in zip(self.encoder.num_ch_enc, self.lidar_encoder.num_ch_enc, strict=True)]
         self.decoder = DepthDecoder(fused)
+
+    def disparity_heads(self) -> list[nn.Module]:
+        return list(self.decoder.dispconv)
 
     def forward(self, image: Tensor, sparse_depth: Tensor | None = None) -> list[Tensor]:
         check_image(image)

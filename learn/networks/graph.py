@@ -24,26 +24,34 @@ def knn(points: Tensor, batch: Tensor, k: int, block_elements: int = BLOCK_ELEME
     points: (N, 3) float, metres; batch: (N,) int64, the batch element of each point.
     Returns idx (N, k) int64 into ``points``, nearest first, and valid (N, k) bool: False where the
     batch element has fewer than k + 1 points (idx is then the point itself).
+
+    The candidates are the points and k sentinels of no batch element (infinitely far from every
+    query), so there are always k candidates and no shape depends on N: the same code runs eagerly,
+    compiled and exported to ONNX (where N is only known at run time; there it is one block).
     """
     n = points.shape[0]
-    idx = torch.arange(n, device=points.device).unsqueeze(1).repeat(1, k)
-    valid = torch.zeros(n, k, dtype=torch.bool, device=points.device)
-    if n < 2:
-        return idx, valid
-    kk = min(k, n - 1)
-    rows = max(1, block_elements // (3 * n))
-    for start in range(0, n, rows):
-        q = points[start:start + rows]
-        d2 = (q[:, None, :] - points[None, :, :]).pow(2).sum(-1)                 # (rows, N)
-        other = batch[start:start + rows, None] != batch[None, :]
-        d2 = d2.masked_fill(other, float("inf"))
-        own = torch.arange(start, start + q.shape[0], device=points.device)
-        d2[torch.arange(q.shape[0], device=points.device), own] = float("inf")
-        dist, nearest = d2.topk(kk, dim=1, largest=False)
-        ok = torch.isfinite(dist)
-        idx[start:start + rows, :kk] = torch.where(ok, nearest, own[:, None])
-        valid[start:start + rows, :kk] = ok
-    return idx, valid
+    candidates = torch.cat([points, points.new_zeros(k, 3)])
+    candidate_batch = torch.cat([batch, batch.new_full((k,), -1)])
+    if torch.compiler.is_exporting():
+        return _nearest(points, batch, 0, candidates, candidate_batch, k)
+    rows = max(1, block_elements // (3 * (n + k)))
+    blocks = [_nearest(points[start:start + rows], batch[start:start + rows], start, candidates, candidate_batch, k)
+              for start in range(0, n, rows)]
+    if not blocks:
+        return _nearest(points, batch, 0, candidates, candidate_batch, k)
+    return torch.cat([b[0] for b in blocks]), torch.cat([b[1] for b in blocks])
+
+
+def _nearest(query: Tensor, query_batch: Tensor, first: int, candidates: Tensor, candidate_batch: Tensor, k: int
+             ) -> tuple[Tensor, Tensor]:
+    """:func:`knn` of the queries ``first``, ``first + 1``, ... (rows of ``candidates``) among ``candidates``."""
+    d2 = (query[:, None, :] - candidates[None, :, :]).pow(2).sum(-1)                 # (rows, N + k)
+    own = torch.arange(query.shape[0], device=query.device) + first
+    excluded = (query_batch[:, None] != candidate_batch[None, :]) | (
+        own[:, None] == torch.arange(candidates.shape[0], device=query.device)[None, :])
+    dist, nearest = d2.masked_fill(excluded, float("inf")).topk(k, dim=1, largest=False)
+    ok = torch.isfinite(dist)
+    return torch.where(ok, nearest, own[:, None]), ok
 
 
 @dataclass(frozen=True)

@@ -119,6 +119,9 @@ class NLSPN(DepthNet):
         nn.init.normal_(logits.weight[2 * NEIGHBOURS:], std=AFFINITY_WEIGHT_STD)
         nn.init.constant_(logits.bias[2 * NEIGHBOURS:], AFFINITY_BIAS_INIT)
 
+    def disparity_heads(self) -> list[nn.Module]:
+        return [self.init_head]
+
     def initial(self, image: Tensor, sparse_depth: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """Initial depth (B, 1, H, W) metres, offsets (B, 16, H, W) px, affinity logits (B, 8, H, W)
         and confidence (B, 1, H, W) in (0, 1)."""

@@ -8,7 +8,7 @@ depth with a ReLU). Mono-scale: ``forward`` returns one full-resolution disparit
 
 from __future__ import annotations
 
-from torch import Tensor
+from torch import Tensor, nn
 
 from learn.networks.base import (
     DepthNet,
@@ -29,6 +29,9 @@ class S2D(DepthNet):
         super().__init__(min_depth, max_depth)
         self.backbone = FusionBackbone(num_layers)
         self.head = Conv3x3(FEATURE_CHANNELS, 1)
+
+    def disparity_heads(self) -> list[nn.Module]:
+        return [self.head]
 
     def forward(self, image: Tensor, sparse_depth: Tensor | None = None) -> list[Tensor]:
         check_image(image)

@@ -35,6 +35,9 @@ class SAN(DepthNet):
         self.skip_biases = nn.Parameter(torch.zeros(scales))
         self.decoder = DepthDecoder(self.encoder.num_ch_enc)
 
+    def disparity_heads(self) -> list[nn.Module]:
+        return list(self.decoder.dispconv)
+
     def forward(self, image: Tensor, sparse_depth: Tensor | None = None) -> list[Tensor]:
         check_image(image)
         features = self.encoder(normalise_image(image))

@@ -1,0 +1,171 @@
+"""ONNX export (``lidartouch export``) of every network, and the exported file run by predict, evaluate
+and the service (ONNX Runtime) with the depth of the checkpoint it came from."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import httpx
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from api.cli.main import main
+from api.service.client_demo import image_upload, lidar_uploads, serve_in_background
+from api.service.settings import Settings
+from geoservice.depth_png import decode_depth_png, read_depth_png
+from geoservice.errors import DataError
+from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from learn.checkpoint import Checkpoint, ModelSpec, load_checkpoint, save_checkpoint
+from learn.config import load_config
+from learn.export import export_onnx
+from learn.inference import DepthPredictor
+from learn.networks.depth_net import ARCHS
+from learn.onnx_network import SPEC_KEY
+
+# The depth of an export against its checkpoint's, relative (the goal of the export).
+TOLERANCE = 1e-3
+
+
+def seeded_checkpoint(arch: str, height: int = 64, width: int = 192) -> Checkpoint:
+    """Seeded weights, batch-norm statistics measured on example frames: without them an untrained
+    network's activations grow layer after layer and its depth saturates at the ends of the range."""
+    from learn.export import example_inputs
+
+    cfg = load_config(None, [f"model.arch={arch}", f"data.height={height}", f"data.width={width}"])
+    spec = ModelSpec.of(cfg)
+    torch.manual_seed(0)
+    net = spec.build().train()
+    for m in net.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.momentum = None  # the plain average of the batches
+    image, sparse = example_inputs(spec, batch=4, seed=3)
+    with torch.no_grad():
+        for _ in range(3):
+            net(image, sparse)
+    return Checkpoint(spec, cfg.model_dump(), net.state_dict())
+
+
+def relative(got: np.ndarray, want: np.ndarray) -> np.ndarray:
+    return np.abs(got - want) / want
+
+
+@pytest.fixture(scope="module")
+def frame10(real_drive):
+    return real_drive.image(10), frame_sparse_depth(real_drive, 10, SparsifyParams(beams=4))[0]
+
+
+@pytest.mark.parametrize("arch", ARCHS)
+def test_every_network_exports_and_predicts_the_checkpoints_depth(arch, tmp_path, frame10) -> None:
+    ckpt = seeded_checkpoint(arch)
+    out = tmp_path / f"{arch}.onnx"
+    report = export_onnx(ckpt, out)
+    assert report.depth_rel_p99 <= TOLERANCE and report.size_bytes == out.stat().st_size
+    model = onnx.load(str(out))
+    onnx.checker.check_model(model, full_check=True)
+    meta = {p.key: p.value for p in model.metadata_props}
+    assert ModelSpec.from_dict(json.loads(meta[SPEC_KEY])) == ckpt.spec
+    inputs = {i.name: i.type.tensor_type.shape.dim for i in model.graph.input}
+    assert list(inputs) == (["image", "sparse_depth"] if ckpt.spec.needs_lidar else ["image"])
+    for dims in inputs.values():  # any batch, the training size
+        assert dims[0].dim_param and [d.dim_value for d in dims[2:]] == [64, 192]
+
+    image, sparse = frame10
+    want = DepthPredictor.from_checkpoint(ckpt, precision="fp32").predict(image, sparse)
+    onnx_predictor = DepthPredictor.load(out)
+    assert onnx_predictor.backend == "onnxruntime" and onnx_predictor.info["arch"] == arch
+    got = onnx_predictor.predict(image, sparse)
+    assert got.shape == (375, 1242)
+    rel = relative(got, want)
+    assert np.percentile(rel, 99) <= TOLERANCE
+    # Elsewhere only float32 rounding: at most a few 1e-3 where the depth nears 100 m (learn.export).
+    assert np.all(rel <= 10 * TOLERANCE * np.maximum(want / 10, 1))
+
+
+def test_an_exported_model_takes_any_batch(tmp_path) -> None:
+    from learn.export import example_inputs
+    from learn.onnx_network import OnnxNetwork
+
+    ckpt = seeded_checkpoint("monodepth2l")
+    export_onnx(ckpt, tmp_path / "m.onnx")
+    net = OnnxNetwork.load(tmp_path / "m.onnx")
+    image, sparse = example_inputs(ckpt.spec, batch=3, seed=7)
+    reference = ckpt.spec.build()
+    reference.load_state_dict(ckpt.model)
+    with torch.no_grad():
+        want = reference.eval()(image, sparse)[0].numpy()
+    got = net(image, sparse)[0].numpy()
+    assert got.shape == (3, 1, 64, 192)
+    assert np.max(np.abs(got - want)) < 1e-4
+
+
+@pytest.fixture(scope="module")
+def exported(trained_checkpoint, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("export") / "model.onnx"
+    assert main(["export", "--checkpoint", str(trained_checkpoint), "--out", str(out)]) == 0
+    return out
+
+
+def test_predict_and_evaluate_run_the_onnx_file_as_the_checkpoint(exported, trained_checkpoint, real_drive,
+                                                                   tmp_path, capsys) -> None:
+    image_path = real_drive.path / "image_02" / "data" / "0000000010.png"
+    scan_path = real_drive.path / "velodyne_points" / "data" / "0000000010.bin"
+    calib = real_drive.path.parent
+    for name, ckpt in (("onnx", exported), ("pt", trained_checkpoint)):
+        assert main(["predict", "--checkpoint", str(ckpt), "--image", str(image_path), "--scan", str(scan_path),
+                     "--calib", str(calib), "--precision", "fp32", "--out", str(tmp_path / f"{name}.png")]) == 0
+    a, b = read_depth_png(tmp_path / "onnx.png"), read_depth_png(tmp_path / "pt.png")
+    # The PNGs round to 1/256 m: equal to that, or within the export's tolerance.
+    assert np.all(np.abs(a - b) <= np.maximum(TOLERANCE * b, 1 / 256 + 1e-6))
+
+    capsys.readouterr()
+    results = {}
+    for name, ckpt in (("onnx", exported), ("pt", trained_checkpoint)):
+        assert main(["evaluate", "--checkpoint", str(ckpt), "--drive", str(real_drive.path), "--gt", "velodyne",
+                     "--precision", "fp32", "--json"]) == 0
+        results[name] = json.loads(capsys.readouterr().out)
+    for key, value in results["pt"]["metric"].items():
+        assert results["onnx"]["metric"][key] == pytest.approx(value, rel=TOLERANCE, abs=1e-6), key
+    assert results["onnx"]["frames"] == results["pt"]["frames"] > 0
+
+
+def test_the_service_serves_the_onnx_file(exported, trained_checkpoint, real_drive) -> None:
+    files = {"image": image_upload(real_drive, 10), **lidar_uploads(real_drive, 10)}
+    sparse = frame_sparse_depth(real_drive, 10, SparsifyParams(beams=4))[0]
+    want = DepthPredictor.load(trained_checkpoint, "cpu", "fp32").predict(real_drive.image(10), sparse)
+    with serve_in_background(Settings(checkpoint=exported, compute_threads=2)) as url, \
+            httpx.Client(base_url=url, timeout=120) as c:
+        info = c.get("/v1/models").json()["models"][0]["info"]
+        assert info["backend"] == "onnxruntime" and info["checkpoint"] == "model.onnx"
+        r = c.post("/v1/depth", files=files)
+        assert r.status_code == 200, r.text
+        got = decode_depth_png(r.content)
+    assert np.all(np.abs(got - want) <= np.maximum(TOLERANCE * want, 0.5 / 256 + 1e-6))
+
+
+def test_files_that_are_not_lidartouch_exports_are_refused(tmp_path, exported) -> None:
+    garbage = tmp_path / "garbage.onnx"
+    garbage.write_bytes(b"not a model at all")
+    with pytest.raises(DataError, match="not a readable ONNX model"):
+        DepthPredictor.load(garbage)
+    foreign = tmp_path / "foreign.onnx"
+    torch.onnx.export(torch.nn.Linear(3, 1).eval(), (torch.zeros(1, 3),), str(foreign), dynamo=True, verbose=False)
+    with pytest.raises(DataError, match="not an ONNX model exported by lidartouch"):
+        DepthPredictor.load(foreign)
+    with pytest.raises(DataError, match="computes in fp32"):
+        DepthPredictor.load(exported, precision="bf16")
+    with pytest.raises(DataError, match="not found"):
+        DepthPredictor.load(tmp_path / "missing.onnx")
+
+
+def test_export_refuses_an_output_that_is_not_onnx(trained_checkpoint, tmp_path, capsys) -> None:
+    assert main(["export", "--checkpoint", str(trained_checkpoint), "--out", str(tmp_path / "model.pt")]) == 2
+    assert "--out must end in .onnx" in capsys.readouterr().err
+    assert not (tmp_path / "model.pt").exists()
+    broken = tmp_path / "broken.pt"
+    save_checkpoint(broken, load_checkpoint(trained_checkpoint))
+    broken.write_bytes(broken.read_bytes()[:1000])
+    assert main(["export", "--checkpoint", str(broken), "--out", str(tmp_path / "x.onnx")]) == 2
+    assert not (tmp_path / "x.onnx").exists()
