@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from learn.networks import Monodepth2, Monodepth2L, PoseNet, ResNetEncoder, build_depth_net
-from learn.networks.base import disp_to_depth, sparse_to_inverse_depth
+from learn.networks.base import cast_weights_for_autocast, disp_to_depth, sparse_to_inverse_depth
 from learn.networks.depth_decoder import DepthDecoder
 from learn.networks.resnet import BasicBlock
 
@@ -221,3 +221,27 @@ def test_pose_net_gradients(pose_net: PoseNet) -> None:
     pose_net(_image(0, SMALL), _image(1, SMALL))[:, :3, 3].sum().backward()
     assert pose_net.encoder.conv1.weight.grad.abs().sum() > 0
     pose_net.zero_grad()
+
+
+@pytest.mark.parametrize("arch", ["monodepth2", "monodepth2l", "s2d", "nlspn", "acmnet", "san"])
+def test_weights_cast_once_compute_exactly_what_autocast_computes(arch: str) -> None:
+    """The inference fast path casts the conv / linear weights to bf16 once instead of in every
+    forward: the same roundings, so the same output bit for bit; the disparity heads stay fp32."""
+    torch.manual_seed(0)
+    net = build_depth_net(arch).eval()
+    for m in net.modules():
+        if isinstance(m, DepthDecoder):
+            m.fp32_under_autocast = False
+    image = torch.rand(1, 3, 64, 128)
+    sparse = torch.zeros(1, 1, 64, 128)
+    sparse[..., 32::8, ::3] = torch.rand(1, 1, 4, 43) * 40 + 2
+    with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16):
+        want = net(image, sparse)
+        cast_weights_for_autocast(net, torch.bfloat16)
+        got = net(image, sparse)
+    for w, g in zip(want, got, strict=True):
+        assert g.dtype == torch.float32 and torch.equal(w, g)
+    heads = [p for h in net.disparity_heads() for p in h.parameters()]
+    assert heads and all(p.dtype == torch.float32 for p in heads)
+    convs = [m.weight for m in net.modules() if isinstance(m, nn.Conv2d)]
+    assert sum(w.dtype == torch.bfloat16 for w in convs) >= len(convs) - len(heads)

@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from geoservice.depth_png import decode_depth_png, read_depth_png, write_depth_png
+from geoservice.depth_png import (
+    decode_depth_png,
+    depth_to_uint16,
+    encode_depth_png,
+    read_depth_png,
+    write_depth_png,
+)
 from geoservice.errors import DataError
 from geoservice.fileio import encode_png
 from geoservice.oxts import (
@@ -79,6 +85,26 @@ def test_depth_png_round_trip(tmp_path):
     raw = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
     assert raw.dtype == np.uint16
     assert raw[1, 1] == (round(float(d[1, 1]) * 256) if valid[1, 1] else 0)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_kitti_values_are_rounded_metres_x_256_in_any_float_precision(dtype):
+    rng = np.random.default_rng(1)
+    d = rng.uniform(-5.0, 300.0, (41, 67)).astype(dtype)
+    d[0, :4] = [np.nan, np.inf, -np.inf, 1e-9]
+    d[1, :3] = [255.99, 256.5, 0.001]
+    want = np.zeros(d.shape, np.uint16)   # written out: round(d x 256) clipped to 1..65535 where d > 0
+    for idx, v in np.ndenumerate(d.astype(np.float64)):
+        if np.isfinite(v) and v > 0:
+            want[idx] = min(max(round(v * 256), 1), 65535)
+    assert np.array_equal(depth_to_uint16(d), want)
+
+
+def test_the_fast_depth_png_holds_the_same_values():
+    d = np.random.default_rng(2).uniform(0.0, 90.0, (375, 1242)).astype(np.float32)
+    fast, small = encode_depth_png(d, fast=True), encode_depth_png(d)
+    assert np.array_equal(decode_depth_png(fast), decode_depth_png(small))
+    assert len(fast) > len(small)   # stored, not deflated
 
 
 def test_depth_png_refuses_other_images():
