@@ -109,7 +109,7 @@ def exported(trained_checkpoint, tmp_path_factory) -> Path:
 
 
 def test_predict_and_evaluate_run_the_onnx_file_as_the_checkpoint(exported, trained_checkpoint, real_drive,
-                                                                   tmp_path, capsys) -> None:
+                                                                   data_root, tmp_path, capsys) -> None:
     image_path = real_drive.path / "image_02" / "data" / "0000000010.png"
     scan_path = real_drive.path / "velodyne_points" / "data" / "0000000010.bin"
     calib = real_drive.path.parent
@@ -121,14 +121,17 @@ def test_predict_and_evaluate_run_the_onnx_file_as_the_checkpoint(exported, trai
     assert np.all(np.abs(a - b) <= np.maximum(TOLERANCE * b, 1 / 256 + 1e-6))
 
     capsys.readouterr()
+    split = tmp_path / "test.txt"   # four of the Eigen test frames of the drive
+    name = f"2011_09_26/{real_drive.path.name}"
+    split.write_text("".join(f"{name}/image_02/data/{f:010d}.png\n" for f in (0, 16, 32, 48)))
     results = {}
     for name, ckpt in (("onnx", exported), ("pt", trained_checkpoint)):
-        assert main(["evaluate", "--checkpoint", str(ckpt), "--drive", str(real_drive.path), "--gt", "velodyne",
-                     "--precision", "fp32", "--json"]) == 0
+        assert main(["evaluate", "--checkpoint", str(ckpt), "--kitti-root", str(data_root / "kitti_raw"), "--split",
+                     str(split), "--gt", "velodyne", "--precision", "fp32", "--json"]) == 0
         results[name] = json.loads(capsys.readouterr().out)
     for key, value in results["pt"]["metric"].items():
         assert results["onnx"]["metric"][key] == pytest.approx(value, rel=TOLERANCE, abs=1e-6), key
-    assert results["onnx"]["frames"] == results["pt"]["frames"] > 0
+    assert results["onnx"]["frames"] == results["pt"]["frames"] == 4
 
 
 def test_the_service_serves_the_onnx_file(exported, trained_checkpoint, real_drive) -> None:
