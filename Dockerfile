@@ -35,12 +35,14 @@ COPY geoservice ./geoservice
 COPY learn ./learn
 COPY api ./api
 # Not needed to run: the C++ headers, test binaries and test suite of torch, ONNX Runtime's
-# model-conversion tools, TensorBoard's web-UI data server (the trainer only writes event files): ~230 MB.
+# model-conversion tools, TensorBoard's web-UI data server (the trainer only writes event files), the test
+# suites of the other packages (sympy, numpy, matplotlib, ...).
 RUN [ -n "$PIP_CERT" ] || unset PIP_CERT; \
     pip install --no-cache-dir . && pip check; \
     site=$(python3 -c "import sysconfig; print(sysconfig.get_paths()['purelib'])"); \
     rm -rf "$site/torch/include" "$site/torch/test" "$site/onnxruntime/transformers" \
         "$site/onnxruntime/quantization" "$site/onnxruntime/tools" "$site/tensorboard_data_server"; \
+    find "$site" -depth -type d -name tests -not -path "$site/torch/*" -exec rm -rf {} +; \
     find "$site/torch/bin" -type f ! -name torch_shm_manager -delete; \
     pip uninstall -y -q pip setuptools 2>/dev/null || true
 

@@ -8,18 +8,24 @@ upload, decoding, encoding; transport = client latency minus the server's time),
 resident memory (from /metrics) before and after. For depth, "outside %" is the client latency
 outside the model (everything but compute) over the model's time, at p50.
 
+--upload raw sends what a client holding decoded frames would: the image as a .npy of its pixels,
+the LiDAR as the 4-beam sparse-depth PNG (projected here), and asks for the depth as .npy; the
+default (png) sends the KITTI files themselves (the image PNG, the scan, the calibration) and takes
+the depth PNG.
+
 With --onnx the checkpoint is also exported (`lidartouch export`) and a second server runs the .onnx
 (ONNX Runtime); its rows follow the PyTorch ones, one server at a time. --model ARCH@HxW serves an
 untrained network of that size (speed needs no training).
 
     python bench/load.py --checkpoint RUN/checkpoints/last.pt [--onnx] [--clients 1,4] [--requests 40]
-    python bench/load.py --model monodepth2l@192x640 --onnx --only depth
+    python bench/load.py --model monodepth2l@192x640 --onnx --only depth [--upload raw]
     python bench/load.py --url http://127.0.0.1:8000 [--api-key KEY]
 """
 
 from __future__ import annotations
 
 import argparse
+import io
 import os
 import socket
 import subprocess
@@ -36,7 +42,10 @@ from common import REPO, real_drive_path, untrained_checkpoint
 
 from api.cli.common import print_table
 from api.service.client_demo import image_upload, lidar_uploads
+from api.service.render import NPY_MEDIA_TYPE
+from geoservice.depth_png import encode_depth_png
 from geoservice.drive import open_drive
+from geoservice.sparsify import SparsifyParams, frame_sparse_depth
 
 
 @dataclass
@@ -58,15 +67,24 @@ class Endpoint:
 
 
 def inputs() -> dict:
-    """Frames 10 and 11 of the real drive, and frame 10's scan and calibration."""
+    """Frames 10 and 11 of the real drive, frame 10's scan and calibration, and frame 10 as raw uploads
+    (its pixels as .npy, its 4-beam sparse depth as a PNG)."""
     d = open_drive(real_drive_path())
-    return {"image_10": image_upload(d, 10), "image_11": image_upload(d, 11), "geo": lidar_uploads(d, 10)}
+    sparse = frame_sparse_depth(d, 10, SparsifyParams(beams=4))[0].depth
+    pixels = io.BytesIO()
+    np.save(pixels, d.image(10), allow_pickle=False)
+    raw = {"image": ("10.npy", pixels.getvalue(), NPY_MEDIA_TYPE),
+           "sparse_depth": ("10.png", encode_depth_png(sparse), "image/png")}
+    return {"image_10": image_upload(d, 10), "image_11": image_upload(d, 11), "geo": lidar_uploads(d, 10),
+            "raw_10": raw}
 
 
-def endpoints(f: dict, with_depth: bool) -> list[Endpoint]:
+def endpoints(f: dict, with_depth: bool, upload: str = "png") -> list[Endpoint]:
     geo = f["geo"]
     out = []
-    if with_depth:
+    if with_depth and upload == "raw":
+        out.append(Endpoint("depth", "POST", "/v1/depth", f["raw_10"], {"format": "npy"}))
+    elif with_depth:
         out.append(Endpoint("depth", "POST", "/v1/depth", {"image": f["image_10"], **geo}))
     out.append(Endpoint("pose", "POST", "/v1/pose", {"image_target": f["image_10"], "image_source": f["image_11"],
                                                       **geo}))
@@ -162,6 +180,8 @@ def main() -> int:
     ap.add_argument("--requests", type=int, default=40, help="requests per endpoint (default 40)")
     ap.add_argument("--compute-threads", type=int, help="LIDARTOUCH_COMPUTE_THREADS of the server it starts")
     ap.add_argument("--only", help="comma-separated endpoints to load (depth, pose, sparse-depth)")
+    ap.add_argument("--upload", choices=["png", "raw"], default="png",
+                    help="depth requests with the KITTI files (png, default) or raw pixels + sparse depth (raw)")
     args = ap.parse_args()
     headers = {"X-API-Key": args.api_key} if args.api_key else {}
     if args.url:
@@ -194,7 +214,7 @@ def load_server(url: str, args: argparse.Namespace, headers: dict) -> list[list]
     client_counts = [int(n) for n in args.clients.split(",")]
     with httpx.Client(base_url=url, timeout=60, headers=headers) as c:
         has_model = bool(c.get("/v1/models").json()["models"])
-        eps = endpoints(inputs(), has_model)
+        eps = endpoints(inputs(), has_model, args.upload)
         if args.only:
             eps = [e for e in eps if e.name in args.only.split(",")]
         rows = []

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import io
 import os
 import secrets
 import struct
@@ -16,6 +17,7 @@ from geoservice import jsonio
 from geoservice.errors import DataError
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+NPY_MAGIC = b"\x93NUMPY"
 # JPEG start-of-frame markers (they hold the image size); C4, C8 and CC are other segments.
 _SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
@@ -67,9 +69,26 @@ def read_file_bytes(path: str | Path, what: str) -> bytes:
         raise DataError(path, f"cannot read {what}: {exc.strerror}") from None
 
 
+def _npy_shape(data: bytes, name: str) -> tuple[int, ...]:
+    """The array shape in a .npy header; DataError unless it is an (H, W, 3) or (H, W) uint8 array."""
+    buf = io.BytesIO(data)
+    try:
+        version = np.lib.format.read_magic(buf)
+        read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, _, dtype = read(buf)
+    except ValueError as exc:
+        raise DataError(name, f"not a readable .npy header ({exc})") from None
+    if dtype != np.uint8 or not (len(shape) == 2 or (len(shape) == 3 and shape[2] == 3)):
+        raise DataError(name, f"a .npy image must be (H, W, 3) RGB or (H, W) grey uint8, this one is {shape} {dtype}")
+    return tuple(shape)
+
+
 def image_header_size(data: bytes, name: str) -> tuple[int, int]:
-    """(width, height) from the first bytes of a PNG or JPEG, without decoding; DataError naming
-    ``name`` for other bytes."""
+    """(width, height) from the first bytes of a PNG, a JPEG or a .npy uint8 array, without decoding;
+    DataError naming ``name`` for other bytes."""
+    if data.startswith(NPY_MAGIC):
+        h, w = _npy_shape(data, name)[:2]
+        return int(w), int(h)
     if data.startswith(PNG_SIGNATURE):
         if len(data) < 24 or data[12:16] != b"IHDR":
             raise DataError(name, "truncated PNG (no IHDR header)")
@@ -93,7 +112,7 @@ def image_header_size(data: bytes, name: str) -> tuple[int, int]:
                 return int(w), int(h)
             i += 2 + length
         raise DataError(name, "not a decodable JPEG (no frame header)")
-    raise DataError(name, f"not a PNG or JPEG image (it starts with {data[:8]!r})")
+    raise DataError(name, f"not a PNG, JPEG or .npy image (it starts with {data[:8]!r})")
 
 
 def encode_png(image: np.ndarray) -> bytes:
@@ -112,13 +131,30 @@ def write_png(path: str | Path, image: np.ndarray) -> None:
 
 
 def decode_image(data: bytes, name: str = "<upload>", grey: bool = False) -> np.ndarray:
-    """(H, W, 3) uint8 RGB (or (H, W) grey) from encoded PNG/JPEG bytes; DataError naming ``name``
-    when undecodable."""
+    """(H, W, 3) uint8 RGB (or (H, W) grey) from encoded PNG/JPEG bytes, or from a .npy of the decoded
+    pixels (``np.save`` of an (H, W, 3) RGB or (H, W) grey uint8 array: no decoding at all, 0.3 against
+    10 ms for a 1242x375 PNG; grey from its RGB is OpenCV's conversion, which may differ by one level
+    from a PNG decoder's); DataError naming ``name`` when undecodable."""
+    if data.startswith(NPY_MAGIC):
+        return _decode_npy(data, name, grey)
     arr = np.frombuffer(data, dtype=np.uint8)
     img = cv2.imdecode(arr, cv2.IMREAD_GRAYSCALE if grey else cv2.IMREAD_COLOR) if arr.size else None
     if img is None:
         raise DataError(name, "not a decodable image (expected PNG or JPEG)")
     return img if grey else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _decode_npy(data: bytes, name: str, grey: bool) -> np.ndarray:
+    shape = _npy_shape(data, name)
+    try:
+        img = np.load(io.BytesIO(data), allow_pickle=False)
+    except (ValueError, EOFError, OSError) as exc:
+        raise DataError(name, f"truncated or damaged .npy image ({exc.__class__.__name__})") from None
+    if len(shape) == 2:
+        if not grey:
+            raise DataError(name, "a colour image is needed: (H, W, 3) RGB uint8, this .npy is (H, W) grey")
+        return np.ascontiguousarray(img)
+    return cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY) if grey else np.ascontiguousarray(img)
 
 
 def read_image(path: str | Path, grey: bool = False) -> np.ndarray:

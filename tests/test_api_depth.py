@@ -90,6 +90,22 @@ def test_depth_from_a_sparse_depth_png(client, frame, lidar, real_drive) -> None
     assert np.median(np.abs(decode_depth_png(r.content) - by_scan) / by_scan) < 0.01
 
 
+def test_raw_pixels_and_a_sparse_depth_png_give_the_depth_of_the_png_files(client, frame, lidar, real_drive) -> None:
+    pixels = io.BytesIO()
+    np.save(pixels, real_drive.image(10), allow_pickle=False)
+    sparse = ("10.png", encode_depth_png(lidar), "image/png")
+    by_png = client.post("/v1/depth", files={"image": frame["image"], "sparse_depth": sparse},
+                         params={"format": "npy"})
+    by_npy = client.post("/v1/depth", files={"image": ("10.npy", pixels.getvalue(), "application/x-npy"),
+                                             "sparse_depth": sparse}, params={"format": "npy"})
+    assert by_png.status_code == by_npy.status_code == 200, by_npy.text
+    assert np.array_equal(np.load(io.BytesIO(by_npy.content)), np.load(io.BytesIO(by_png.content)))
+    bad = io.BytesIO()
+    np.save(bad, real_drive.image(10).astype(np.float32), allow_pickle=False)
+    r = client.post("/v1/depth", files={"image": ("10.npy", bad.getvalue()), "sparse_depth": sparse})
+    assert r.status_code == 422 and "uint8" in r.json()["detail"]
+
+
 def test_models_readiness_and_bad_depth_requests(client, frame) -> None:
     models = client.get("/v1/models").json()["models"]
     assert len(models) == 1 and models[0]["needs_lidar"] and models[0]["info"]["arch"]

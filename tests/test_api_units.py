@@ -256,3 +256,33 @@ def test_serve_refuses_a_wrong_setting_in_one_line(monkeypatch, capsys, tmp_path
     assert main(["serve", "--check"]) == 0
     out = capsys.readouterr().out
     assert '"api_keys": "1 configured"' in out and "secret-1" not in out
+
+
+def test_the_depth_model_loads_and_predicts_on_one_thread_of_its_own(tmp_path) -> None:
+    """torch's OpenMP pool belongs to the calling thread: the model is loaded and run by one thread,
+    whichever request threads ask (api.service.model)."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    import torch
+
+    from api.service.model import DepthModel
+    from learn.checkpoint import Checkpoint, ModelSpec, save_checkpoint
+
+    spec = ModelSpec("monodepth2", 18, 0.1, 100.0, 64, 192, 4)
+    torch.manual_seed(0)
+    save_checkpoint(tmp_path / "m.pt", Checkpoint(spec, {}, spec.build().state_dict()))
+    before = set(threading.enumerate())
+    model = DepthModel.load(tmp_path / "m.pt", precision="fp32")
+    model_threads = [t for t in set(threading.enumerate()) - before if t.name.startswith("depth-model")]
+    assert len(model_threads) == 1
+    image = np.random.default_rng(0).integers(0, 255, (120, 300, 3), dtype=np.uint8)
+    with ThreadPoolExecutor(3) as callers:
+        answers = list(callers.map(lambda _: model.predict(image, None), range(6)))
+    assert {t.name for t in set(threading.enumerate()) - before if t.name.startswith("depth-model")} == {
+        model_threads[0].name}
+    first = answers[0][0]
+    assert all(d.shape == (120, 300) and np.array_equal(d, first) for d, _, _ in answers)
+    model.close()
+    model_threads[0].join(5)
+    assert not model_threads[0].is_alive()

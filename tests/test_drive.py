@@ -101,3 +101,26 @@ def test_odometry_sequence_reads_like_the_raw_drive(synth_drive, synth_odometry)
         np.testing.assert_allclose(a[f], b[f], atol=1e-6)
     assert synth_odometry.oxts() is None
     assert reference_poses(synth_odometry).name == "ground truth"
+
+
+def test_an_image_as_a_npy_of_its_pixels_decodes_to_the_same_pixels(real_drive):
+    import io
+
+    from geoservice.fileio import decode_image, image_header_size
+
+    rgb = real_drive.image(10)
+    buf = io.BytesIO()
+    np.save(buf, rgb, allow_pickle=False)
+    data = buf.getvalue()
+    assert image_header_size(data, "x") == (1242, 375)
+    assert np.array_equal(decode_image(data, "x"), rgb)
+    png = real_drive.image_path(10).read_bytes()
+    # Grey from the pixels is OpenCV's RGB -> grey, a PNG's is its decoder's: the same to one level.
+    diff = decode_image(data, "x", grey=True).astype(int) - decode_image(png, "x", grey=True)
+    assert np.abs(diff).max() <= 1 and np.mean(diff != 0) < 0.5
+    with pytest.raises(DataError, match="truncated or damaged"):
+        decode_image(data[:5000], "x")
+    grey = io.BytesIO()
+    np.save(grey, rgb[..., 0], allow_pickle=False)
+    with pytest.raises(DataError, match="colour image is needed"):
+        decode_image(grey.getvalue(), "x")

@@ -25,7 +25,7 @@ def configure(p: argparse.ArgumentParser) -> None:
                      "calib.txt; the scan is reduced to the checkpoint's beams.")
     p.add_argument("--checkpoint", required=True,
                    help="a checkpoint (.pt) written by train, or a .onnx written by export (run by ONNX Runtime)")
-    p.add_argument("--image", required=True, help="PNG or JPEG")
+    p.add_argument("--image", required=True, help="PNG, JPEG, or .npy of (H, W, 3) uint8 RGB pixels")
     p.add_argument("--scan", help="KITTI velodyne .bin of the same frame")
     p.add_argument("--calib", help="calibration (see above); needed with --scan")
     p.add_argument("--out", required=True, help="output depth PNG")

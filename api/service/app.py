@@ -5,6 +5,7 @@ from __future__ import annotations
 from contextlib import asynccontextmanager
 
 from fastapi import Depends, FastAPI
+from starlette.formparsers import MultiPartParser
 
 from api.service.errors import install_error_handlers
 from api.service.metrics import MetricsMiddleware
@@ -47,6 +48,9 @@ def create_app(settings: Settings) -> FastAPI:
     app.add_middleware(BodyLimitMiddleware, limit=settings.max_upload_bytes)
     app.add_middleware(ApiKeyMiddleware, keys=settings.api_keys)
     app.add_middleware(MetricsMiddleware, metrics=state.metrics)
+    # Uploaded files stay in memory up to the body limit (which bounds them): Starlette's default
+    # spools a part over 1 MiB (a scan, an image as .npy) to a temporary file and reads it back.
+    MultiPartParser.spool_max_size = max(MultiPartParser.spool_max_size, settings.max_upload_bytes)
     return app
 
 

@@ -79,7 +79,8 @@ class Kind:
         return ctype in _GENERIC or ctype in self.types or ctype.startswith(self.prefixes)
 
 
-IMAGE = Kind("a PNG or JPEG image", frozenset({"image/png", "image/jpeg", "image/jpg", "image/pjpeg"}))
+IMAGE = Kind("a PNG, JPEG or .npy image", frozenset({"image/png", "image/jpeg", "image/jpg", "image/pjpeg",
+                                                     "application/x-npy"}))
 DEPTH_PNG = Kind("a KITTI depth PNG (16-bit)", frozenset({"image/png"}))
 SCAN = Kind("a KITTI velodyne .bin scan", frozenset({"application/x-binary"}), ("application/x-",))
 TEXT = Kind("a KITTI calibration text file", frozenset(), ("text/",))

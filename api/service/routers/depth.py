@@ -61,7 +61,8 @@ def _predict(state: ServiceState, image_bytes: bytes, geo: GeometryUploads, beam
                               "model": DepthStats, "content": {"image/png": {}, render.NPY_MEDIA_TYPE: {}}},
                         **UPLOAD_ERRORS, **NO_MODEL_ERROR})
 async def depth(request: Request, state: State,
-                image: Annotated[UploadFile, File(description="the rectified colour image, PNG or JPEG")],
+                image: Annotated[UploadFile, File(description="the rectified colour image: PNG, JPEG or .npy "
+                                                              "(H, W, 3) uint8 RGB (no decoding)")],
                 geo: Annotated[GeometryUploads, Depends(geometry_fields)],
                 beams: Beams = 4,
                 format: Annotated[Literal["png", "npy", "json"], Query(description="answer format")] = "png",

@@ -30,7 +30,7 @@ from geoservice.types import PoseMethod, RelativePose
 router = APIRouter(prefix="/v1", tags=["poses"])
 
 DEFAULT_BEAMS = PoseBuildParams().beams
-ImageFile = Annotated[UploadFile, File(description="rectified colour image, PNG or JPEG")]
+ImageFile = Annotated[UploadFile, File(description="rectified colour image: PNG, JPEG or .npy (H, W, 3) uint8 RGB")]
 
 
 def _pose(state: ServiceState, target: bytes, source: bytes, geo: GeometryUploads,
