@@ -174,7 +174,7 @@ def _bad_cases(f: dict) -> list[tuple[str, str, dict, int, str]]:
         ("random bytes as scan", "/v1/sparse-depth",
          {"files": scan_fields | {"scan": ("s.bin", np.random.default_rng(0).bytes(160_000))}}, 422, "scan"),
         ("random bytes as image", "/v1/pose", {"files": pair | {"image_target": ("a.png", os.urandom(5000))}}, 422,
-         "image_target: not a PNG or JPEG"),
+         "image_target: not a PNG, JPEG or .npy"),
         ("truncated PNG", "/v1/pose", {"files": pair | {"image_source": ("b.png", png[:3000])}}, 422,
          "image_source: not a decodable image"),
         ("decompression bomb", "/v1/pose", {"files": pair | {"image_source": ("b.png", bomb)}}, 422,

@@ -126,8 +126,17 @@ def test_image_sizes_come_from_headers_without_decoding() -> None:
     jpeg = b"\xff\xd8" + b"\xff\xe0" + struct.pack(">H", 16) + b"JFIF\x00" + b"\x00" * 9 + \
         b"\xff\xc0" + struct.pack(">HBHH", 17, 8, 370, 1226) + b"\x00" * 10
     assert image_header_size(jpeg, "image") == (1226, 370)
-    with pytest.raises(DataError, match="not a PNG or JPEG"):
+    with pytest.raises(DataError, match="not a PNG, JPEG or .npy"):
         image_header_size(b"GIF89a....", "image")
+    import io
+
+    npy = io.BytesIO()
+    np.save(npy, np.zeros((375, 1242, 3), np.uint8))
+    assert image_header_size(npy.getvalue()[:128], "image") == (1242, 375)   # the header alone
+    npy = io.BytesIO()
+    np.save(npy, np.zeros((4, 5, 3), np.float32))
+    with pytest.raises(DataError, match="uint8"):
+        image_header_size(npy.getvalue(), "image")
     with pytest.raises(DataError, match="truncated PNG"):
         image_header_size(b"\x89PNG\r\n\x1a\n\x00", "image")
 
