@@ -9,9 +9,9 @@ resident memory (from /metrics) before and after. For depth, "outside %" is the 
 outside the model (everything but compute) over the model's time, at p50.
 
 --upload raw sends what a client holding decoded frames would: the image as a .npy of its pixels,
-the LiDAR as the 4-beam sparse-depth PNG (projected here), and asks for the depth as .npy; the
-default (png) sends the KITTI files themselves (the image PNG, the scan, the calibration) and takes
-the depth PNG.
+the LiDAR as the 4-beam sparse-depth PNG (projected here), and asks for the depth
+as .npy; the default (png) sends the KITTI files themselves (the image PNG, the scan, the calibration)
+and takes the depth PNG.
 
 With --onnx the checkpoint is also exported (`lidartouch export`) and a second server runs the .onnx
 (ONNX Runtime); its rows follow the PyTorch ones, one server at a time. --model ARCH@HxW serves an

@@ -126,7 +126,7 @@ def test_image_sizes_come_from_headers_without_decoding() -> None:
     jpeg = b"\xff\xd8" + b"\xff\xe0" + struct.pack(">H", 16) + b"JFIF\x00" + b"\x00" * 9 + \
         b"\xff\xc0" + struct.pack(">HBHH", 17, 8, 370, 1226) + b"\x00" * 10
     assert image_header_size(jpeg, "image") == (1226, 370)
-    with pytest.raises(DataError, match="not a PNG, JPEG or .npy"):
+    with pytest.raises(DataError, match=r"not a PNG, JPEG or \.npy"):
         image_header_size(b"GIF89a....", "image")
     import io
 
