@@ -148,6 +148,8 @@ def test_the_service_serves_the_onnx_file(exported, trained_checkpoint, real_dri
     assert np.all(np.abs(got - want) <= np.maximum(TOLERANCE * want, 0.5 / 256 + 1e-6))
 
 
+# torch's exporter warns of its own deprecated pytree use while exporting the foreign model.
+@pytest.mark.filterwarnings("ignore:.*LeafSpec.*:FutureWarning")
 def test_files_that_are_not_lidartouch_exports_are_refused(tmp_path, exported) -> None:
     garbage = tmp_path / "garbage.onnx"
     garbage.write_bytes(b"not a model at all")
