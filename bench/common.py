@@ -45,16 +45,23 @@ def build_pose_cache(drive, path: Path, workers: int = 2) -> Path:
     return path
 
 
-def untrained_checkpoint(arch: str, height: int, width: int, path: Path) -> Path:
-    """A checkpoint of ``arch`` at ``height`` x ``width`` with seeded initial weights (speed needs no
-    training), written to ``path``."""
+def untrained(arch: str, height: int, width: int):
+    """A :class:`learn.checkpoint.Checkpoint` of ``arch`` at ``height`` x ``width`` with seeded initial
+    weights (speed and the agreement between inference paths need no training)."""
     import torch
 
-    from learn.checkpoint import Checkpoint, ModelSpec, save_checkpoint
+    from learn.checkpoint import Checkpoint, ModelSpec
     from learn.config import load_config
 
     cfg = load_config(None, [f"model.arch={arch}", f"data.height={height}", f"data.width={width}"])
     spec = ModelSpec.of(cfg)
     torch.manual_seed(0)
-    save_checkpoint(path, Checkpoint(spec, cfg.model_dump(), spec.build().state_dict()))
+    return Checkpoint(spec, cfg.model_dump(), spec.build().state_dict())
+
+
+def untrained_checkpoint(arch: str, height: int, width: int, path: Path) -> Path:
+    """:func:`untrained`, written to ``path``."""
+    from learn.checkpoint import save_checkpoint
+
+    save_checkpoint(path, untrained(arch, height, width))
     return path

@@ -24,12 +24,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from common import real_drive_path
+from common import real_drive_path, untrained
 
 from geoservice.drive import open_drive
 from geoservice.sparsify import SparsifyParams, frame_sparse_depth
-from learn.checkpoint import Checkpoint, ModelSpec
-from learn.config import load_config
 from learn.export import export_onnx
 from learn.inference import DepthPredictor, use_available_cpus
 from learn.networks.depth_net import ARCHS, DISPLAY_NAMES
@@ -51,10 +49,7 @@ def median_ms(fn, repeat: int) -> float:
 
 
 def predictor(arch: str, h: int, w: int, precision: str, compiled: bool, backend: str, tmp: Path) -> DepthPredictor:
-    cfg = load_config(None, [f"model.arch={arch}", f"data.height={h}", f"data.width={w}"])
-    spec = ModelSpec.of(cfg)
-    torch.manual_seed(0)
-    ckpt = Checkpoint(spec, {}, spec.build().state_dict())
+    ckpt = untrained(arch, h, w)
     if backend == "onnx":
         path = tmp / f"{arch}_{h}x{w}.onnx"
         export_onnx(ckpt, path)

@@ -184,8 +184,9 @@ def main() -> int:
                     help="depth requests with the KITTI files (png, default) or raw pixels + sparse depth (raw)")
     args = ap.parse_args()
     headers = {"X-API-Key": args.api_key} if args.api_key else {}
+    files = inputs()
     if args.url:
-        return report(load_server(args.url, args, headers), args.url)
+        return report(load_server(args.url, args, headers, files), args.url)
     with tempfile.TemporaryDirectory() as tmp:
         checkpoint = args.checkpoint
         if args.model:
@@ -202,19 +203,20 @@ def main() -> int:
         for backend, path in servers:
             proc, url = start_server(path, args.compute_threads)
             try:
-                rows += [[backend, *r] for r in load_server(url, args, headers)]
+                rows += [[backend, *r] for r in load_server(url, args, headers, files)]
             finally:
                 proc.terminate()
                 proc.wait(60)
         return report(rows, "started here", backend_column=True)
 
 
-def load_server(url: str, args: argparse.Namespace, headers: dict) -> list[list]:
-    """The table rows of every endpoint and client count against the server at ``url``."""
+def load_server(url: str, args: argparse.Namespace, headers: dict, files: dict) -> list[list]:
+    """The table rows of every endpoint and client count against the server at ``url`` (``files``: what
+    :func:`inputs` returns)."""
     client_counts = [int(n) for n in args.clients.split(",")]
     with httpx.Client(base_url=url, timeout=60, headers=headers) as c:
         has_model = bool(c.get("/v1/models").json()["models"])
-        eps = endpoints(inputs(), has_model, args.upload)
+        eps = endpoints(files, has_model, args.upload)
         if args.only:
             eps = [e for e in eps if e.name in args.only.split(",")]
         rows = []

@@ -25,7 +25,7 @@ from torch import Tensor, nn
 from geoservice import jsonio
 from geoservice.fileio import atomic_write_bytes
 from learn.checkpoint import Checkpoint, ModelSpec
-from learn.networks.base import disp_to_depth
+from learn.networks.base import DepthNet
 from learn.onnx_network import (
     FORMAT,
     FORMAT_KEY,
@@ -84,11 +84,6 @@ def example_inputs(spec: ModelSpec, batch: int = 2, seed: int = 0) -> tuple[Tens
     return image, sparse
 
 
-def _depth(spec: ModelSpec, disparity: np.ndarray | Tensor) -> np.ndarray:
-    disp = torch.as_tensor(np.asarray(disparity, dtype=np.float32))
-    return disp_to_depth(disp, spec.min_depth, spec.max_depth).numpy()
-
-
 def export_onnx(ckpt: Checkpoint, out: str | Path, opset: int = OPSET, tolerance: float = TOLERANCE) -> ExportReport:
     """Write the network of ``ckpt`` to ``out`` (atomically) as ONNX; see the module docstring.
 
@@ -128,7 +123,7 @@ def export_onnx(ckpt: Checkpoint, out: str | Path, opset: int = OPSET, tolerance
                                         STEP_KEY: str(step)})
     onnx.checker.check_model(proto, full_check=True)
     data = proto.SerializeToString()
-    p99, worst = _agreement(spec, model, args, data)
+    p99, worst = _agreement(network, model, args, data)
     if not p99 <= tolerance:
         raise ValueError(f"ONNX Runtime's depth differs from the checkpoint's by {p99:.2e} (relative, 99th "
                          f"percentile), more than {tolerance:g}: not written")
@@ -136,9 +131,10 @@ def export_onnx(ckpt: Checkpoint, out: str | Path, opset: int = OPSET, tolerance
     return ExportReport(Path(out), spec, step, opset, len(data), p99, worst)
 
 
-def _agreement(spec: ModelSpec, model: nn.Module, args: tuple[Tensor, ...], data: bytes) -> tuple[float, float]:
-    """The relative depth difference between the ONNX bytes and ``model`` on ``args`` (batch 2) and on
-    their first frame (batch 1): the larger 99th percentile of the two, and the largest."""
+def _agreement(network: DepthNet, model: nn.Module, args: tuple[Tensor, ...], data: bytes) -> tuple[float, float]:
+    """The relative depth difference (``network.depth`` of the disparities) between the ONNX bytes and
+    ``model`` on ``args`` (batch 2) and on their first frame (batch 1): the larger 99th percentile of the
+    two, and the largest."""
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "model.onnx"
         path.write_bytes(data)
@@ -146,7 +142,8 @@ def _agreement(spec: ModelSpec, model: nn.Module, args: tuple[Tensor, ...], data
         p99 = worst = 0.0
         for batch in (args, tuple(a[:1] for a in args)):
             with torch.no_grad():
-                want = _depth(spec, model(*batch))
-            rel = np.abs(_depth(spec, onnx_net(*batch)[0]) - want) / want
+                want = network.depth(model(*batch)).numpy()
+                got = network.depth(onnx_net(*batch)[0]).numpy()
+            rel = np.abs(got - want) / want
             p99, worst = max(p99, float(np.percentile(rel, 99))), max(worst, float(rel.max()))
         return p99, worst

@@ -72,10 +72,10 @@ class DepthPredictor:
         self.model = model.to(self.device).eval()
         if self.dtype is not None:
             self.model = self.model.to(memory_format=torch.channels_last)
-            cast_weights_for_autocast(self.model, self.dtype)
             for m in self.model.modules():
                 if isinstance(m, DepthDecoder):
                     m.fp32_under_autocast = False
+            cast_weights_for_autocast(self.model, self.dtype)
         self.network = torch.compile(self.model) if compile else self.model
 
     @property

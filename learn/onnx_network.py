@@ -58,15 +58,10 @@ class OnnxNetwork:
         self.session = session
         self.spec = spec
         self.step = step
-        self.path = path
         self.inputs = [i.name for i in session.get_inputs()]
         expected = [IMAGE_INPUT, SPARSE_INPUT] if spec.needs_lidar else [IMAGE_INPUT]
         if self.inputs != expected:
             raise DataError(path, f"an exported {spec.arch} must take {expected}, this one takes {self.inputs}")
-
-    @property
-    def providers(self) -> list[str]:
-        return list(self.session.get_providers())
 
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu", threads: int | None = None) -> OnnxNetwork:

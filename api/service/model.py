@@ -35,10 +35,11 @@ class DepthModel:
     """A loaded :class:`learn.inference.DepthPredictor` and the one thread that runs it (its queue
     serialises the requests)."""
 
-    def __init__(self, predictor, checkpoint: Path, thread: ThreadPoolExecutor | None = None) -> None:
+    def __init__(self, predictor, checkpoint: Path, thread: ThreadPoolExecutor) -> None:
+        """``thread``: the single-thread executor that loaded ``predictor`` (see :meth:`load`)."""
         self.predictor = predictor
         self.checkpoint = Path(checkpoint)
-        self._thread = thread or ThreadPoolExecutor(max_workers=1, thread_name_prefix="depth-model")
+        self._thread = thread
 
     @classmethod
     def load(cls, checkpoint: Path, device: str = "cpu", precision: str = "auto", compile: bool = False
