@@ -39,12 +39,26 @@ def uint16_to_depth(values: np.ndarray) -> np.ndarray:
 
 # Uncompressed PNG (no filter, zlib level 0): 1 ms against 8 ms for a 1242x375 map, 0.9 against 0.65 MB.
 FAST_PNG = [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE, cv2.IMWRITE_PNG_COMPRESSION, 0]
+# Sparse maps: no row filters, zlib level 1. On rows that are mostly zeros OpenCV's defaults (a row
+# filter, a higher level) make streams that inflate slowly: a 4-beam KITTI map of 1242x375 is 7.7 KB
+# and decodes in 5.2 ms with them, 8.2 KB and 1.4 ms without; a 64-beam map 79 KB in 5.6 ms, 60 KB in 2.7.
+SPARSE_PNG = [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE, cv2.IMWRITE_PNG_COMPRESSION, 1]
+# At most this fraction of valid pixels makes a map sparse.
+SPARSE_FRACTION = 0.25
 
 
 def encode_depth_png(depth: np.ndarray, fast: bool = False) -> bytes:
     """KITTI depth PNG bytes of (H, W) metres; ``fast``: uncompressed (answers on a fast link, where
-    8 ms of compression costs more than the bytes it saves)."""
-    ok, buf = cv2.imencode(".png", depth_to_uint16(depth), FAST_PNG if fast else [])
+    8 ms of compression costs more than the bytes it saves). A sparse map (at most a quarter of its
+    pixels valid: a projected scan) is deflated without row filters, so that it decodes fast."""
+    values = depth_to_uint16(depth)
+    if fast:
+        params = FAST_PNG
+    elif np.count_nonzero(values) <= SPARSE_FRACTION * values.size:
+        params = SPARSE_PNG
+    else:
+        params = []
+    ok, buf = cv2.imencode(".png", values, params)
     if not ok:
         raise ValueError("PNG encoding failed")
     return buf.tobytes()

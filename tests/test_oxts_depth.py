@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import struct
+import zlib
+
 import numpy as np
 import pytest
 
@@ -105,6 +108,34 @@ def test_the_fast_depth_png_holds_the_same_values():
     fast, small = encode_depth_png(d, fast=True), encode_depth_png(d)
     assert np.array_equal(decode_depth_png(fast), decode_depth_png(small))
     assert len(fast) > len(small)   # stored, not deflated
+
+
+def _png_row_filters(data: bytes) -> tuple[int, np.ndarray]:
+    """(height, the filter type byte of every row) of a 16-bit grey PNG, read from its IDAT chunks."""
+    pos, idat, height = 8, b"", 0
+    while pos < len(data):
+        n, kind = struct.unpack(">I4s", data[pos:pos + 8])
+        if kind == b"IHDR":
+            height = struct.unpack(">I", data[pos + 12:pos + 16])[0]
+        elif kind == b"IDAT":
+            idat += data[pos + 8:pos + 8 + n]
+        pos += 12 + n
+    rows = np.frombuffer(zlib.decompress(idat), np.uint8).reshape(height, -1)
+    return height, rows[:, 0]
+
+
+def test_sparse_depth_pngs_are_written_without_row_filters():
+    rng = np.random.default_rng(3)
+    sparse = np.zeros((375, 1242), np.float32)
+    rows, cols = rng.integers(150, 375, 4000), rng.integers(0, 1242, 4000)
+    sparse[rows, cols] = rng.uniform(2.0, 80.0, 4000)
+    dense = rng.uniform(2.0, 80.0, (375, 1242)).astype(np.float32)
+    data = encode_depth_png(sparse)
+    height, filters = _png_row_filters(data)
+    assert height == 375 and not filters.any()  # filter type 0 (none) on every row
+    assert np.array_equal(decode_depth_png(data), decode_depth_png(encode_depth_png(sparse, fast=True)))
+    assert len(data) < 0.1 * len(encode_depth_png(sparse, fast=True))  # still deflated
+    assert _png_row_filters(encode_depth_png(dense))[1].any()  # a dense map keeps OpenCV's filters
 
 
 def test_depth_png_refuses_other_images():
