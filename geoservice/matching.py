@@ -75,7 +75,10 @@ def match_descriptors(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float = 0.8
         return np.zeros((0, 2), np.int64)
     a = np.asarray(desc_a, dtype=np.float32)
     b = np.asarray(desc_b, dtype=np.float32)
-    d2 = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * (a @ b.T)
+    # In place: fresh (len(a), len(b)) temporaries cost more than the product (page faults).
+    d2 = a @ (-2.0 * b).T
+    d2 += np.einsum("ij,ij->i", a, a)[:, None]
+    d2 += np.einsum("ij,ij->i", b, b)[None, :]
     np.maximum(d2, 0.0, out=d2)
     rows = np.arange(len(a))
     best = np.argmin(d2, axis=1)

@@ -82,15 +82,16 @@ class PoseBuildParams:
     def from_dict(cls, d: dict) -> PoseBuildParams:
         return cls(beams=d["beams"], rings=None if d["rings"] is None else tuple(d["rings"]),
                    offsets=tuple(d["offsets"]), graph_offsets=tuple(d["graph_offsets"]),
-                   features=FeatureParams(**d["features"]), match=MatchParams(**d["match"]),
+                   # A cache of before the band existed computed SIFT on the whole image.
+                   features=FeatureParams(**{"band_deg": None, **d["features"]}), match=MatchParams(**d["match"]),
                    pnp=PnPParams(**d["pnp"]), rejection=RejectionParams(**d["rejection"]), smooth=d["smooth"],
                    smoothing=SmoothingParams(**d["smoothing"]), oxts_priors=d["oxts_priors"])
 
 
 # --- one pair ----------------------------------------------------------------------------------------
 
-def frame_features(image: np.ndarray, params: PoseBuildParams) -> Features:
-    return detect_sift(image, params.features)
+def frame_features(image: np.ndarray, K: np.ndarray, params: PoseBuildParams) -> Features:
+    return detect_sift(image, K, params.features)
 
 
 def frame_target_points(features: Features, sparse_depth: np.ndarray, K: np.ndarray,
@@ -108,8 +109,9 @@ def pair_pose(target: TargetPoints, source: Features, K: np.ndarray, params: Pos
 def estimate_pose(image_t: np.ndarray, image_s: np.ndarray, sparse_depth_t: np.ndarray, K: np.ndarray,
                   params: PoseBuildParams) -> RelativePose:
     """Pose of one pair from its two images and the target's sparse depth (as the build computes it)."""
-    ft = frame_features(image_t, params)
-    return pair_pose(frame_target_points(ft, sparse_depth_t, K, params), frame_features(image_s, params), K, params)
+    ft = frame_features(image_t, K, params)
+    return pair_pose(frame_target_points(ft, sparse_depth_t, K, params), frame_features(image_s, K, params), K,
+                     params)
 
 
 # --- planning --------------------------------------------------------------------------------------
@@ -138,25 +140,29 @@ def plan_drive(drive: Drive, params: PoseBuildParams, targets: Sequence[int] | N
 
 # --- chunks (run in workers) ---------------------------------------------------------------------
 
-def _frame_features(drive: Drive, frames: list[int], params: PoseBuildParams, threads: int
-                    ) -> list[tuple[int, Features | str]]:
-    """SIFT of every frame (or the reason it failed), on ``threads`` threads of one OpenCV thread each:
-    frames side by side use two cores better than OpenCV's own threads inside one SIFT (measured on
-    the real drive: 81 ms/frame against 121 ms/frame)."""
+@dataclass
+class _Frame:
+    """What a chunk needs of one frame: its features (every frame) and its target points (targets), or
+    why they failed. A source needs only its image; a target also needs its scan, so the two kinds of
+    error are kept apart."""
 
-    def one(f: int) -> tuple[int, Features | str]:
-        try:
-            return f, frame_features(drive.image(f, grey=True), params)
-        except DataError as exc:
-            return f, str(exc)
+    features: Features | None = None
+    image_error: str = ""
+    target: TargetPoints | None = None
+    target_error: str = ""
 
-    if threads <= 1 or len(frames) <= 1:
-        return [one(f) for f in frames]
+
+def _on_threads(fn: Callable, items: list, threads: int) -> list:
+    """``[fn(x) for x in items]`` on ``threads`` threads of one OpenCV thread each: frames side by side
+    use two cores better than OpenCV's own threads inside one SIFT (measured on the real drive: 81
+    ms/frame against 121 ms/frame). OpenCV and the BLAS under the matching release the GIL."""
+    if threads <= 1 or len(items) <= 1:
+        return [fn(x) for x in items]
     before = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
         with ThreadPoolExecutor(threads) as pool:
-            return list(pool.map(one, frames))
+            return list(pool.map(fn, items))
     finally:
         cv2.setNumThreads(before)
 
@@ -164,36 +170,38 @@ def _frame_features(drive: Drive, frames: list[int], params: PoseBuildParams, th
 def compute_chunk(drive_path: str, pairs: list[tuple[int, int]], params: PoseBuildParams,
                   threads: int = 1) -> list[RelativePose]:
     """PnP poses of ``pairs`` (their targets are one chunk); an unreadable input fails its pairs only.
-    ``threads``: threads for the features (1 inside worker processes, which already fill the cores)."""
+    ``threads``: threads for the frames and the pairs (1 inside worker processes, which already fill
+    the cores)."""
     drive = open_drive(drive_path)
-    calib = drive.calibration
-    feats: dict[int, Features] = {}
-    # A source needs only its image; a target also needs its scan, so the two kinds of error are kept apart.
-    image_errors: dict[int, str] = {}
-    target_errors: dict[int, str] = {}
-    for f, result in _frame_features(drive, sorted({x for p in pairs for x in p}), params, threads):
-        if isinstance(result, Features):
-            feats[f] = result
-        else:
-            image_errors[f] = result
-    tpoints: dict[int, TargetPoints] = {}
+    K = drive.calibration.K
+    targets = {t for t, _ in pairs}
     sp = SparsifyParams(beams=params.beams, rings=params.rings)
-    for t in sorted({t for t, _ in pairs}):
-        if t in image_errors:
-            continue
+
+    def prepare(f: int) -> tuple[int, _Frame]:
+        frame = _Frame()
         try:
-            sd, _ = frame_sparse_depth(drive, t, sp)
-            tpoints[t] = frame_target_points(feats[t], sd.depth, calib.K, params)
+            frame.features = frame_features(drive.image(f, grey=True), K, params)
         except DataError as exc:
-            target_errors[t] = str(exc)
-    out = []
-    for t, s in pairs:
-        bad = image_errors.get(t) or target_errors.get(t) or image_errors.get(s)
+            frame.image_error = str(exc)
+            return f, frame
+        if f in targets:
+            try:
+                sd, _ = frame_sparse_depth(drive, f, sp)
+                frame.target = frame_target_points(frame.features, sd.depth, K, params)
+            except DataError as exc:
+                frame.target_error = str(exc)
+        return f, frame
+
+    frames = dict(_on_threads(prepare, sorted({x for p in pairs for x in p}), threads))
+
+    def pose(pair: tuple[int, int]) -> RelativePose:
+        t, s = pair
+        bad = frames[t].image_error or frames[t].target_error or frames[s].image_error
         if bad:
-            out.append(RelativePose(t, s, None, PoseStatus.INPUT_ERROR, reason=bad))
-        else:
-            out.append(pair_pose(tpoints[t], feats[s], calib.K, params, t, s))
-    return out
+            return RelativePose(t, s, None, PoseStatus.INPUT_ERROR, reason=bad)
+        return pair_pose(frames[t].target, frames[s].features, K, params, t, s)
+
+    return _on_threads(pose, list(pairs), threads)
 
 
 def _chunk_task(args) -> list[RelativePose]:

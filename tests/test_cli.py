@@ -184,3 +184,17 @@ def test_demo_runs_end_to_end(tmp_path):
     assert "POST /v1/pose (target 3, source 4) -> 200: status ok" in r.stdout
     assert (out / "cdr.png").exists() and (out / "run" / "checkpoints" / "last.pt").exists()
     assert read_depth_png(next(out.glob("depth_*[0-9].png"))).shape == (375, 1242)
+
+
+def test_poses_build_band_option(capsys):
+    from api.cli.poses import build_params
+
+    def band(*extra: str):
+        return build_params(parse_args(["poses", "build", "--drive", "D", "--cache", "c", *extra])).features.band_deg
+
+    assert band() == 7.0 and band("--band-deg", "none") is None and band("--band-deg", "4.5") == 4.5
+    for bad in ("abc", "95"):
+        with pytest.raises(SystemExit) as exc:
+            parse_args(["poses", "build", "--drive", "D", "--cache", "c", "--band-deg", bad])
+        assert exc.value.code == 2
+        assert "--band-deg" in capsys.readouterr().err

@@ -29,7 +29,7 @@ from learn.data import (
     resize_image,
     samples_from_split,
 )
-from learn.data.augment import MIRROR, Jitter, hsv_to_rgb, rgb_to_hsv
+from learn.data.augment import MIRROR, Jitter, hsv_to_rgb, rgb_to_hsv, shift_hue
 from learn.inference import DepthPredictor
 
 SIZE = (160, 48)  # training (width, height): half of the synthetic drive
@@ -193,6 +193,17 @@ def test_jitter_operations():
     grey = torch.full((3, 4, 4), 0.5)
     out = apply_jitter(grey, Jitter(1.2, 0.8, 1.2, 0.05, (3, 2, 1, 0)))
     torch.testing.assert_close(out, torch.full((3, 4, 4), 0.6))  # grey is unchanged by hue and saturation
+
+
+@pytest.mark.parametrize("turns", [0.03, -0.05, 0.5, -0.9])
+def test_hue_shift_through_opencv_equals_the_closed_form(turns):
+    x = torch.rand(2, 3, 3, 17, 23, generator=torch.Generator().manual_seed(1))
+    x[0, 0, :, :4, :4] = 0.4  # grey pixels keep their colour
+    fast = shift_hue(x, turns)  # float32 on the CPU: OpenCV's HSV
+    exact = shift_hue(x.double(), turns)  # the torch closed form
+    torch.testing.assert_close(fast.double(), exact, atol=1e-5, rtol=0)
+    assert fast.shape == x.shape and not torch.allclose(fast, x, atol=1e-2)
+    torch.testing.assert_close(fast[0, 0, :, :4, :4], x[0, 0, :, :4, :4])
 
 
 def test_reproducible_with_a_seed(drive):

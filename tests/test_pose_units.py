@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 
 from geoservice.errors import DataError
+from geoservice.features import FeatureParams, band_top_row, detect_sift
 from geoservice.matching import lidar_depth_at, match_descriptors
 from geoservice.pnp import PnPParams, solve_pnp
+from geoservice.posebuild import PoseBuildParams
 from geoservice.projection import project
 from geoservice.rejection import RejectionParams, reject_by_translation_median
 from geoservice.se3 import invert, make_T, relative, rotation_error_deg, rpy_to_R, transform_points
@@ -90,6 +92,40 @@ def test_ratio_and_mutual_matching() -> None:
     b2 = np.vstack([b, b[:1]])
     m2 = match_descriptors(a, b2, ratio=0.8, mutual=True)
     assert perm[0] not in set(m2[:, 0].tolist()) and len(m2) == 49
+
+
+def test_band_top_row_is_the_row_of_the_angle_above_the_axis() -> None:
+    assert band_top_row(K, 375, 7.0) == int(np.floor(172.9 - 721.5 * np.tan(np.radians(7.0)))) == 84
+    assert band_top_row(K, 375, None) == 0
+    assert band_top_row(K, 375, 60.0) == 0  # above the image: clipped
+    assert band_top_row(K, 375, -60.0) == 374
+
+
+def test_sift_looks_only_in_the_band_and_reports_full_image_pixels() -> None:
+    rng = np.random.default_rng(5)
+    h, w = 375, 400
+    blobs = np.zeros((h, w), np.float32)
+    for v, u in zip(rng.integers(10, h - 10, 120), rng.integers(10, w - 10, 120), strict=True):
+        blobs[v - 3:v + 4, u - 3:u + 4] = rng.uniform(0.3, 1.0)
+    image = (255 * blobs).astype(np.uint8)
+    top = band_top_row(K, h, 7.0)
+    band = detect_sift(image, K, FeatureParams(n_features=0))
+    whole = detect_sift(image, K, FeatureParams(n_features=0, band_deg=None))
+    assert len(band) and band.uv[:, 1].min() >= top and whole.uv[:, 1].min() < top - 20
+    # Away from the band's edge a keypoint is where the whole-image SIFT finds it, to the sub-pixel.
+    inner = whole.uv[whole.uv[:, 1] > top + 40]
+    d = np.linalg.norm(inner[:, None, :] - band.uv[None, :, :], axis=2).min(axis=1)
+    assert len(inner) > 20 and np.median(d) < 1e-3
+    # n_features is for the whole image: the band keeps its share by rows.
+    capped = detect_sift(image, K, FeatureParams(n_features=400))
+    assert len(capped) <= round(400 * (h - top) / h) + 5 < len(band)
+
+
+def test_a_cache_of_before_the_band_reads_as_whole_image_sift() -> None:
+    d = PoseBuildParams().to_dict()
+    assert PoseBuildParams.from_dict(d) == PoseBuildParams()
+    del d["features"]["band_deg"]
+    assert PoseBuildParams.from_dict(d).features.band_deg is None
 
 
 def _pose(t: int, s: int, T: np.ndarray | None, status: str = PoseStatus.OK) -> RelativePose:

@@ -51,6 +51,9 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="add OXTS GPS position and roll/pitch priors to the graph")
     b.add_argument("--features", type=int, default=PoseBuildParams().features.n_features,
                    help="SIFT keypoints kept per frame, strongest first (0 = all; default %(default)s)")
+    b.add_argument("--band-deg", type=band_deg, default=PoseBuildParams().features.band_deg,
+                   help="SIFT only below the image row at this angle above the optical axis, where LiDAR returns "
+                        "can be ('none' = the whole image; default %(default)s)")
     b.add_argument("--ratio", type=float, default=0.8, help="Lowe's ratio (default 0.8)")
     b.add_argument("--no-mutual", action="store_true", help="skip the mutual nearest-neighbour check")
     b.add_argument("--window", type=int, default=PoseBuildParams().match.window,
@@ -94,13 +97,27 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 # --- build -----------------------------------------------------------------------------------------
 
-def _params(args) -> PoseBuildParams:
+def band_deg(text: str) -> float | None:
+    """``--band-deg``: degrees in (-90, 90), or 'none'."""
+    if text.strip().lower() == "none":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected degrees or 'none', not {text!r}") from None
+    if not -90.0 < value < 90.0:
+        raise argparse.ArgumentTypeError(f"expected degrees in (-90, 90), not {text}")
+    return value
+
+
+def build_params(args: argparse.Namespace) -> PoseBuildParams:
+    """The build settings of a parsed `poses build` command line."""
     if not args.offsets or 0 in args.offsets or 0 in args.graph_offsets:
         raise CommandError("--offsets must be non-zero integers, e.g. -1,1")
     if args.beams <= 0:
         raise CommandError("--beams must be positive")
     base = PoseBuildParams.from_options(args.beams, args.offsets, args.graph_offsets, args.smooth, args.oxts_priors)
-    return replace(base, features=replace(base.features, n_features=args.features),
+    return replace(base, features=replace(base.features, n_features=args.features, band_deg=args.band_deg),
                    match=replace(base.match, ratio=args.ratio, mutual=not args.no_mutual, window=args.window),
                    pnp=replace(base.pnp, iterations=args.ransac_iterations,
                                reprojection_error=args.ransac_threshold, solver=args.solver))
@@ -131,7 +148,7 @@ def _plans(args, params: PoseBuildParams):
 
 
 def run_build(args: argparse.Namespace) -> int:
-    params = _params(args)
+    params = build_params(args)
     plans = _plans(args, params)
     cache = PoseCache(args.cache, params.to_dict(), overwrite=args.rebuild)
     total = sum(len(p.requested) for p in plans)
