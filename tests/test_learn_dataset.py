@@ -29,7 +29,7 @@ from learn.data import (
     resize_image,
     samples_from_split,
 )
-from learn.data.augment import MIRROR, Jitter, hsv_to_rgb, rgb_to_hsv, shift_hue
+from learn.data.augment import MIRROR, Jitter, hsv_to_rgb, rgb_to_hsv, shift_hue, shift_hue_torch
 from learn.inference import DepthPredictor
 
 SIZE = (160, 48)  # training (width, height): half of the synthetic drive
@@ -201,9 +201,24 @@ def test_hue_shift_through_opencv_equals_the_closed_form(turns):
     x[0, 0, :, :4, :4] = 0.4  # grey pixels keep their colour
     fast = shift_hue(x, turns)  # float32 on the CPU: OpenCV's HSV
     exact = shift_hue(x.double(), turns)  # the torch closed form
+    torch.testing.assert_close(shift_hue_torch(x, turns).double(), exact, atol=1e-5, rtol=0)
     torch.testing.assert_close(fast.double(), exact, atol=1e-5, rtol=0)
     assert fast.shape == x.shape and not torch.allclose(fast, x, atol=1e-2)
     torch.testing.assert_close(fast[0, 0, :, :4, :4], x[0, 0, :, :4, :4])
+
+
+def test_jitter_closed_forms():
+    x = torch.rand(2, 3, 3, 9, 11, generator=torch.Generator().manual_seed(2), dtype=torch.float64) * 0.5 + 0.25
+    luma = torch.tensor([0.299, 0.587, 0.114], dtype=torch.float64).view(3, 1, 1)
+    mean_grey = (x * luma).sum(-3, keepdim=True).mean(dim=(-3, -2, -1), keepdim=True)
+    c = apply_jitter(x, Jitter(1.0, 1.3, 1.0, 0.0, (1,)))  # contrast alone, pivoting on each image's mean grey
+    torch.testing.assert_close(c, ((x - mean_grey) * 1.3 + mean_grey).clamp(0, 1))
+    s = apply_jitter(x, Jitter(1.0, 1.0, 0.7, 0.0, (2,)))  # saturation alone, towards each pixel's grey
+    g = (x * luma).sum(-3, keepdim=True)
+    torch.testing.assert_close(s, ((x - g) * 0.7 + g).clamp(0, 1))
+    # float32 on the CPU (OpenCV's hue) and float64 (torch's) give the same jitter.
+    j = Jitter(1.15, 0.85, 1.2, -0.04, (3, 1, 0, 2))
+    torch.testing.assert_close(apply_jitter(x.float(), j).double(), apply_jitter(x, j), atol=1e-5, rtol=0)
 
 
 def test_reproducible_with_a_seed(drive):

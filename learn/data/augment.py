@@ -83,16 +83,21 @@ def hsv_to_rgb(hsv: torch.Tensor) -> torch.Tensor:
     return v - v * s * torch.minimum(k, 4.0 - k).clamp(0.0, 1.0)
 
 
+def shift_hue_torch(images: torch.Tensor, turns: float) -> torch.Tensor:
+    """:func:`shift_hue` in torch alone (any dtype and device): the HSV round trip."""
+    hsv = rgb_to_hsv(images)
+    return hsv_to_rgb(torch.cat([(hsv[..., :1, :, :] + turns) % 1.0, hsv[..., 1:, :, :]], dim=-3))
+
+
 def shift_hue(images: torch.Tensor, turns: float) -> torch.Tensor:
     """(..., 3, H, W) float RGB in [0, 1] with every pixel's hue turned by ``turns`` of the colour wheel.
 
     float32 on the CPU goes through OpenCV's HSV conversions (the same formulas, to ~1e-6; 2.5x faster
     than the torch round trip on three 384x1280 images, which took most of a training sample's time);
-    other dtypes and devices through :func:`rgb_to_hsv` / :func:`hsv_to_rgb`.
+    other dtypes and devices through :func:`shift_hue_torch`.
     """
     if images.device.type != "cpu" or images.dtype != torch.float32:
-        hsv = rgb_to_hsv(images)
-        return hsv_to_rgb(torch.cat([(hsv[..., :1, :, :] + turns) % 1.0, hsv[..., 1:, :, :]], dim=-3))
+        return shift_hue_torch(images, turns)
     n, h, w = images.shape[:-3].numel(), images.shape[-2], images.shape[-1]
     # All images as one (n H, W, 3) array: one conversion each way. OpenCV's HSV->RGB wraps hues of
     # 360 degrees and more, not negative ones: the shift is taken in [0, 360).
@@ -111,11 +116,14 @@ def apply_jitter(images: torch.Tensor, jitter: Jitter) -> torch.Tensor:
         if op == 0:
             out.mul_(jitter.brightness)
         elif op == 1:
-            mean = grey(out).mean(dim=(-3, -2, -1), keepdim=True)
-            out.sub_(mean).mul_(jitter.contrast).add_(mean)
+            # (x - m) c + m with m the mean grey = the luma weights over the channel means.
+            means = out.mean(dim=(-2, -1), keepdim=True)
+            m = (means[..., 0:1, :, :] * _GREY[0] + means[..., 1:2, :, :] * _GREY[1]
+                 + means[..., 2:3, :, :] * _GREY[2])
+            out.mul_(jitter.contrast).add_(m * (1.0 - jitter.contrast))
         elif op == 2:
             g = grey(out)
-            out.sub_(g).mul_(jitter.saturation).add_(g)
+            out.mul_(jitter.saturation).add_(g, alpha=1.0 - jitter.saturation)
         else:
             out = shift_hue(out, jitter.hue)
         out.clamp_(0.0, 1.0)
