@@ -23,8 +23,9 @@ REPO = Path(__file__).resolve().parents[1]
 # accuracy. Where the CPU computes bf16 natively (AMX, AVX-512 bf16) the run is bf16 at 96x320, batch 4;
 # elsewhere it is fp32, whose steps of the full-resolution networks cost ~10x more (S2D at 96x320 batch 4:
 # 10 s of forward + backward on a 2-core AVX2 CPU), so the run is at 64x192, batch 2. Steps per network
-# from measured runs of each kind (fp32 at 64x192: NLSPN 0.086 after 160 steps, above 0.15 after 80; S2D and
-# SAN pass with the bf16 steps). ACMNet is not here: it does not get within 15 % in a short run (median
+# from measured runs of each kind (fp32 at 64x192: NLSPN 0.086 after 160 steps, above 0.15 after 80; SAN passes
+# with the bf16 steps; S2D's 100-step fp32 run is chaotic: 0.071 or 0.300 for jitters that differ by 1e-6, 0.111
+# after 160 steps). ACMNet is not here: it does not get within 15 % in a short run (median
 # relative error 0.624 after 150 such steps, 0.17-0.19 after 100 in another run; see the closing note of
 # issue 10).
 @dataclass(frozen=True)
@@ -37,7 +38,7 @@ class ShortRun:
 
 
 BF16_RUN = ShortRun((96, 320), 4, {"s2d": 100, "nlspn": 80, "san": 80})
-FP32_RUN = ShortRun((64, 192), 2, {"s2d": 100, "nlspn": 160, "san": 80})
+FP32_RUN = ShortRun((64, 192), 2, {"s2d": 160, "nlspn": 160, "san": 80})
 FRAME = 10
 
 
