@@ -116,10 +116,8 @@ def apply_jitter(images: torch.Tensor, jitter: Jitter) -> torch.Tensor:
         if op == 0:
             out.mul_(jitter.brightness)
         elif op == 1:
-            # (x - m) c + m with m the mean grey = the luma weights over the channel means.
-            means = out.mean(dim=(-2, -1), keepdim=True)
-            m = (means[..., 0:1, :, :] * _GREY[0] + means[..., 1:2, :, :] * _GREY[1]
-                 + means[..., 2:3, :, :] * _GREY[2])
+            # (x - m) c + m; the mean grey is the grey of the channel means (no full-size grey image).
+            m = grey(out.mean(dim=(-2, -1), keepdim=True))
             out.mul_(jitter.contrast).add_(m * (1.0 - jitter.contrast))
         elif op == 2:
             g = grey(out)
