@@ -4,7 +4,6 @@ its scan, the depth checked against the frame's 4-beam LiDAR, and ``/v1/models``
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
@@ -18,45 +17,40 @@ from geoservice.sparsify import SparsifyParams, frame_sparse_depth
 
 REPO = Path(__file__).resolve().parents[1]
 # A short run that gets every network near its LiDAR on this drive: the paper's objective (PnP poses,
-# photometric + masked L4) without the LiDAR dilation (which pays off over longer runs), lr 1e-3,
-# ResNet-18 bodies, channels-last, the trainer's precision "auto". This is a test of the stack, not of
-# accuracy. Where the CPU computes bf16 natively (AMX, AVX-512 bf16) the run is bf16 at 96x320, batch 4;
-# elsewhere it is fp32, whose steps of the full-resolution networks cost ~10x more (S2D at 96x320 batch 4:
-# 10 s of forward + backward on a 2-core AVX2 CPU), so the run is at 64x192, batch 2. Steps per network
-# from measured runs of each kind (fp32 at 64x192: NLSPN 0.086 after 160 steps, above 0.15 after 80; SAN passes
-# with the bf16 steps; S2D's 100-step fp32 run is chaotic: 0.071 or 0.300 for jitters that differ by 1e-6, 0.111
-# after 160 steps). ACMNet is not here: it does not get within 15 % in a short run (median
-# relative error 0.624 after 150 such steps, 0.17-0.19 after 100 in another run; see the closing note of
-# issue 10).
-@dataclass(frozen=True)
-class ShortRun:
-    """The short training of one kind of CPU: (height, width), batch size, steps per network."""
-
-    size: tuple[int, int]
-    batch: int
-    steps: dict[str, int]
-
-
-BF16_RUN = ShortRun((96, 320), 4, {"s2d": 100, "nlspn": 80, "san": 80})
-FP32_RUN = ShortRun((64, 192), 2, {"s2d": 160, "nlspn": 160, "san": 80})
+# photometric + masked L4) without the LiDAR dilation (which pays off over longer runs),
+# ResNet-18 bodies, 64x192 (the smallest size the networks take), batch 2. This is a test of the stack,
+# not of accuracy. The run is the same on every CPU, fp32: a run that depended on the CPU (bf16 at 96x320
+# with 80 NLSPN steps where the CPU computes bf16, fp32 at 64x192 with 160 elsewhere) gave NLSPN 0.180 on a
+# CI machine whose precision is not known. Steps per network from measured runs of this one, each with two
+# seeds (a wider perturbation than another CPU's rounding)
+# (median relative error at frame 10; frame 30 in brackets; seeds 0 and 1): NLSPN, lr 1e-3: 0.086 (0.094)
+# both, above 0.15 after 80 steps, 0.150 after 60 steps on two frames only; S2D, lr 1e-3: 0.111, 0.116
+# (0.161), where 100 steps are chaotic (0.071 or 0.300 for jitters that differ by 1e-6); SAN, lr 5e-4:
+# 0.040 (0.052), 0.032 (0.050), where lr 1e-3 gave 0.049 (0.058) and 0.149 (0.112) after 160 steps, 0.142
+# (0.088) and 0.061 (0.063) after 80.
+# ACMNet is not here: it does not get within 15 % in a short run (median relative error 0.624 after 150
+# such steps, 0.17-0.19 after 100 in another run; see the closing note of issue 10).
+SIZE = (64, 192)
+BATCH = 2
+# (steps, learning rate) per network
+RUNS = {"s2d": (160, 1e-3), "nlspn": (160, 1e-3), "san": (160, 5e-4)}
 FRAME = 10
 
 
 def train_short(arch: str, drive, poses: Path, out: Path) -> Path:
     from learn.config import load_config
-    from learn.precision import cpu_has_bf16
     from learn.trainer import Training, build_dataset, with_resolution
 
-    run = BF16_RUN if cpu_has_bf16() else FP32_RUN
+    steps, lr = RUNS[arch]
     cfg = with_resolution(load_config(REPO / "configs" / f"lidartouch_{arch}.yaml",
-                                      [f"optim.max_steps={run.steps[arch]}", "optim.lr=1e-3",
-                                       f"data.batch_size={run.batch}", "model.num_layers=18",
-                                       "loss.lidar_dilation=0", "run.checkpoint_every=1000", "run.precision=auto",
-                                       "run.channels_last=true", "data.cache_images=true"]), *run.size)
+                                      [f"optim.max_steps={steps}", f"optim.lr={lr}",
+                                       f"data.batch_size={BATCH}", "model.num_layers=18",
+                                       "loss.lidar_dilation=0", "run.checkpoint_every=1000", "run.precision=fp32",
+                                       "run.channels_last=true", "data.cache_images=true"]), *SIZE)
     return Training.create(cfg, build_dataset(cfg, [drive], poses), out).run().last
 
 
-@pytest.mark.parametrize("arch", sorted(BF16_RUN.steps))
+@pytest.mark.parametrize("arch", sorted(RUNS))
 def test_each_network_answers_depth_near_its_lidar(arch: str, real_drive, real_pose_cache: Path,
                                                    tmp_path: Path) -> None:
     checkpoint = train_short(arch, real_drive, real_pose_cache, tmp_path / "run")
