@@ -21,19 +21,20 @@ REPO = Path(__file__).resolve().parents[1]
 # ResNet-18 bodies, 64x192 (the smallest size the networks take), batch 2. This is a test of the stack,
 # not of accuracy. The run is the same on every CPU, fp32: a run that depended on the CPU (bf16 at 96x320
 # with 80 NLSPN steps where the CPU computes bf16, fp32 at 64x192 with 160 elsewhere) gave NLSPN 0.180 on a
-# CI machine whose precision is not known. Steps per network from measured runs of this one, each with two
-# seeds (a wider perturbation than another CPU's rounding)
-# (median relative error at frame 10; frame 30 in brackets; seeds 0 and 1): NLSPN, lr 1e-3: 0.086 (0.094)
-# both, above 0.15 after 80 steps, 0.150 after 60 steps on two frames only; S2D, lr 1e-3: 0.111, 0.116
-# (0.161), where 100 steps are chaotic (0.071 or 0.300 for jitters that differ by 1e-6); SAN, lr 5e-4:
-# 0.040 (0.052), 0.032 (0.050), where lr 1e-3 gave 0.049 (0.058) and 0.149 (0.112) after 160 steps, 0.142
-# (0.088) and 0.061 (0.063) after 80.
+# CI machine. Steps and learning rate per network from measured runs of this one with two seeds each (a seed
+# changes the initial weights, the batch order and the augmentation: a wider perturbation than another CPU's
+# rounding, or a change of the jitter's arithmetic). Median relative error at frame 10 (frame 30), seeds 0 / 1:
+# NLSPN, lr 5e-4: 0.048 (0.048) / 0.086 (0.055); at lr 1e-3 it was chaotic: 0.086 for seed 1, but seed 0
+# failed in the suite here and on CI (0.180) after a change of the contrast jitter's rounding.
+# S2D, lr 1e-3: 0.109 (0.271) / 0.116 (0.161); 100 steps are chaotic (0.071 or 0.300 for jitters 1e-6 apart).
+# SAN, lr 5e-4: 0.040 (0.052) / 0.032 (0.050); lr 1e-3 gave 0.049 (0.058) / 0.149 (0.112), and 0.142 (0.088) /
+# 0.061 (0.063) after 80 steps.
 # ACMNet is not here: it does not get within 15 % in a short run (median relative error 0.624 after 150
 # such steps, 0.17-0.19 after 100 in another run; see the closing note of issue 10).
 SIZE = (64, 192)
 BATCH = 2
 # (steps, learning rate) per network
-RUNS = {"s2d": (160, 1e-3), "nlspn": (160, 1e-3), "san": (160, 5e-4)}
+RUNS = {"s2d": (160, 1e-3), "nlspn": (160, 5e-4), "san": (160, 5e-4)}
 FRAME = 10
 
 
