@@ -33,8 +33,8 @@ REPO = Path(__file__).resolve().parents[1]
 # such steps, 0.17-0.19 after 100 in another run; see the closing note of issue 10).
 SIZE = (64, 192)
 BATCH = 2
-# (steps, learning rate) per network
-RUNS = {"s2d": (160, 1e-3), "nlspn": (160, 5e-4), "san": (160, 5e-4)}
+STEPS = 160
+LR = {"s2d": 1e-3, "nlspn": 5e-4, "san": 5e-4}
 FRAME = 10
 
 
@@ -42,16 +42,15 @@ def train_short(arch: str, drive, poses: Path, out: Path) -> Path:
     from learn.config import load_config
     from learn.trainer import Training, build_dataset, with_resolution
 
-    steps, lr = RUNS[arch]
     cfg = with_resolution(load_config(REPO / "configs" / f"lidartouch_{arch}.yaml",
-                                      [f"optim.max_steps={steps}", f"optim.lr={lr}",
+                                      [f"optim.max_steps={STEPS}", f"optim.lr={LR[arch]}",
                                        f"data.batch_size={BATCH}", "model.num_layers=18",
                                        "loss.lidar_dilation=0", "run.checkpoint_every=1000", "run.precision=fp32",
                                        "run.channels_last=true", "data.cache_images=true"]), *SIZE)
     return Training.create(cfg, build_dataset(cfg, [drive], poses), out).run().last
 
 
-@pytest.mark.parametrize("arch", sorted(RUNS))
+@pytest.mark.parametrize("arch", sorted(LR))
 def test_each_network_answers_depth_near_its_lidar(arch: str, real_drive, real_pose_cache: Path,
                                                    tmp_path: Path) -> None:
     checkpoint = train_short(arch, real_drive, real_pose_cache, tmp_path / "run")
