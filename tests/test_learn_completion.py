@@ -53,6 +53,20 @@ def test_forward_backward_reaches_every_parameter(arch: str, size: tuple[int, in
     assert all(torch.isfinite(p.grad).all() for p in net.parameters())
 
 
+@pytest.mark.parametrize("arch", sorted(NETWORKS))
+def test_initial_disparities_are_not_saturated(arch: str) -> None:
+    # A sigmoid at 0 or 1 passes no gradient: a network that starts there learns slowly or not at all
+    # (ACMNet with He-initialised heads: 42-71 % of its disparities outside (0.01, 0.99), in training mode).
+    torch.manual_seed(0)
+    net = build_depth_net(arch, 18).train()
+    image, sparse = _inputs(2, 64, 192)
+    with torch.no_grad():
+        disps = net(image, sparse if arch in LIDAR_ARCHS else None)
+    for i, d in enumerate(disps):
+        inside = ((d > 0.01) & (d < 0.99)).float().mean().item()
+        assert inside > 0.99, f"{arch} output {i}: only {inside:.1%} of the disparities inside (0.01, 0.99)"
+
+
 @pytest.mark.parametrize("arch", ["s2d", "nlspn", "acmnet"])
 def test_completion_nets_need_and_use_the_lidar(arch: str) -> None:
     torch.manual_seed(0)

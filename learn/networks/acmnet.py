@@ -137,7 +137,12 @@ class ACMNet(DepthNet):
         self.fusions = nn.ModuleList(GatedFusion(c) for _ in range(len(skips) + 1))
         self.fused_head = nn.Sequential(conv_bn_relu(2 * c, c), Conv3x3(c, 1))
         self.branch_heads = nn.ModuleList(Conv3x3(c, 1) for _ in range(2))
-        init_resnet_weights(self)
+        # He initialisation for the convolutions that a batch norm follows. The gates and the disparity
+        # heads keep PyTorch's default, as every other network's heads do: He-initialised, a 3x3 head on
+        # 64 channels starts with logits of ~10 (measured: median disparity 0.95, many exactly 0 or 1), in
+        # a sigmoid that passes no gradient there, and short trainings did not get near the LiDAR.
+        for body in (self.stems, self.encoders, self.propagation, self.decoders, self.fused_head[0]):
+            init_resnet_weights(body)
         self.register_buffer("normalised_K", torch.tensor(NORMALISED_K), persistent=False)
 
     def intrinsics(self, batch: int, height: int, width: int) -> Tensor:
