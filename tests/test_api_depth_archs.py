@@ -29,14 +29,16 @@ REPO = Path(__file__).resolve().parents[1]
 # S2D, lr 1e-3: 0.109 (0.271) / 0.116 (0.161); 100 steps are chaotic (0.071 or 0.300 for jitters 1e-6 apart).
 # SAN, lr 5e-4: 0.040 (0.052) / 0.032 (0.050); lr 1e-3 gave 0.049 (0.058) / 0.149 (0.112), and 0.142 (0.088) /
 # 0.061 (0.063) after 80 steps.
-# ACMNet is not here, for the suite's time only. Since its disparity heads start unsaturated
-# (learn/networks/acmnet.py), this run at lr 5e-4 gives 0.103 (0.093) / 0.066 (0.049), but its 160 steps take
-# 10-11 minutes on a 2-core AVX2 CPU: the suite's ~70 minutes there would become ~81 of CI's 90. (Before that
-# fix: 0.322 (0.300) at lr 5e-4, seed 0; 0.624 after 150 steps at lr 1e-3.)
+# ACMNet, lr 5e-4: 0.103 (0.093) / 0.066 (0.049) since its disparity heads start unsaturated
+# (learn/networks/acmnet.py); before that fix 0.322 (0.300) for seed 0, and 0.624 after 150 steps at lr 1e-3.
+# Its 160 steps take 10-13 minutes on a 2-core AVX2 CPU, the longest test of the suite.
+# Channels-last stays on, as in every run above, although contiguous fp32 steps NLSPN and S2D 20-25 % faster on
+# such a CPU: the outcome of 160 steps is chaotic in the arithmetic, and contiguous, NLSPN's seed 0 gave 0.176
+# (0.140) and ACMNet's 0.109 (0.082).
 SIZE = (64, 192)
 BATCH = 2
 STEPS = 160
-LR = {"s2d": 1e-3, "nlspn": 5e-4, "san": 5e-4}
+LR = {"acmnet": 5e-4, "s2d": 1e-3, "nlspn": 5e-4, "san": 5e-4}
 FRAME = 10
 
 

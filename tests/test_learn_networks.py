@@ -232,9 +232,12 @@ def test_weights_cast_once_compute_exactly_what_autocast_computes(arch: str) -> 
     for m in net.modules():
         if isinstance(m, DepthDecoder):
             m.fp32_under_autocast = False
-    image = torch.rand(1, 3, 64, 128)
-    sparse = torch.zeros(1, 1, 64, 128)
-    sparse[..., 32::8, ::3] = torch.rand(1, 1, 4, 43) * 40 + 2
+    # The smallest size the networks take: without native bf16 (AVX2) a bf16 convolution falls back to
+    # PyTorch's reference loop (S2D at 64x128: ~80 s on 2 AVX2 cores); the roundings compared do not
+    # depend on the size.
+    image = torch.rand(1, 3, 64, 64)
+    sparse = torch.zeros(1, 1, 64, 64)
+    sparse[..., 32::8, ::3] = torch.rand(1, 1, 4, 22) * 40 + 2
     with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16):
         want = net(image, sparse)
         cast_weights_for_autocast(net, torch.bfloat16)
