@@ -237,7 +237,7 @@ def test_weights_cast_once_compute_exactly_what_autocast_computes(arch: str) -> 
     # depend on the size.
     image = torch.rand(1, 3, 64, 64)
     sparse = torch.zeros(1, 1, 64, 64)
-    sparse[..., 32::8, ::3] = torch.rand(1, 1, 4, 22) * 40 + 2
+    sparse[..., 32::8, ::3] = torch.rand_like(sparse[..., 32::8, ::3]) * 40 + 2
     with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16):
         want = net(image, sparse)
         cast_weights_for_autocast(net, torch.bfloat16)
