@@ -108,6 +108,9 @@ def real_drive_table() -> None:
                            stdout=subprocess.DEVNULL)
             timings["command"].append((time.perf_counter() - t0) / len(plan.requested))
     t_official = min(official_times)
+    # The speed-up within each round too: the recipes of one round ran minutes apart at most, so a slower
+    # spell of the machine moves both; the spread says how far to trust the fastest-round figures.
+    per_round = {w: sorted(o / t for o, t in zip(official_times, v, strict=True)) for w, v in timings.items()}
     timings = {w: min(v) for w, v in timings.items()}
     print(f"real drive {drive.name}: {len(plan.requested)} pairs (offsets -1,+1), 4 beams, reference OXTS")
     print(f"{'recipe':34s} {'usable':7s} {'t med m':>8s} {'p90':>7s} {'max':>8s} {'>0.5m':>5s} {'rot deg':>8s}")
@@ -117,7 +120,8 @@ def real_drive_table() -> None:
     print(f"{'official (SIFT(1000) twice per pair, 1 process)':48s} {1000 * t_official:8.0f} {1.0:8.1f}")
     for key, label in (("in process", "lidartouch build_poses, in process"),
                        ("command", "lidartouch poses build, whole command")):
-        print(f"{label:48s} {1000 * timings[key]:8.0f} {t_official / timings[key]:8.1f}")
+        spread = " / ".join(f"{r:.1f}" for r in per_round[key])
+        print(f"{label:48s} {1000 * timings[key]:8.0f} {t_official / timings[key]:8.1f}   per round {spread}")
     print(f"(build = features, matching, PnP, rejection, GTSAM smoothing with covariances, cache writes, default "
           f"settings ({os.cpu_count()} workers); the whole command adds the interpreter's start-up and imports; "
           "the official recipe's time leaves out its depth maps, made beforehand)")

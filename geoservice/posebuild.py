@@ -9,18 +9,20 @@ of a drive is in, its filtered and smoothed poses are computed and written in on
 
 from __future__ import annotations
 
+import contextlib
 import math
 import multiprocessing
 import os
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from typing import Literal, get_args
 
 import cv2
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from geoservice.drive import Drive, open_drive
 from geoservice.errors import DataError
@@ -152,19 +154,30 @@ class _Frame:
     target_error: str = ""
 
 
-def _on_threads(fn: Callable, items: list, threads: int) -> list:
-    """``[fn(x) for x in items]`` on ``threads`` threads of one OpenCV thread each: frames side by side
-    use two cores better than OpenCV's own threads inside one SIFT (measured on the real drive: 81
-    ms/frame against 121 ms/frame). OpenCV and the BLAS under the matching release the GIL."""
-    if threads <= 1 or len(items) <= 1:
-        return [fn(x) for x in items]
+@contextlib.contextmanager
+def _one_thread_each() -> Iterator[None]:
+    """One OpenCV thread and one BLAS thread for this process while the block runs: for code that
+    already fills the cores with its own threads or processes. The descriptor product of a pair is big
+    enough for the BLAS to spread it over every core, and its threads wait spinning after each product:
+    on the real drive's 98 pairs on two threads, 0.8-0.9 s with the BLAS's threads, 0.45-0.6 s with one
+    (the products are the same, bit for bit)."""
     before = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
-        with ThreadPoolExecutor(threads) as pool:
-            return list(pool.map(fn, items))
+        with threadpool_limits(1, user_api="blas"):
+            yield
     finally:
         cv2.setNumThreads(before)
+
+
+def _on_threads(fn: Callable, items: list, threads: int) -> list:
+    """``[fn(x) for x in items]`` on ``threads`` threads of one OpenCV and BLAS thread each: frames side
+    by side use two cores better than OpenCV's own threads inside one SIFT (measured on the real drive:
+    81 ms/frame against 121 ms/frame). OpenCV and the BLAS under the matching release the GIL."""
+    if threads <= 1 or len(items) <= 1:
+        return [fn(x) for x in items]
+    with _one_thread_each(), ThreadPoolExecutor(threads) as pool:
+        return list(pool.map(fn, items))
 
 
 def compute_chunk(drive_path: str, pairs: list[tuple[int, int]], params: PoseBuildParams,
@@ -206,10 +219,10 @@ def compute_chunk(drive_path: str, pairs: list[tuple[int, int]], params: PoseBui
 
 def _chunk_task(args) -> list[RelativePose]:
     if multiprocessing.parent_process() is not None or _in_ray_worker():
-        # One OpenCV thread per worker process: the workers already use every core, and
-        # oversubscribed threads make SIFT slower, not faster.
-        cv2.setNumThreads(1)
-        return compute_chunk(*args)
+        # The workers already use every core: oversubscribed threads make SIFT and the matching
+        # slower, not faster.
+        with _one_thread_each():
+            return compute_chunk(*args)
     return compute_chunk(*args, threads=os.cpu_count() or 1)
 
 
