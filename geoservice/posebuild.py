@@ -158,9 +158,9 @@ class _Frame:
 def _one_thread_each() -> Iterator[None]:
     """One OpenCV thread and one BLAS thread for this process while the block runs: for code that
     already fills the cores with its own threads or processes. The descriptor product of a pair is big
-    enough for the BLAS to spread it over every core, and its threads wait spinning after each product:
-    on the real drive's 98 pairs on two threads, 0.8-0.9 s with the BLAS's threads, 0.45-0.6 s with one
-    (the products are the same, bit for bit)."""
+    enough for the BLAS to spread it over every core, so two pairs side by side ran four threads on two
+    cores: the real drive's 98 pairs took 0.84-0.98 s on two threads with the BLAS's own threads,
+    0.44-0.57 s with one each (three runs each, alternating; the poses are the same, bit for bit)."""
     before = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:

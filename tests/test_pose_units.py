@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
+from threadpoolctl import threadpool_info, threadpool_limits
 
 from geoservice.errors import DataError
 from geoservice.features import FeatureParams, band_top_row, detect_sift
 from geoservice.matching import lidar_depth_at, match_descriptors
 from geoservice.pnp import PnPParams, solve_pnp
-from geoservice.posebuild import PoseBuildParams
+from geoservice.posebuild import PoseBuildParams, _one_thread_each
 from geoservice.projection import project
 from geoservice.rejection import RejectionParams, reject_by_translation_median
 from geoservice.se3 import invert, make_T, relative, rotation_error_deg, rpy_to_R, transform_points
@@ -92,6 +94,30 @@ def test_ratio_and_mutual_matching() -> None:
     b2 = np.vstack([b, b[:1]])
     m2 = match_descriptors(a, b2, ratio=0.8, mutual=True)
     assert perm[0] not in set(m2[:, 0].tolist()) and len(m2) == 49
+
+
+def test_the_build_threads_run_one_opencv_and_one_blas_thread_each_and_match_the_same() -> None:
+    """Inside the pose build's threads (posebuild._one_thread_each) OpenCV and the BLAS run one thread
+    each, the settings come back after, and the matches of a pair are the same as with more threads."""
+    def blas_threads() -> set[int]:
+        return {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+
+    rng = np.random.default_rng(4)
+    a = rng.normal(size=(130, 128)).astype(np.float32)   # a target's points, a source's keypoints:
+    b = rng.normal(size=(2300, 128)).astype(np.float32)  # the sizes of the real drive's pairs
+    b[rng.permutation(2300)[:130]] = a + rng.normal(0, 0.9, a.shape)  # matches, some near the ratio
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(2)
+    try:
+        with threadpool_limits(2, user_api="blas"):
+            m2 = match_descriptors(a, b, ratio=0.8, mutual=True)
+            with _one_thread_each():
+                assert cv2.getNumThreads() == 1 and blas_threads() == {1}
+                m1 = match_descriptors(a, b, ratio=0.8, mutual=True)
+            assert cv2.getNumThreads() == 2 and blas_threads() == {2}
+    finally:
+        cv2.setNumThreads(before)
+    assert 10 < len(m1) < 130 and np.array_equal(m1, m2)
 
 
 def test_band_top_row_is_the_row_of_the_angle_above_the_axis() -> None:
