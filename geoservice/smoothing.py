@@ -55,13 +55,21 @@ def _key(frame: int) -> int:
     return gtsam.symbol("x", int(frame))
 
 
-def _noise(cov: np.ndarray | None, p: SmoothingParams):
-    floor = np.diag([p.sigma_floor_rot ** 2] * 3 + [p.sigma_floor_trans ** 2] * 3)
-    if cov is None:
-        base = gtsam.noiseModel.Diagonal.Sigmas(np.array([p.fallback_sigma_rot] * 3 + [p.fallback_sigma_trans] * 3))
-    else:
-        base = gtsam.noiseModel.Gaussian.Covariance(p.cov_scale * cov + floor)
-    return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(p.huber_k), base)
+class _FactorNoise:
+    """The noise model of a relative-pose factor: its PnP covariance inflated and floored (or the
+    fallback sigmas), under a Huber loss. What every factor shares is made once per graph: at
+    ~18,000 factors (bench/poses.py's odometry trajectory) making it per factor took ~0.5 s."""
+
+    def __init__(self, p: SmoothingParams) -> None:
+        self.scale = p.cov_scale
+        self.floor = np.diag([p.sigma_floor_rot ** 2] * 3 + [p.sigma_floor_trans ** 2] * 3)
+        self.fallback = gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([p.fallback_sigma_rot] * 3 + [p.fallback_sigma_trans] * 3))
+        self.huber = gtsam.noiseModel.mEstimator.Huber.Create(p.huber_k)
+
+    def __call__(self, cov: np.ndarray | None):
+        base = self.fallback if cov is None else gtsam.noiseModel.Gaussian.Covariance(self.scale * cov + self.floor)
+        return gtsam.noiseModel.Robust.Create(self.huber, base)
 
 
 def _initial_values(frames: list[int], chain: dict[int, np.ndarray], priors: dict[int, np.ndarray] | None
@@ -132,9 +140,10 @@ def smooth(frames: list[int], measurements: list[RelativePose], wanted: list[tup
     initial = _initial_values(frames, walk.poses, priors)
 
     graph = gtsam.NonlinearFactorGraph()
+    noise = _FactorNoise(params)
     for (t, s), T in meas.items():
         if t in walk.poses and s in walk.poses:
-            graph.add(gtsam.BetweenFactorPose3(_key(s), _key(t), gtsam.Pose3(T), _noise(covs[(t, s)], params)))
+            graph.add(gtsam.BetweenFactorPose3(_key(s), _key(t), gtsam.Pose3(T), noise(covs[(t, s)])))
     _gap_links(graph, walk.gaps, walk.steps, params)
     _anchor(graph, frames, priors, params)
 
