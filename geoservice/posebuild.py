@@ -155,7 +155,7 @@ class _Frame:
 
 
 @contextlib.contextmanager
-def _one_thread_each() -> Iterator[None]:
+def one_library_thread() -> Iterator[None]:
     """One OpenCV thread and one BLAS thread for this process while the block runs: for code that
     already fills the cores with its own threads or processes. The descriptor product of a pair is big
     enough for the BLAS to spread it over every core, so two pairs side by side ran four threads on two
@@ -176,7 +176,7 @@ def _on_threads(fn: Callable, items: list, threads: int) -> list:
     81 ms/frame against 121 ms/frame). OpenCV and the BLAS under the matching release the GIL."""
     if threads <= 1 or len(items) <= 1:
         return [fn(x) for x in items]
-    with _one_thread_each(), ThreadPoolExecutor(threads) as pool:
+    with one_library_thread(), ThreadPoolExecutor(threads) as pool:
         return list(pool.map(fn, items))
 
 
@@ -221,7 +221,7 @@ def _chunk_task(args) -> list[RelativePose]:
     if multiprocessing.parent_process() is not None or _in_ray_worker():
         # The workers already use every core: oversubscribed threads make SIFT and the matching
         # slower, not faster.
-        with _one_thread_each():
+        with one_library_thread():
             return compute_chunk(*args)
     return compute_chunk(*args, threads=os.cpu_count() or 1)
 

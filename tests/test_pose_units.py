@@ -11,7 +11,7 @@ from geoservice.errors import DataError
 from geoservice.features import FeatureParams, band_top_row, detect_sift
 from geoservice.matching import lidar_depth_at, match_descriptors
 from geoservice.pnp import PnPParams, solve_pnp
-from geoservice.posebuild import PoseBuildParams, _one_thread_each
+from geoservice.posebuild import PoseBuildParams, one_library_thread
 from geoservice.projection import project
 from geoservice.rejection import RejectionParams, reject_by_translation_median
 from geoservice.se3 import invert, make_T, relative, rotation_error_deg, rpy_to_R, transform_points
@@ -97,7 +97,7 @@ def test_ratio_and_mutual_matching() -> None:
 
 
 def test_the_build_threads_run_one_opencv_and_one_blas_thread_each_and_match_the_same() -> None:
-    """Inside the pose build's threads (posebuild._one_thread_each) OpenCV and the BLAS run one thread
+    """Inside the pose build's threads (posebuild.one_library_thread) OpenCV and the BLAS run one thread
     each, the settings come back after, and the matches of a pair are the same as with more threads."""
     def blas_threads() -> set[int]:
         return {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
@@ -111,7 +111,7 @@ def test_the_build_threads_run_one_opencv_and_one_blas_thread_each_and_match_the
     try:
         with threadpool_limits(2, user_api="blas"):
             m2 = match_descriptors(a, b, ratio=0.8, mutual=True)
-            with _one_thread_each():
+            with one_library_thread():
                 assert cv2.getNumThreads() == 1 and blas_threads() == {1}
                 m1 = match_descriptors(a, b, ratio=0.8, mutual=True)
             assert cv2.getNumThreads() == 2 and blas_threads() == {2}
