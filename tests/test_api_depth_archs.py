@@ -31,7 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 # 0.061 (0.063) after 80 steps.
 # ACMNet, lr 5e-4: 0.103 (0.093) / 0.066 (0.049) since its disparity heads start unsaturated
 # (learn/networks/acmnet.py); before that fix 0.322 (0.300) for seed 0, and 0.624 after 150 steps at lr 1e-3.
-# Its 160 steps take 10-13 minutes on a 2-core AVX2 CPU, the longest test of the suite.
+# Its 160 steps take 10-16 minutes on a 2-core AVX2 CPU, the longest test of the suite.
 # Channels-last stays on, as in every run above, although in contiguous fp32 a step of NLSPN / S2D takes 23 / 18 %
 # less time on such a CPU: the outcome of 160 steps is chaotic in the arithmetic, and contiguous, NLSPN's seed 0
 # gave 0.176 (0.140) and ACMNet's 0.109 (0.082).
