@@ -5,6 +5,7 @@ the SAN's masked convolution)."""
 from __future__ import annotations
 
 import itertools
+import math
 
 import pytest
 import torch
@@ -34,9 +35,11 @@ def test_every_arch_is_registered() -> None:
     assert set(LIDAR_ARCHS) == set(ARCHS) - {"monodepth2"}
 
 
-@pytest.mark.parametrize(("arch", "size"), list(itertools.product(sorted(NETWORKS), [(96, 320), (192, 640)])),
-                         ids=lambda v: v if isinstance(v, str) else f"{v[0]}x{v[1]}")
-def test_forward_backward_reaches_every_parameter(arch: str, size: tuple[int, int]) -> None:
+@pytest.mark.parametrize("arch", sorted(NETWORKS))
+def test_forward_backward_reaches_every_parameter(arch: str) -> None:
+    # 64x192 (the smallest training size of the suite, 4 decoder scales and ACMNet's three graph levels
+    # included); no operator of the networks depends on the size beyond its multiple of 32.
+    size = (64, 192)
     torch.manual_seed(0)
     net = build_depth_net(arch, 34 if arch in ("s2d", "nlspn") else 18)
     image, sparse = _inputs(2, *size)
@@ -54,17 +57,23 @@ def test_forward_backward_reaches_every_parameter(arch: str, size: tuple[int, in
 
 
 @pytest.mark.parametrize("arch", sorted(NETWORKS))
-def test_initial_disparities_are_not_saturated(arch: str) -> None:
-    # A sigmoid at 0 or 1 passes no gradient: a network that starts there learns slowly or not at all
-    # (ACMNet with He-initialised heads: 42-71 % of its disparities outside (0.01, 0.99), in training mode).
+def test_every_network_starts_unsaturated_in_the_middle_of_its_depth_range(arch: str) -> None:
+    # Each disparity head starts at the disparity of sqrt(min_depth * max_depth) (3.2 m for 0.1-100 m;
+    # learn.networks.base), and its logits must stay near that start: a sigmoid far from it passes little
+    # gradient (ACMNet with He-initialised heads: 42-71 % of its disparities more than 4.6 logits from
+    # their start, i.e. outside (0.01, 0.99) from a start at 0.5, and short trainings did not learn).
     torch.manual_seed(0)
     net = build_depth_net(arch, 18).train()
+    assert net.start_depth() == pytest.approx(math.sqrt(net.min_depth * net.max_depth))
+    start = torch.logit(net.disp(torch.tensor(net.start_depth())))
     image, sparse = _inputs(2, 64, 192)
     with torch.no_grad():
         disps = net(image, sparse if arch in LIDAR_ARCHS else None)
     for i, d in enumerate(disps):
-        inside = ((d > 0.01) & (d < 0.99)).float().mean().item()
-        assert inside > 0.99, f"{arch} output {i}: only {inside:.1%} of the disparities inside (0.01, 0.99)"
+        near = ((torch.logit(d) - start).abs() < 4.6).float().mean().item()
+        assert near > 0.99, f"{arch} output {i}: only {near:.1%} of the logits within 4.6 of the start"
+    median = net.depth(disps[0]).median().item()
+    assert net.start_depth() / 2 < median < 2 * net.start_depth(), f"{arch} starts at {median:.2f} m"
 
 
 @pytest.mark.parametrize("arch", ["s2d", "nlspn", "acmnet"])
@@ -75,8 +84,9 @@ def test_completion_nets_need_and_use_the_lidar(arch: str) -> None:
     with pytest.raises(ValueError, match="sparse_depth"):
         net(image, None)
     with torch.no_grad():
-        a, b = net(image, sparse)[0], net(image, sparse * 0.5)[0]
-    assert (a - b).abs().max() > 1e-4
+        a, b = (net.depth(net(image, lidar)[0]) for lidar in (sparse, sparse * 0.5))
+    # float32 noise is ~1e-7 relative; a network that ignored its LiDAR would give exactly the same depth
+    assert ((a - b).abs() / a).max() > 1e-4
 
 
 # --- NLSPN ------------------------------------------------------------------------------------------------

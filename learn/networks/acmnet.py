@@ -144,6 +144,7 @@ class ACMNet(DepthNet):
         for body in (self.stems, self.encoders, self.propagation, self.decoders, self.fused_head[0]):
             init_resnet_weights(body)
         self.register_buffer("normalised_K", torch.tensor(NORMALISED_K), persistent=False)
+        self.start_at_the_middle_depth()
 
     def intrinsics(self, batch: int, height: int, width: int) -> Tensor:
         """(B, 3, 3) the normalised KITTI intrinsics at (height, width)."""

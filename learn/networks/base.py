@@ -9,6 +9,8 @@ must be multiples of 32, at least 64.
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor, nn
 
@@ -103,6 +105,29 @@ class DepthNet(nn.Module):
     def disparity_heads(self) -> list[nn.Module]:
         """The modules this network runs through :func:`disparity_head` (they compute in fp32)."""
         raise NotImplementedError
+
+    def start_depth(self) -> float:
+        """The depth, metres, a freshly initialised network predicts about: the middle of its range in
+        log depth, sqrt(min_depth * max_depth) (3.2 m for 0.1-100 m)."""
+        return math.sqrt(self.min_depth * self.max_depth)
+
+    def start_at_the_middle_depth(self) -> None:
+        """Set the bias of every disparity head's output convolution to the logit of the disparity of
+        :meth:`start_depth`; each network calls it last in its constructor.
+
+        With a zero bias a sigmoid head starts at disparity 0.5, i.e. 2 x min_depth (0.2 m), far below
+        any scene: the depth must then cross the steepest part of the disparity mapping, where the
+        LiDAR loss's gradient grows ~50-fold on the way (d depth / d logit ~ depth^2), and Adam, whose
+        step sizes trail that growth, overshoots to the far end of the range, where the sigmoid passes
+        no gradient. Measured on one real frame at 64x192 (Monodepth2-L, 40 steps, lr 3e-4): from 0.2 m
+        the masked LiDAR loss went 15.4 -> 7.9 m with spikes to 24 m; from 3.2 m, 12.4 -> 1.7 m.
+        """
+        disp = float(depth_to_disp(torch.tensor(self.start_depth()), self.min_depth, self.max_depth))
+        logit = math.log(disp / (1.0 - disp))
+        for head in self.disparity_heads():
+            output = [m for m in head.modules() if isinstance(m, nn.Conv2d)][-1]
+            with torch.no_grad():
+                output.bias.fill_(logit)
 
 
 # The layers whose weights autocast casts to its dtype on every call.

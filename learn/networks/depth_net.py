@@ -40,6 +40,7 @@ class Monodepth2(DepthNet):
         super().__init__(min_depth, max_depth)
         self.encoder = ResNetEncoder(num_layers, in_channels=3)
         self.decoder = DepthDecoder(self.encoder.num_ch_enc)
+        self.start_at_the_middle_depth()
 
     def disparity_heads(self) -> list[nn.Module]:
         return list(self.decoder.dispconv)
@@ -63,6 +64,7 @@ class Monodepth2L(DepthNet):
         self.lidar_encoder = ResNetEncoder(18, in_channels=1, first_bn=False, maxpool=False)
         fused = [a + b for a, b in zip(self.encoder.num_ch_enc, self.lidar_encoder.num_ch_enc, strict=True)]
         self.decoder = DepthDecoder(fused)
+        self.start_at_the_middle_depth()
 
     def disparity_heads(self) -> list[nn.Module]:
         return list(self.decoder.dispconv)

@@ -118,6 +118,7 @@ class NLSPN(DepthNet):
         logits = self.guidance_head[-1].conv
         nn.init.normal_(logits.weight[2 * NEIGHBOURS:], std=AFFINITY_WEIGHT_STD)
         nn.init.constant_(logits.bias[2 * NEIGHBOURS:], AFFINITY_BIAS_INIT)
+        self.start_at_the_middle_depth()
 
     def disparity_heads(self) -> list[nn.Module]:
         return [self.init_head]

@@ -29,6 +29,7 @@ class S2D(DepthNet):
         super().__init__(min_depth, max_depth)
         self.backbone = FusionBackbone(num_layers)
         self.head = Conv3x3(FEATURE_CHANNELS, 1)
+        self.start_at_the_middle_depth()
 
     def disparity_heads(self) -> list[nn.Module]:
         return [self.head]

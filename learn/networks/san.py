@@ -34,6 +34,7 @@ class SAN(DepthNet):
         self.skip_weights = nn.Parameter(torch.ones(scales))
         self.skip_biases = nn.Parameter(torch.zeros(scales))
         self.decoder = DepthDecoder(self.encoder.num_ch_enc)
+        self.start_at_the_middle_depth()
 
     def disparity_heads(self) -> list[nn.Module]:
         return list(self.decoder.dispconv)
