@@ -6,6 +6,7 @@ import contextlib
 import io
 import os
 import secrets
+import shutil
 import struct
 from pathlib import Path
 from typing import Any
@@ -42,6 +43,26 @@ def atomic_write_bytes(path: str | Path, data: bytes, durable: bool = True) -> N
                 f.flush()
                 os.fsync(f.fileno())
         os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_link(src: str | Path, dst: str | Path) -> None:
+    """Make ``dst`` a second name of the file ``src`` (a hard link; a durable copy where the file
+    system has no links), replacing any old ``dst`` at once. Both names keep the content they had when
+    either is later replaced by :func:`atomic_write_bytes`, which never writes into an existing file."""
+    src, dst = Path(src), Path(dst)
+    tmp = dst.with_name(f".{dst.name}.{secrets.token_hex(6)}.tmp")
+    try:
+        try:
+            os.link(src, tmp)
+        except OSError:
+            shutil.copyfile(src, tmp)
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
+        os.replace(tmp, dst)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
