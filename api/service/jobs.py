@@ -33,6 +33,8 @@ from pathlib import Path
 from geoservice import jsonio
 from geoservice.posebuild import PoseBuildParams
 
+# The CPU priority (nice) of a job worker and its pool, below the server's.
+JOB_NICENESS = 10
 log = logging.getLogger("lidartouch.service.jobs")
 
 
@@ -288,6 +290,10 @@ class JobRunner:
         log.info("pose job %s: %s started (%d pairs)", job.id, job.drive, job.total)
         self.current = job.id
         proc = subprocess.Popen(self._command(job), stdin=subprocess.DEVNULL, start_new_session=True)
+        # Below the requests' priority: a pose build is hours of CPU, a request waits for its answer. Set
+        # from here, not in the child before exec (unsafe in a threaded server); its pool inherits it.
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, proc.pid, JOB_NICENESS)
         try:
             while True:
                 try:
