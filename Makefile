@@ -1,6 +1,7 @@
 # Set-up and the two everyday commands. Everything installs into .venv; nothing else is needed.
 #   make demo   - install, then run the end-to-end demo on a synthetic drive it renders itself
-#   make test   - install (with the dev tools), then run the whole test suite
+#   make test   - install (with the dev tools), then run the test suite (what CI runs: minutes)
+#   make test-learning - the learning tier: short trainings on real frames (about an hour on 2 cores)
 
 PYTHON ?= python3
 VENV ?= .venv
@@ -9,7 +10,7 @@ BIN := $(VENV)/bin
 TORCH ?= torch==2.13.0
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint install clean image image-run
+.PHONY: demo test test-learning lint install clean image image-run
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -26,6 +27,10 @@ demo: $(STAMP)
 # pytest exits 5 when it collects no tests: that is a failure too.
 test: $(STAMP)
 	$(BIN)/python -m pytest -q; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no tests" >&2; exit 1; fi; exit $$rc
+
+# The trainings that show learning works on real frames (pytest marker "learning"; not in CI).
+test-learning: $(STAMP)
+	$(BIN)/python -m pytest -q -m learning; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no tests" >&2; exit 1; fi; exit $$rc
 
 # The service image, with podman or docker (see container/build.sh: BASE=..., IMAGE=...).
 image:

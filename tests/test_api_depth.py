@@ -1,4 +1,5 @@
-"""``POST /v1/depth`` against a real uvicorn with the session's trained checkpoint, on a real KITTI frame."""
+"""``POST /v1/depth`` against a real uvicorn with the session's small Monodepth2-L checkpoint (trained on
+frame 10 of the real drive: tests/learning_check.py), on that real KITTI frame."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import cv2
 import httpx
 import numpy as np
 import pytest
+from learning_check import HELD_OUT_REL, held_out_pixels, median_rel
 
 from api.service.client_demo import image_upload, lidar_uploads, serve_in_background
 from api.service.settings import Settings
@@ -45,17 +47,21 @@ def test_the_service_answers_what_the_predictor_computes(client, frame, lidar, r
     assert np.abs(got - np.clip(want, 0, 65535 / 256)).max() <= 0.5 / 256 + 1e-5
 
 
-def test_depth_of_a_real_frame_agrees_with_its_lidar(client, frame, lidar) -> None:
+def test_depth_of_a_real_frame_is_a_kitti_png_that_agrees_with_its_64_beam_scan(client, frame, lidar,
+                                                                                 real_drive) -> None:
+    from learn.evaluation.ground_truth import ground_truth_depth
+
     r = client.post("/v1/depth", files=frame)
     assert r.status_code == 200, r.text
     assert r.headers["content-type"] == "image/png"
     raw = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_UNCHANGED)
     assert raw.dtype == np.uint16 and raw.shape == (375, 1242)  # a KITTI depth PNG of the image's size
     depth = decode_depth_png(r.content)
-    at = lidar > 0
-    rel = np.abs(depth[at] - lidar[at]) / lidar[at]
-    assert at.sum() > 1000
-    assert np.median(rel) < 0.10, f"median relative error at the LiDAR pixels {np.median(rel):.3f}"
+    # Judged where the upload holds no LiDAR: the 64-beam pixels between the rings it was given.
+    scan, _ = ground_truth_depth(real_drive, 10, "velodyne")
+    held_out = held_out_pixels(lidar, scan)
+    assert held_out.sum() > 5000
+    assert median_rel(depth, scan, held_out) < HELD_OUT_REL
     timing = dict(p.split(";dur=") for p in r.headers["server-timing"].split(", "))
     assert 0 < float(timing["compute"]) <= float(timing["total"])
 
@@ -120,7 +126,20 @@ def test_models_readiness_and_bad_depth_requests(client, frame) -> None:
     assert client.get("/healthz").status_code == 200
 
 
-def test_concurrent_depth_requests_are_served_off_the_event_loop(client, frame) -> None:
+def test_concurrent_depth_requests_are_served_off_the_event_loop(client, frame, monkeypatch) -> None:
+    """While the model is held busy (its prediction waits on a gate the test opens), the server still
+    answers: the depth requests queue for the model, health checks do not."""
+    from learn.inference import DepthPredictor
+
+    busy, release = threading.Event(), threading.Event()
+    predict = DepthPredictor.predict
+
+    def held(self, *args, **kwargs):
+        busy.set()
+        assert release.wait(60), "the test never opened the gate"
+        return predict(self, *args, **kwargs)
+
+    monkeypatch.setattr(DepthPredictor, "predict", held)
     results: list[bytes] = []
     errors: list[str] = []
 
@@ -131,27 +150,38 @@ def test_concurrent_depth_requests_are_served_off_the_event_loop(client, frame) 
     threads = [threading.Thread(target=one) for _ in range(4)]
     for t in threads:
         t.start()
-    answered_meanwhile = 0
-    while any(t.is_alive() for t in threads):
-        if client.get("/healthz").status_code == 200 and any(t.is_alive() for t in threads):
-            answered_meanwhile += 1
-    for t in threads:
-        t.join()
+    try:
+        assert busy.wait(60), "no request reached the model"
+        health = client.get("/healthz", timeout=5)
+        assert health.status_code == 200 and not results   # answered while every depth request waits
+    finally:
+        release.set()
+        for t in threads:
+            t.join()
     assert not errors and len(results) == 4
     assert all(r == results[0] for r in results)  # the locked model answers the same for the same frame
-    assert answered_meanwhile > 0  # health checks were answered while the model was busy
 
 
-def test_the_default_fast_path_stays_within_a_percent_of_fp32(real_drive, trained_checkpoint) -> None:
-    from learn.evaluate import predict_frame
+def test_auto_precision_is_bf16_only_where_the_cpu_computes_it(trained_checkpoint) -> None:
     from learn.inference import DepthPredictor
     from learn.precision import cpu_has_bf16
 
+    auto = DepthPredictor.load(trained_checkpoint, "cpu", "auto")
+    assert auto.precision == ("bfloat16" if cpu_has_bf16() else "fp32")
+    assert DepthPredictor.load(trained_checkpoint, "cpu", "fp32").precision == "fp32"
+
+
+def test_the_bf16_fast_path_stays_within_a_percent_of_fp32(real_drive, trained_checkpoint) -> None:
+    """bf16 (channels-last, weights cast once, fp32 disparity heads) against fp32 on the trained
+    checkpoint; asked for by name, so it runs in bf16 on every CPU (emulated, slower, where the CPU
+    lacks native bf16)."""
+    from learn.evaluate import predict_frame
+    from learn.inference import DepthPredictor
+
     fp32 = DepthPredictor.load(trained_checkpoint, "cpu", "fp32")
-    fast = DepthPredictor.load(trained_checkpoint, "cpu", "auto")
-    assert fp32.precision == "fp32" and fast.precision == ("bfloat16" if cpu_has_bf16() else "fp32")
-    want, got = predict_frame(fp32, real_drive, 10), predict_frame(fast, real_drive, 10)
+    bf16 = DepthPredictor.load(trained_checkpoint, "cpu", "bf16")
+    assert bf16.precision == "bfloat16"
+    want, got = predict_frame(fp32, real_drive, 10), predict_frame(bf16, real_drive, 10)
     rel = np.abs(got - want) / want
+    assert rel.max() > 0   # it did compute in bf16
     assert np.percentile(rel, 99) < 0.01
-    if cpu_has_bf16():
-        assert rel.max() > 0   # it did compute in bf16

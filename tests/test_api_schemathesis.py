@@ -15,35 +15,31 @@ import pytest
 from api.service.client_demo import serve_in_background
 from api.service.settings import Settings
 
-EXAMPLES = 10  # per operation and phase: each run stays under a minute on two cores
+EXAMPLES = 5  # per operation and phase (the coverage phase tries every boundary whatever this number)
+# The run with keys checks what keys change (401s, the declared security scheme, ignored authentication)
+# on every operation's examples and fuzzed requests; the coverage phase's boundaries (~600 requests, most
+# of a run's time) and the stateful links are those of the run without keys.
+PHASES = {(): "examples,coverage,fuzzing,stateful", ("a-key",): "examples,fuzzing"}
 REPO = Path(__file__).resolve().parents[1]
 ERROR_OUT = "#/components/schemas/ErrorOut"
 
 
-def _checkpoint(request) -> Path | None:
-    """The session's trained checkpoint when tests/conftest.py provides one (then /v1/depth is fuzzed too)."""
-    try:
-        return request.getfixturevalue("trained_checkpoint")
-    except pytest.FixtureLookupError:
-        return None
-
-
 @pytest.mark.parametrize("keys", [(), ("a-key",)], ids=["no keys", "with keys"])
-def test_schemathesis_finds_no_failure(request, data_root, tmp_path, keys) -> None:
+def test_schemathesis_finds_no_failure(trained_checkpoint, real_excerpt, tmp_path, keys) -> None:
     cli = shutil.which("schemathesis", path=str(Path(sys.executable).parent)) or shutil.which("schemathesis")
     if cli is None:
         pytest.skip("schemathesis is not installed (pip install 'lidartouch[dev]')")
-    checkpoint = _checkpoint(request)
-    settings = Settings(data_root=data_root, pose_cache=tmp_path / "poses.sqlite", checkpoint=checkpoint,
+    # The session's small checkpoint (64x192): /v1/depth is fuzzed through a real model. The data root holds
+    # 3 frames of the real drive at its own path (the schema's example): the pose jobs and pose look-ups
+    # that the fuzzing asks for there compute in a second.
+    settings = Settings(data_root=real_excerpt(3), pose_cache=tmp_path / "poses.sqlite", checkpoint=trained_checkpoint,
                         job_workers=1, max_upload_mb=4, api_keys=keys)
     with serve_in_background(settings) as url:
         cmd = [cli, "--config-file", str(REPO / "schemathesis.toml"), "run", f"{url}/openapi.json", "--checks", "all",
                "--max-examples", str(EXAMPLES), "--seed", "5", "--workers", "1", "--no-shrink",
-               "--request-timeout", "60", "--phases", "examples,coverage,fuzzing,stateful", "--max-failures", "5"]
+               "--request-timeout", "60", "--phases", PHASES[keys], "--max-failures", "5"]
         if keys:
             cmd += ["-H", f"X-API-Key: {keys[0]}"]
-        if checkpoint is None:
-            cmd += ["--exclude-path", "/v1/depth"]
         run = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)  # its cache there
         assert httpx.get(f"{url}/healthz").status_code == 200
     tail = run.stdout[-4000:]

@@ -309,14 +309,16 @@ def _wait_job(c: httpx.Client, job_id: str, until, timeout_s: float = 180) -> tu
     raise AssertionError(f"job {job_id} stuck: {j}")
 
 
-def test_pose_job_survives_a_restart_and_its_poses_are_served(data_root, tmp_path, cli_cache) -> None:
-    settings = Settings(data_root=data_root, pose_cache=tmp_path / "poses.sqlite", job_workers=2, job_chunk_size=8)
+def test_pose_job_survives_a_restart_and_its_poses_are_served(real_excerpt, real_drive_path, tmp_path) -> None:
+    # The first 10 frames of the real drive: 16 pairs in 8 chunks of one target, one at a time.
+    settings = Settings(data_root=real_excerpt(10), pose_cache=tmp_path / "poses.sqlite", job_workers=1,
+                        job_chunk_size=1)
     with serve_in_background(settings) as url, httpx.Client(base_url=url, timeout=60) as c:
-        r = c.post("/v1/pose-jobs", json={"drive": REAL, "workers": 2})
+        r = c.post("/v1/pose-jobs", json={"drive": REAL, "workers": 1})
         assert r.status_code == 202, r.text
         job = r.json()
         assert r.headers["location"] == f"/v1/pose-jobs/{job['id']}"
-        assert job["state"] == "queued" and job["progress"]["total"] == 98 and job["drive"] == NAME
+        assert job["state"] == "queued" and job["progress"]["total"] == 16 and job["drive"] == NAME
         first, _ = _wait_job(c, job["id"], lambda j: j["progress"]["done"] > 0)
         assert first["state"] == "running"
         # a second job with other settings cannot share the cache
@@ -326,26 +328,28 @@ def test_pose_job_survives_a_restart_and_its_poses_are_served(data_root, tmp_pat
     store = JobStore(settings.jobs_path)
     stopped = store.get(job["id"])
     store.close()
-    assert stopped.state == JobState.QUEUED and "shutdown" in stopped.note and 0 < stopped.done < 98
+    assert stopped.state == JobState.QUEUED and "shutdown" in stopped.note and 0 < stopped.done < 16
     with serve_in_background(settings) as url, httpx.Client(base_url=url, timeout=60) as c:
         done, seen = _wait_job(c, job["id"], lambda j: j["state"] in ("succeeded", "failed"))
         assert done["state"] == "succeeded", done
-        assert done["progress"] == {"done": 98, "total": 98, "fraction": 1.0}
+        assert done["progress"] == {"done": 16, "total": 16, "fraction": 1.0}
         assert seen == sorted(seen) and seen[0] >= stopped.done  # resumed, not restarted
-        assert done["result"]["pairs"] == 98 and done["result"]["ok"] >= 95
-        assert done["result"]["computed"] < 98  # the chunks of the first run were not redone
-        r = c.get("/v1/poses", params={"drive": NAME, "target": 10, "source": 11})
+        assert done["result"]["pairs"] == 16 and done["result"]["ok"] >= 15
+        assert done["result"]["computed"] < 16  # the chunks of the first run were not redone
+        r = c.get("/v1/poses", params={"drive": NAME, "target": 5, "source": 6})
         served = r.json()
         assert r.status_code == 200 and served["cached"] and served["method"] == "smoothed" and served["usable"]
         listed = c.get("/v1/pose-jobs").json()["jobs"]
         assert [j["id"] for j in listed] == [job["id"]]
         # the trainer's HTTP pose source reads what the cache file holds
         source = HttpPoseSource(url)
-        with PoseCache(settings.pose_cache) as cache, PoseCache(cli_cache) as cli:
-            for t, s, method in [(10, 11, "smoothed"), (30, 29, "filtered"), (10, 9, "pnp")]:
+        with PoseCache(settings.pose_cache) as cache:
+            for t, s, method in [(5, 6, "smoothed"), (7, 6, "filtered"), (5, 4, "pnp")]:
                 want, got = cache.get(NAME, t, s, method), source.get(NAME, t, s, method)
                 assert got.status == want.status and got.method == method and np.allclose(got.T, want.T, atol=1e-12)
-            assert np.abs(cache.get(NAME, 10, 11, "pnp").T - cli.get(NAME, 10, 11, "pnp").T).max() < 1e-6
+            # what the job computed is what a pose build of the whole drive computes for that pair
+            ref = compute_chunk(str(real_drive_path), [(5, 6)], PoseBuildParams())[0]
+            assert np.abs(cache.get(NAME, 5, 6, "pnp").T - ref.T).max() < 1e-6
         assert source.get("2011_09_26/nope", 1, 2) is None
 
 

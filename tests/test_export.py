@@ -1,5 +1,7 @@
 """ONNX export (``lidartouch export``) of every network, and the exported file run by predict, evaluate
-and the service (ONNX Runtime) with the depth of the checkpoint it came from."""
+and the service (ONNX Runtime) with the depth of the checkpoint it came from. The files are the
+session's exports of its small trained checkpoints (tests/conftest.py: ``exported``); every network's
+depth through the file against its checkpoint is checked in tests/test_learning_path.py."""
 
 from __future__ import annotations
 
@@ -18,34 +20,13 @@ from api.service.settings import Settings
 from geoservice.depth_png import decode_depth_png, read_depth_png
 from geoservice.errors import DataError
 from geoservice.sparsify import SparsifyParams, frame_sparse_depth
-from learn.checkpoint import Checkpoint, ModelSpec, load_checkpoint, save_checkpoint
-from learn.config import load_config
-from learn.export import export_onnx
+from learn.checkpoint import ModelSpec, load_checkpoint, save_checkpoint
 from learn.inference import DepthPredictor
 from learn.networks.depth_net import ARCHS
 from learn.onnx_network import SPEC_KEY
 
 # The depth of an export against its checkpoint's, relative (the goal of the export).
 TOLERANCE = 1e-3
-
-
-def seeded_checkpoint(arch: str, height: int = 64, width: int = 192) -> Checkpoint:
-    """Seeded weights, batch-norm statistics measured on example frames: without them an untrained
-    network's activations grow layer after layer and its depth saturates at the ends of the range."""
-    from learn.export import example_inputs
-
-    cfg = load_config(None, [f"model.arch={arch}", f"data.height={height}", f"data.width={width}"])
-    spec = ModelSpec.of(cfg)
-    torch.manual_seed(0)
-    net = spec.build().train()
-    for m in net.modules():
-        if isinstance(m, torch.nn.BatchNorm2d):
-            m.momentum = None  # the plain average of the batches
-    image, sparse = example_inputs(spec, batch=4, seed=3)
-    with torch.no_grad():
-        for _ in range(3):
-            net(image, sparse)
-    return Checkpoint(spec, cfg.model_dump(), net.state_dict())
 
 
 def relative(got: np.ndarray, want: np.ndarray) -> np.ndarray:
@@ -58,12 +39,12 @@ def frame10(real_drive):
 
 
 @pytest.mark.parametrize("arch", ARCHS)
-def test_every_network_exports_and_predicts_the_checkpoints_depth(arch, tmp_path, frame10) -> None:
-    ckpt = seeded_checkpoint(arch)
-    out = tmp_path / f"{arch}.onnx"
-    report = export_onnx(ckpt, out)
-    assert report.depth_rel_p99 <= TOLERANCE and report.size_bytes == out.stat().st_size
-    model = onnx.load(str(out))
+def test_every_network_exports_a_checked_file_that_predicts_the_checkpoints_depth(arch, trained, exported,
+                                                                                   frame10) -> None:
+    ckpt = load_checkpoint(trained(arch).checkpoint)
+    export = exported(arch)
+    assert "onnx.checker passed" in export.summary and f"{export.path.stat().st_size / 1e6:.1f} MB" in export.summary
+    model = onnx.load(str(export.path))
     onnx.checker.check_model(model, full_check=True)
     meta = {p.key: p.value for p in model.metadata_props}
     assert ModelSpec.from_dict(json.loads(meta[SPEC_KEY])) == ckpt.spec
@@ -74,7 +55,7 @@ def test_every_network_exports_and_predicts_the_checkpoints_depth(arch, tmp_path
 
     image, sparse = frame10
     want = DepthPredictor.from_checkpoint(ckpt, precision="fp32").predict(image, sparse)
-    onnx_predictor = DepthPredictor.load(out)
+    onnx_predictor = DepthPredictor.load(export.path)
     assert onnx_predictor.backend == "onnxruntime" and onnx_predictor.info["arch"] == arch
     got = onnx_predictor.predict(image, sparse)
     assert got.shape == (375, 1242)
@@ -84,13 +65,12 @@ def test_every_network_exports_and_predicts_the_checkpoints_depth(arch, tmp_path
     assert np.all(rel <= 10 * TOLERANCE * np.maximum(want / 10, 1))
 
 
-def test_an_exported_model_takes_any_batch(tmp_path) -> None:
+def test_an_exported_model_takes_any_batch(trained, exported) -> None:
     from learn.export import example_inputs
     from learn.onnx_network import OnnxNetwork
 
-    ckpt = seeded_checkpoint("monodepth2l")
-    export_onnx(ckpt, tmp_path / "m.onnx")
-    net = OnnxNetwork.load(tmp_path / "m.onnx")
+    ckpt = load_checkpoint(trained("monodepth2l").checkpoint)
+    net = OnnxNetwork.load(exported("monodepth2l").path)
     image, sparse = example_inputs(ckpt.spec, batch=3, seed=7)
     reference = ckpt.spec.build()
     reference.load_state_dict(ckpt.model)
@@ -102,18 +82,17 @@ def test_an_exported_model_takes_any_batch(tmp_path) -> None:
 
 
 @pytest.fixture(scope="module")
-def exported(trained_checkpoint, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("export") / "model.onnx"
-    assert main(["export", "--checkpoint", str(trained_checkpoint), "--out", str(out)]) == 0
-    return out
+def checkpoint_and_export(trained, exported) -> tuple[Path, Path]:
+    return trained("monodepth2l").checkpoint, exported("monodepth2l").path
 
 
-def test_predict_and_evaluate_run_the_onnx_file_as_the_checkpoint(exported, trained_checkpoint, real_drive,
-                                                                   data_root, tmp_path, capsys) -> None:
+def test_predict_and_evaluate_run_the_onnx_file_as_the_checkpoint(checkpoint_and_export, real_drive, data_root,
+                                                                   tmp_path, capsys) -> None:
     image_path = real_drive.path / "image_02" / "data" / "0000000010.png"
     scan_path = real_drive.path / "velodyne_points" / "data" / "0000000010.bin"
     calib = real_drive.path.parent
-    for name, ckpt in (("onnx", exported), ("pt", trained_checkpoint)):
+    checkpoint, onnx_file = checkpoint_and_export
+    for name, ckpt in (("onnx", onnx_file), ("pt", checkpoint)):
         assert main(["predict", "--checkpoint", str(ckpt), "--image", str(image_path), "--scan", str(scan_path),
                      "--calib", str(calib), "--precision", "fp32", "--out", str(tmp_path / f"{name}.png")]) == 0
     a, b = read_depth_png(tmp_path / "onnx.png"), read_depth_png(tmp_path / "pt.png")
@@ -125,7 +104,7 @@ def test_predict_and_evaluate_run_the_onnx_file_as_the_checkpoint(exported, trai
     name = f"2011_09_26/{real_drive.path.name}"
     split.write_text("".join(f"{name}/image_02/data/{f:010d}.png\n" for f in (0, 16, 32, 48)))
     results = {}
-    for name, ckpt in (("onnx", exported), ("pt", trained_checkpoint)):
+    for name, ckpt in (("onnx", onnx_file), ("pt", checkpoint)):
         assert main(["evaluate", "--checkpoint", str(ckpt), "--kitti-root", str(data_root / "kitti_raw"), "--split",
                      str(split), "--gt", "velodyne", "--precision", "fp32", "--json"]) == 0
         results[name] = json.loads(capsys.readouterr().out)
@@ -134,14 +113,15 @@ def test_predict_and_evaluate_run_the_onnx_file_as_the_checkpoint(exported, trai
     assert results["onnx"]["frames"] == results["pt"]["frames"] == 4
 
 
-def test_the_service_serves_the_onnx_file(exported, trained_checkpoint, real_drive) -> None:
+def test_the_service_serves_the_onnx_file(checkpoint_and_export, real_drive) -> None:
+    checkpoint, onnx_file = checkpoint_and_export
     files = {"image": image_upload(real_drive, 10), **lidar_uploads(real_drive, 10)}
     sparse = frame_sparse_depth(real_drive, 10, SparsifyParams(beams=4))[0]
-    want = DepthPredictor.load(trained_checkpoint, "cpu", "fp32").predict(real_drive.image(10), sparse)
-    with serve_in_background(Settings(checkpoint=exported, compute_threads=2)) as url, \
+    want = DepthPredictor.load(checkpoint, "cpu", "fp32").predict(real_drive.image(10), sparse)
+    with serve_in_background(Settings(checkpoint=onnx_file, compute_threads=2)) as url, \
             httpx.Client(base_url=url, timeout=120) as c:
         info = c.get("/v1/models").json()["models"][0]["info"]
-        assert info["backend"] == "onnxruntime" and info["checkpoint"] == "model.onnx"
+        assert info["backend"] == "onnxruntime" and info["checkpoint"] == onnx_file.name
         r = c.post("/v1/depth", files=files)
         assert r.status_code == 200, r.text
         got = decode_depth_png(r.content)
@@ -150,7 +130,7 @@ def test_the_service_serves_the_onnx_file(exported, trained_checkpoint, real_dri
 
 # torch's exporter warns of its own deprecated pytree use while exporting the foreign model.
 @pytest.mark.filterwarnings("ignore:.*LeafSpec.*:FutureWarning")
-def test_files_that_are_not_lidartouch_exports_are_refused(tmp_path, exported) -> None:
+def test_files_that_are_not_lidartouch_exports_are_refused(tmp_path, checkpoint_and_export) -> None:
     garbage = tmp_path / "garbage.onnx"
     garbage.write_bytes(b"not a model at all")
     with pytest.raises(DataError, match="not a readable ONNX model"):
@@ -160,17 +140,18 @@ def test_files_that_are_not_lidartouch_exports_are_refused(tmp_path, exported) -
     with pytest.raises(DataError, match="not an ONNX model exported by lidartouch"):
         DepthPredictor.load(foreign)
     with pytest.raises(DataError, match="computes in fp32"):
-        DepthPredictor.load(exported, precision="bf16")
+        DepthPredictor.load(checkpoint_and_export[1], precision="bf16")
     with pytest.raises(DataError, match="not found"):
         DepthPredictor.load(tmp_path / "missing.onnx")
 
 
-def test_export_refuses_an_output_that_is_not_onnx(trained_checkpoint, tmp_path, capsys) -> None:
-    assert main(["export", "--checkpoint", str(trained_checkpoint), "--out", str(tmp_path / "model.pt")]) == 2
+def test_export_refuses_an_output_that_is_not_onnx(checkpoint_and_export, tmp_path, capsys) -> None:
+    checkpoint = checkpoint_and_export[0]
+    assert main(["export", "--checkpoint", str(checkpoint), "--out", str(tmp_path / "model.pt")]) == 2
     assert "--out must end in .onnx" in capsys.readouterr().err
     assert not (tmp_path / "model.pt").exists()
     broken = tmp_path / "broken.pt"
-    save_checkpoint(broken, load_checkpoint(trained_checkpoint))
+    save_checkpoint(broken, load_checkpoint(checkpoint))
     broken.write_bytes(broken.read_bytes()[:1000])
     assert main(["export", "--checkpoint", str(broken), "--out", str(tmp_path / "x.onnx")]) == 2
     assert not (tmp_path / "x.onnx").exists()

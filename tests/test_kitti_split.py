@@ -11,13 +11,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from eigen_reference import frame_metrics, mean_metrics, velodyne_depth
 
 from api.cli.main import main
 from geoservice.depth_png import read_depth_png, write_depth_png
 from geoservice.drive import open_drive
 from geoservice.posecache import PoseCache
 from geoservice.sparsify import SparsifyParams, frame_sparse_depth
-from geoservice.synth.writer import write_synthetic_drive
 from learn.checkpoint import Checkpoint, ModelSpec, load_checkpoint, save_checkpoint
 from learn.config import load_config
 from learn.inference import DepthPredictor
@@ -26,7 +26,6 @@ from learn.runlog import read_metrics
 REPO = Path(__file__).resolve().parents[1]
 SMALL = ["--height", "64", "--width", "192", "--set", "data.batch_size=2", "--set", "run.log_every=1",
          "--set", "run.bn_recalibration_batches=1", "-q"]
-GARG = (0.40810811, 0.99189189, 0.03594771, 0.96405229)
 
 
 def _link_tree(src: Path, dst: Path, skip: set[Path] = frozenset()) -> None:
@@ -55,16 +54,15 @@ def real_root(data_root: Path, tmp_path_factory) -> tuple[Path, str]:
 
 
 @pytest.fixture(scope="module")
-def synth_split_root(tmp_path_factory) -> tuple[Path, Path, Path]:
+def synth_split_root(synthetic_drive, tmp_path_factory) -> tuple[Path, Path, Path]:
     """A synthetic drive twice: with its exact depth PNGs inside (for --drive), and under a KITTI root
     whose depth PNGs were moved into an annotated tree ``gt/train/<drive>/proj_depth`` (as KITTI ships
     them). Returns (drive with depth, KITTI root, annotated root)."""
     base = tmp_path_factory.mktemp("synth_split")
-    drive = write_synthetic_drive(base / "with_depth", frames=6, seed=5, width=192, height=64, lead_vehicles=1,
-                                  workers=1)
+    drive = synthetic_drive(frames=6, seed=5, width=192, height=64, lead_vehicles=1)
     root = base / "root"
-    shutil.copytree(base / "with_depth", root)
-    moved = root / drive.relative_to(base / "with_depth")
+    shutil.copytree(drive.parents[1], root)
+    moved = root / drive.relative_to(drive.parents[1])
     gt = base / "annotated"
     (gt / "train" / moved.name).mkdir(parents=True)
     shutil.move(moved / "proj_depth", gt / "train" / moved.name / "proj_depth")
@@ -134,42 +132,6 @@ def test_evaluate_a_split_against_the_annotated_tree_equals_the_drive(synth_spli
     assert [(int(r["frame"]), r["gt"]) for r in rows] == [(1, "improved"), (3, "improved"), (4, "none")]
 
 
-def _read_calib(path: Path) -> dict[str, np.ndarray]:
-    out = {}
-    for line in path.read_text().splitlines():
-        key, _, values = line.partition(":")
-        try:
-            out[key] = np.array([float(v) for v in values.split()])
-        except ValueError:
-            continue
-    return out
-
-
-def _velodyne_depth(date: Path, scan: Path, size: tuple[int, int]) -> np.ndarray:
-    """The original Eigen ground truth written out plainly: x = P_rect_02 R_rect_00 T_velo_cam X, the
-    camera z of the nearest return per pixel (pixel = round of the projection)."""
-    cam = _read_calib(date / "calib_cam_to_cam.txt")
-    velo = _read_calib(date / "calib_velo_to_cam.txt")
-    P = cam["P_rect_02"].reshape(3, 4)
-    R = np.eye(4)
-    R[:3, :3] = cam["R_rect_00"].reshape(3, 3)
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = velo["R"].reshape(3, 3), velo["T"]
-    pts = np.fromfile(scan, dtype=np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
-    x = (P @ R @ T @ np.c_[pts, np.ones(len(pts))].T).T
-    z = x[:, 2]
-    w, h = size
-    front = z > 0
-    u = np.floor(x[front, 0] / z[front] + 0.5).astype(int)
-    v = np.floor(x[front, 1] / z[front] + 0.5).astype(int)
-    z = z[front]
-    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    depth = np.full((h, w), np.inf)
-    np.minimum.at(depth, (v[inside], u[inside]), z[inside])
-    depth[np.isinf(depth)] = 0
-    return depth
-
-
 def test_evaluate_velodyne_ground_truth_agrees_with_a_plain_computation(data_root, tmp_path, capsys):
     date = data_root / "kitti_raw" / "2011_09_26"
     name = "2011_09_26/2011_09_26_drive_0009_sync"
@@ -183,34 +145,22 @@ def test_evaluate_velodyne_ground_truth_agrees_with_a_plain_computation(data_roo
 
     predictor = DepthPredictor.load(ckpt, "cpu", "auto")   # what evaluate runs by default
     drive = open_drive(date / "2011_09_26_drive_0009_sync")
-    sums = dict.fromkeys(("abs_rel", "sq_rel", "rmse", "rmse_log", "a1"), 0.0)
+    per_frame = []
     for f in frames:
         sparse, _ = frame_sparse_depth(drive, f, SparsifyParams(beams=4))
-        pred = predictor.predict(drive.image(f), sparse).astype(np.float64)
-        h, w = pred.shape
-        gt = _velodyne_depth(date, drive.scan_path(f), (w, h))
-        crop = np.zeros((h, w), bool)
-        crop[int(GARG[0] * h):int(GARG[1] * h), int(GARG[2] * w):int(GARG[3] * w)] = True
-        m = crop & (gt > 1e-3) & (gt < 80)
-        g, p = gt[m], np.clip(pred[m], 1e-3, 80)
-        sums["abs_rel"] += np.mean(np.abs(g - p) / g)
-        sums["sq_rel"] += np.mean((g - p) ** 2 / g)
-        sums["rmse"] += np.sqrt(np.mean((g - p) ** 2))
-        sums["rmse_log"] += np.sqrt(np.mean((np.log(g) - np.log(p)) ** 2))
-        sums["a1"] += np.mean(np.maximum(g / p, p / g) < 1.25)
-    for k, v in sums.items():
-        assert got["metric"][k] == pytest.approx(v / 4, rel=1e-6), k
+        pred = predictor.predict(drive.image(f), sparse)
+        per_frame.append(frame_metrics(pred, velodyne_depth(date, drive.scan_path(f), pred.shape[::-1])))
+    for k, v in mean_metrics(per_frame).items():
+        assert got["metric"][k] == pytest.approx(v, rel=1e-6), k
 
 
-def test_best_checkpoint_follows_the_validation_metric_not_the_loss(tmp_path, capsys):
+def test_best_checkpoint_follows_the_validation_metric_not_the_loss(tiny_drive, synthetic_drive, tmp_path, capsys):
     """Training on one synthetic drive, validated on another whose annotated depth is a quarter of the
-    truth: the network, starting near its minimum depth, first approaches the quarter-scale ground truth
-    and then leaves it while its training loss keeps falling, so the two criteria pick different
-    checkpoints."""
-    train = write_synthetic_drive(tmp_path / "train", frames=6, seed=3, width=192, height=64, lead_vehicles=1,
-                                  workers=1)
-    val = write_synthetic_drive(tmp_path / "valroot", frames=4, seed=4, width=192, height=64, lead_vehicles=1,
-                                workers=1, drive_id=2)
+    truth: the network (the smallest one; which does not matter here) fits the true depth more and more
+    closely, so its training loss keeps falling while its validation AbsRel against the quarter-scale
+    ground truth does not, and the two criteria pick different checkpoints."""
+    train = tiny_drive
+    val = synthetic_drive(frames=4, seed=4, width=192, height=64, lead_vehicles=1, drive_id=2)
     gt = tmp_path / "annotated" / "val" / val.name / "proj_depth" / "groundtruth" / "image_02"
     gt.mkdir(parents=True)
     for png in sorted((val / "proj_depth" / "groundtruth" / "image_02").glob("*.png")):
@@ -224,7 +174,7 @@ def test_best_checkpoint_follows_the_validation_metric_not_the_loss(tmp_path, ca
     assert main(["train", "--config", str(REPO / "configs" / "lidartouch_monodepth2l.yaml"), "--kitti-root",
                  str(root), "--split", str(trains), "--val-split", str(vals), "--gt-root", str(tmp_path / "annotated"),
                  "--out", str(out), "--workers", "1", "--max-steps", "12", "--set", "run.checkpoint_every=2",
-                 "--set", "optim.lr=1e-3", *SMALL]) == 0
+                 "--set", "optim.lr=1e-3", "--set", "model.arch=monodepth2", *SMALL]) == 0
     assert "by val_abs_rel" in capsys.readouterr().out
     log = read_metrics(out)
     val_at = {r["step"]: r["val/abs_rel"] for r in log if "val/abs_rel" in r}

@@ -17,7 +17,6 @@ from geoservice.posecache import PoseCache
 from geoservice.projection import backproject, pixel_indices, project, scale_intrinsics, sparse_depth_from_camera_points
 from geoservice.se3 import make_T, relative, rot_y, transform_points
 from geoservice.sparsify import SparsifyParams, frame_sparse_depth
-from geoservice.synth.writer import write_synthetic_drive
 from geoservice.types import PoseStatus, RelativePose
 from learn.checkpoint import Checkpoint, ModelSpec
 from learn.data import (
@@ -37,10 +36,8 @@ CFG = DatasetConfig(height=SIZE[1], width=SIZE[0])
 
 
 @pytest.fixture(scope="module")
-def drive(tmp_path_factory):
-    root = tmp_path_factory.mktemp("dataset_synth")
-    return open_drive(write_synthetic_drive(root, frames=4, seed=11, width=320, height=96, lead_vehicles=1,
-                                            workers=1))
+def drive(synthetic_drive):
+    return open_drive(synthetic_drive(frames=4, seed=11, width=320, height=96, lead_vehicles=1))
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,6 @@ import pytest
 
 from geoservice.errors import DataError
 from geoservice.projection import sparse_depth
-from geoservice.synth.writer import write_synthetic_drive
 from learn.evaluation.ground_truth import ground_truth_depth
 from learn.evaluation.metrics import (
     MetricsAccumulator,
@@ -20,11 +19,10 @@ from learn.evaluation.metrics import (
 
 
 @pytest.fixture(scope="module")
-def small_drive(tmp_path_factory):
+def small_drive(synthetic_drive):
     from geoservice.drive import open_drive
 
-    root = tmp_path_factory.mktemp("metrics_synth")
-    return open_drive(write_synthetic_drive(root, frames=2, seed=5, width=160, height=64, workers=1))
+    return open_drive(synthetic_drive(frames=2, seed=5, width=160, height=64))
 
 
 def test_hand_computed_2x2():

@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 from torch import nn
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from learn.networks import Monodepth2, Monodepth2L, PoseNet, ResNetEncoder, build_depth_net
 from learn.networks.base import cast_weights_for_autocast, disp_to_depth, sparse_to_inverse_depth
@@ -223,18 +224,37 @@ def test_pose_net_gradients(pose_net: PoseNet) -> None:
     pose_net.zero_grad()
 
 
-@pytest.mark.parametrize("arch", ["monodepth2", "monodepth2l", "s2d", "nlspn", "acmnet", "san"])
-def test_weights_cast_once_compute_exactly_what_autocast_computes(arch: str) -> None:
-    """The inference fast path casts the conv / linear weights to bf16 once instead of in every
-    forward: the same roundings, so the same output bit for bit; the disparity heads stay fp32."""
+# The convolution operators as a dispatch mode sees them (inference mode keeps conv2d whole); each takes
+# (input, weight, bias, ...).
+CONVOLUTIONS = (torch.ops.aten.conv2d.default, torch.ops.aten.conv_transpose2d.input,
+                torch.ops.aten.convolution.default)
+
+
+class Bf16ConvolutionsInFp32(TorchDispatchMode):
+    """Computes every bf16 convolution as an fp32 convolution of the same bf16 values, rounded to bf16.
+
+    A CPU without native bf16 runs bf16 convolutions through PyTorch's reference loop (ACMNet at 64x64:
+    20 s a forward on 2 AVX2 cores). Two runs that feed every convolution the same inputs give the same
+    outputs under this kernel as under the real one, and any difference in an input (a value, a dtype)
+    shows in both, so comparing two runs under it tests what comparing them under the real kernel tests.
+    Mixed dtypes go to the real operator, which refuses them."""
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        if func in CONVOLUTIONS and args[0].dtype == args[1].dtype == torch.bfloat16:
+            x, w, b, *rest = args
+            return func(x.float(), w.float(), None if b is None else b.float(), *rest, **kwargs).to(torch.bfloat16)
+        return func(*args, **kwargs)
+
+
+def _autocast_then_cast_weights(arch: str) -> tuple[nn.Module, list[torch.Tensor], list[torch.Tensor]]:
+    """A network's outputs under bf16 autocast, then again with its weights cast once beforehand."""
     torch.manual_seed(0)
     net = build_depth_net(arch).eval()
     for m in net.modules():
         if isinstance(m, DepthDecoder):
             m.fp32_under_autocast = False
-    # The smallest size the networks take: without native bf16 (AVX2) a bf16 convolution falls back to
-    # PyTorch's reference loop (S2D at 64x128: ~80 s on 2 AVX2 cores); the roundings compared do not
-    # depend on the size.
+    # The smallest size the networks take; the roundings compared do not depend on the size.
     image = torch.rand(1, 3, 64, 64)
     sparse = torch.zeros(1, 1, 64, 64)
     sparse[..., 32::8, ::3] = torch.rand_like(sparse[..., 32::8, ::3]) * 40 + 2
@@ -242,9 +262,25 @@ def test_weights_cast_once_compute_exactly_what_autocast_computes(arch: str) -> 
         want = net(image, sparse)
         cast_weights_for_autocast(net, torch.bfloat16)
         got = net(image, sparse)
+    return net, want, got
+
+
+def _check_cast(net: nn.Module, want: list[torch.Tensor], got: list[torch.Tensor]) -> None:
     for w, g in zip(want, got, strict=True):
         assert g.dtype == torch.float32 and torch.equal(w, g)
     heads = [p for h in net.disparity_heads() for p in h.parameters()]
     assert heads and all(p.dtype == torch.float32 for p in heads)
     convs = [m.weight for m in net.modules() if isinstance(m, nn.Conv2d)]
     assert sum(w.dtype == torch.bfloat16 for w in convs) >= len(convs) - len(heads)
+
+
+@pytest.mark.parametrize("arch", ["monodepth2", "monodepth2l", "s2d", "nlspn", "acmnet", "san"])
+def test_weights_cast_once_compute_exactly_what_autocast_computes(arch: str) -> None:
+    """The inference fast path casts the conv / linear weights to bf16 once instead of in every
+    forward: the same roundings, so the same output bit for bit; the disparity heads stay fp32."""
+    with Bf16ConvolutionsInFp32():
+        _check_cast(*_autocast_then_cast_weights(arch))
+
+
+def test_weights_cast_once_compute_what_autocast_computes_with_the_real_bf16_kernels() -> None:
+    _check_cast(*_autocast_then_cast_weights("monodepth2l"))

@@ -96,22 +96,16 @@ def test_imu_loss_joins_with_its_weight() -> None:
     assert torch.allclose(with_imu.loss - without.loss, torch.tensor(1.0))
 
 
-def test_photometric_objective_is_lowest_at_the_true_depth_with_cached_pnp_poses(tmp_path) -> None:
+def test_photometric_objective_is_lowest_at_the_true_depth_with_cached_pnp_poses(synthetic_drive, pose_cache_of
+                                                                                   ) -> None:
     """The whole chain (synthetic drive, PnP pose cache, dataset, warping, loss) rewards the true depth."""
-    from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
-    from geoservice.posecache import PoseCache
-    from geoservice.synth.writer import write_synthetic_drive
     from learn.config import load_config
     from learn.data.batch import collate
     from learn.trainer import build_dataset, with_resolution
 
-    root = write_synthetic_drive(tmp_path / "d", frames=4, seed=5, width=320, height=96, lead_vehicles=0, workers=1)
-    params = PoseBuildParams()
-    from geoservice.drive import open_drive
-    with PoseCache(tmp_path / "p.sqlite", params.to_dict()) as cache:
-        build_poses([plan_drive(open_drive(root), params)], cache, params)
+    root = synthetic_drive(frames=4, seed=5, width=320, height=96, lead_vehicles=0)
     cfg = with_resolution(load_config(None), 96, 320)
-    ds = build_dataset(cfg, [root], tmp_path / "p.sqlite", train=False)
+    ds = build_dataset(cfg, [root], pose_cache_of(root), train=False)
     batch = collate([ds[i] for i in range(len(ds))])
     assert batch.pose_valid.all()
     gt = torch.where(batch.gt_depth > 0, batch.gt_depth, torch.full_like(batch.gt_depth, 100.0))

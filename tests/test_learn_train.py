@@ -13,31 +13,49 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from eigen_reference import frame_metrics, mean_metrics
 
 from api.cli.main import main
 from geoservice.depth_png import read_depth_png
-from geoservice.synth.writer import write_synthetic_drive
-from learn.checkpoint import load_checkpoint
+from geoservice.drive import open_drive
+from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from learn.checkpoint import ModelSpec, load_checkpoint
 from learn.config import ConfigError, load_config
+from learn.inference import DepthPredictor
+from learn.networks import NETWORKS
+from learn.objective import Objective, lidar_term, photometric_term, smoothness_term, supervised_term
 from learn.runlog import read_metrics
 from learn.trainer import lr_factor
 
 REPO = Path(__file__).resolve().parents[1]
+# Where the network does not matter (resume, DDP): the smallest one, the camera-only Monodepth2 (half the
+# parameters of Monodepth2-L, so half the checkpoint to write), with the config's LiDAR supervision.
+SMALLEST_NETWORK = ["--set", "model.arch=monodepth2"]
 SMALL = ["--height", "64", "--width", "192", "--set", "data.batch_size=2", "--set", "run.log_every=1",
          "--set", "run.bn_recalibration_batches=2", "-q"]
 
 
-@pytest.fixture(scope="module")
-def tiny_drive(tmp_path_factory) -> Path:
-    """A 6-frame synthetic drive at 192x64 with a lead vehicle."""
-    return write_synthetic_drive(tmp_path_factory.mktemp("tiny"), frames=6, seed=3, width=192, height=64,
-                                 lead_vehicles=1, workers=1)
-
-
 @pytest.mark.parametrize("path", sorted((REPO / "configs").glob("*.yaml")), ids=lambda p: p.stem)
-def test_every_shipped_config_is_valid(path: Path) -> None:
+def test_every_shipped_config_builds_its_network_and_objective(path: Path) -> None:
     cfg = load_config(path)
     assert cfg.data.height % 32 == 0 and cfg.name
+    spec = ModelSpec.of(cfg)
+    torch.manual_seed(0)
+    net = spec.build()   # in training mode: the batch norms of an untrained network have no statistics yet
+    assert type(net) is NETWORKS[cfg.model.arch]
+    assert (net.min_depth, net.max_depth) == (cfg.model.min_depth, cfg.model.max_depth)
+    image = torch.rand(1, 3, 64, 64)
+    sparse = torch.zeros(1, 1, 64, 64)
+    sparse[..., 40::8, ::3] = 20.0
+    with torch.no_grad():
+        disps = net(image, sparse if spec.needs_lidar else None)
+    assert disps[0].shape == (1, 1, 64, 64) and all(((d > 0) & (d < 1)).all() for d in disps)
+    # The loss terms the config names (paper, Table 5): its data term, smoothness when weighted.
+    objective = Objective(cfg.loss)
+    want = supervised_term if cfg.loss.supervised_gt else photometric_term if cfg.loss.lidar == "none" else lidar_term
+    assert objective.terms[0] is want
+    assert (smoothness_term in objective.terms) == (cfg.loss.smoothness > 0)
+    assert spec.depth_scale == 1 / cfg.pose.translation_scale
 
 
 def test_overrides_and_errors_name_the_key(tmp_path) -> None:
@@ -78,7 +96,9 @@ def _train(drive: Path, out: Path, *extra: str) -> int:
 
 def test_train_writes_run_folder_and_loss_goes_down(tiny_drive, tmp_path) -> None:
     out = tmp_path / "run"
-    assert _train(tiny_drive, out, "--max-steps", "8", "--set", "optim.lr=1e-3") == 0
+    # lr 3e-4: at 1e-3 Adam's first steps (every weight moves by the learning rate) overshoot to the far
+    # end of the depth range, and 8 steps do not bring it back.
+    assert _train(tiny_drive, out, "--max-steps", "8", "--set", "optim.lr=3e-4") == 0
     assert (out / "config.yaml").exists() and (out / "checkpoints" / "last.pt").exists()
     assert (out / "checkpoints" / "best.pt").exists() and (out / "poses.sqlite").exists()
     assert list((out / "tensorboard").iterdir())
@@ -91,16 +111,14 @@ def test_train_writes_run_folder_and_loss_goes_down(tiny_drive, tmp_path) -> Non
     assert ckpt.spec.height == 64 and ckpt.spec.needs_lidar and ckpt.state.step == 8
 
 
-def test_killed_run_resumes_to_the_same_weights(tiny_drive, tmp_path) -> None:
-    common = ["--max-steps", "6", "--set", "run.checkpoint_every=2"]
+def test_killed_run_resumes_to_the_same_weights(tiny_drive, pose_cache_of, tmp_path) -> None:
+    common = ["--max-steps", "6", "--set", "run.checkpoint_every=2", "--pose-cache", str(pose_cache_of(tiny_drive)),
+              *SMALLEST_NETWORK]
     whole = tmp_path / "whole"
     assert _train(tiny_drive, whole, *common) == 0
     killed = tmp_path / "killed"
-    # the pose cache is built first, so both runs read the same poses
-    (killed).mkdir()
-    (killed / "poses.sqlite").write_bytes((whole / "poses.sqlite").read_bytes())
     args = ["train", "--config", str(REPO / "configs" / "lidartouch_monodepth2l.yaml"), "--drive", str(tiny_drive),
-            "--out", str(killed), "--pose-cache", str(killed / "poses.sqlite"), *SMALL, *common]
+            "--out", str(killed), *SMALL, *common]
     proc = subprocess.Popen([sys.executable, "-m", "api.cli.main", *args], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
     last = killed / "checkpoints" / "last.pt"
@@ -125,12 +143,10 @@ def test_killed_run_resumes_to_the_same_weights(tiny_drive, tmp_path) -> None:
     assert all(la[s] == lb[s] for s in range(stopped_at + 1, 7))
 
 
-def test_ddp_two_processes_match_one_process(tiny_drive, tmp_path) -> None:
-    cache = tmp_path / "poses.sqlite"
+def test_ddp_two_processes_match_one_process(tiny_drive, pose_cache_of, tmp_path) -> None:
     one = tmp_path / "one"
     common = ["--max-steps", "3", "--set", "data.batch_size=4", "--set", "data.flip_prob=0",
-              "--set", "data.jitter=false", "--pose-cache", str(cache)]
-    assert main(["poses", "build", "--drive", str(tiny_drive), "--cache", str(cache), "--workers", "1", "-q"]) == 0
+              "--set", "data.jitter=false", "--pose-cache", str(pose_cache_of(tiny_drive)), *SMALLEST_NETWORK]
     cmd = ["train", "--config", str(REPO / "configs" / "lidartouch_monodepth2l.yaml"), "--drive", str(tiny_drive),
            *SMALL, *common]
     assert main([*cmd, "--out", str(one)]) == 0
@@ -175,7 +191,14 @@ def test_predict_and_evaluate_cli(tiny_drive, tmp_path, capsys) -> None:
                  str(tmp_path / "eval")]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["frames"] == 6 and res["gt_sources"] == {"improved": 6}
-    assert res["metric"]["count"] == 6 and res["metric"]["abs_rel"] > 0
+    assert res["metric"]["count"] == 6
+    # The numbers are those of the Eigen protocol written out plainly (tests/eigen_reference.py) on the
+    # drive's exact depth PNGs.
+    predictor, drive = DepthPredictor.load(ckpt, "cpu", "auto"), open_drive(tiny_drive)
+    plain = mean_metrics([frame_metrics(predictor.predict(drive.image(f), frame_sparse_depth(
+        drive, f, SparsifyParams(beams=4))[0]), read_depth_png(drive.depth_gt_path(f))) for f in range(6)])
+    for k, v in plain.items():
+        assert res["metric"][k] == pytest.approx(v, rel=1e-6), k
     assert set(res["cdr"]) == {f"{t / 10:.1f}" for t in range(1, 11)}
     assert (tmp_path / "eval" / "cdr.png").exists() and (tmp_path / "eval" / "cdr.csv").exists()
     bad = tmp_path / "bad.pt"

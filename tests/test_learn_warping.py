@@ -11,7 +11,7 @@ import torch
 
 from geoservice.drive import open_drive
 from geoservice.se3 import relative, so3_exp
-from geoservice.synth.writer import synthetic_ground_truth, write_synthetic_drive
+from geoservice.synth.writer import synthetic_ground_truth
 from learn.losses.photometric import photometric_error
 from learn.warping import (
     axis_angle_to_matrix,
@@ -153,9 +153,8 @@ def test_warp_batch_elements_independent_and_differentiable() -> None:
 # --- the synthetic drive: true depth + true pose reconstructs the target ------------------------------
 
 @pytest.fixture(scope="module")
-def small_drive(tmp_path_factory):
-    root = write_synthetic_drive(tmp_path_factory.mktemp("warp_drive"), frames=3, seed=11, width=320, height=96,
-                                 lead_vehicles=0, workers=1)
+def small_drive(synthetic_drive):
+    root = synthetic_drive(frames=3, seed=11, width=320, height=96, lead_vehicles=0)
     return open_drive(root), synthetic_ground_truth(root)["T_world_cam"]
 
 

@@ -20,14 +20,14 @@ from geoservice.drive import open_drive
 from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
 from geoservice.posecache import PoseCache
 from geoservice.se3 import relative, rotation_error_deg, translation_error
-from geoservice.synth.writer import synthetic_ground_truth, write_synthetic_drive
+from geoservice.synth.writer import synthetic_ground_truth
 from geoservice.types import PoseStatus
 
 
 @pytest.fixture(scope="module")
-def synth10(tmp_path_factory) -> Path:
+def synth10(synthetic_drive) -> Path:
     """A 10-frame synthetic drive at KITTI size with one lead vehicle (16 requested pairs)."""
-    return write_synthetic_drive(tmp_path_factory.mktemp("synth10"), frames=10, seed=11, lead_vehicles=1, workers=2)
+    return synthetic_drive(frames=10, seed=11, lead_vehicles=1)
 
 
 def _cli(capsys, *argv: str) -> tuple[int, str, str]:
@@ -70,12 +70,10 @@ def test_synthetic_drive_poses_are_exact_to_a_centimetre(synth10, tmp_path, caps
 # --- 2. the real drive against OXTS ------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
-def real_cache(real_drive_path, tmp_path_factory) -> Path:
-    cache = tmp_path_factory.mktemp("real_poses") / "poses.sqlite"
-    rc = main(["poses", "build", "--drive", str(real_drive_path), "--cache", str(cache), "--beams", "4",
-               "--offsets=-1,1", "--workers", "2", "-q"])
-    assert rc == 0
-    return cache
+def real_cache(real_pose_cache) -> Path:
+    """The session's pose cache of the real drive: README.md's ``lidartouch poses build`` (4 beams, pairs
+    t -> t+-1, the +-2 pairs in the graph; tests/conftest.py)."""
+    return real_pose_cache
 
 
 def test_real_drive_every_pair_usable_and_accurate_against_oxts(real_cache, capsys) -> None:

@@ -1,5 +1,5 @@
-"""Every ``lidartouch`` command line that README.md writes (in its tables, its examples and its prose)
-parses as written; the negative offset lists it shows work in a real build."""
+"""Every ``lidartouch`` command line that README.md and the pages of docs/ write (in their tables, their
+examples and their prose) parses as written; the negative offset lists they show work in a real build."""
 
 from __future__ import annotations
 
@@ -13,12 +13,15 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import README_POSE_BUILD
 
 from api.cli.main import COMMANDS, parse_args
 from geoservice.posecache import PoseCache
 
 REPO = Path(__file__).resolve().parents[1]
-README = (REPO / "README.md").read_text()
+# README.md and every page it links to in docs/.
+PAGES = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
+TEXT = "\n".join(p.read_text() for p in PAGES)
 
 ACTIONS = ("build", "export", "eval")  # of ``lidartouch poses``
 # Values for the placeholders of the synopses (numbers where the option takes one).
@@ -28,11 +31,11 @@ NUMBERS = {"N": "2", "H": "64", "W": "192", "K": "2", "S": "1", "P": "8000"}
 def _code_lines() -> list[str]:
     """Lines of the fenced code blocks, with backslash continuations joined and comments dropped."""
     lines, joined = [], ""
-    for block in re.findall(r"```[a-z]*\n(.*?)```", README, flags=re.S):
+    for block in re.findall(r"```[a-z]*\n(.*?)```", TEXT, flags=re.S):
         for line in block.splitlines():
             joined += line.rstrip("\\").strip() + " "
             if not line.rstrip().endswith("\\"):
-                lines.append(re.sub(r"\s+#.*$", "", joined).strip())
+                lines.append(re.sub(r"(^|\s+)#.*$", "", joined).strip())
                 joined = ""
     return lines
 
@@ -40,7 +43,7 @@ def _code_lines() -> list[str]:
 def _spans() -> list[str]:
     """The inline code spans outside the code blocks (table cells and prose); a table's escaped pipe
     is the ``|`` of a choice."""
-    text = re.sub(r"```.*?```", "", README, flags=re.S)
+    text = re.sub(r"```.*?```", "", TEXT, flags=re.S)
     return [span.replace("\\|", "|") for span in re.findall(r"`([^`\n]+)`", text)]
 
 
@@ -138,11 +141,13 @@ def test_negative_offsets_in_a_real_build_of_a_small_drive(synth_root, tmp_path)
         assert len(c.poses(None, "smoothed")) == 8     # targets 1..4 of 6 frames, both neighbours
 
 
-def test_the_readme_pose_build_on_the_real_drive(real_drive_path, tmp_path) -> None:
-    cache = tmp_path / "poses.sqlite"
-    r = _lidartouch("poses", "build", "--drive", real_drive_path, "--cache", cache, "--offsets", "-1,1",
-                    "--graph-offsets", "-2,2", "-q")
-    assert r.returncode == 0, r.stderr
+def test_the_readme_pose_build_on_the_real_drive(real_pose_build) -> None:
+    """The session's pose cache of the real drive is README.md's command line run as written (the
+    console script: tests/conftest.py), which this checks."""
+    builds = [line for line in LINES if line[:2] == ["poses", "build"]]
+    assert any(" ".join(README_POSE_BUILD) in " ".join(b) for b in builds)
+    assert real_pose_build.returncode == 0, real_pose_build.stderr
+    cache = real_pose_build.path
     assert _offsets(cache, requested_only=False) == {-2, -1, 1, 2}
     with PoseCache(cache) as c:
         smoothed = c.poses(None, "smoothed")

@@ -12,25 +12,24 @@ import pytest
 from api.cli.main import main
 from api.service.client_demo import BackgroundServer
 from api.service.settings import Settings
-from geoservice.synth.writer import write_synthetic_drive
 from learn.checkpoint import load_checkpoint
 from learn.runlog import read_metrics
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = str(REPO / "configs" / "lidartouch_monodepth2l.yaml")
-STEPS = 12
+STEPS = 8
 COMMON = ["--height", "64", "--width", "192", "--set", "data.batch_size=2", "--set", "run.log_every=1",
           "--set", "run.bn_recalibration_batches=1", "--set", "run.checkpoint_every=2", "--max-steps", str(STEPS),
-          "--set", "data.jitter=false", "--workers", "1", "-q"]
+          "--set", "data.jitter=false", "--workers", "1", "-q",
+          # the network does not matter here: the smallest one (camera-only, the config's LiDAR supervision)
+          "--set", "model.arch=monodepth2"]
 
 
 @pytest.fixture(scope="module")
-def drive_and_cache(tmp_path_factory) -> tuple[Path, Path]:
-    root = tmp_path_factory.mktemp("svc_train")
-    drive = write_synthetic_drive(root, frames=24, seed=8, width=192, height=64, lead_vehicles=1, workers=2)
-    cache = root / "poses.sqlite"
-    assert main(["poses", "build", "--drive", str(drive), "--cache", str(cache), "--workers", "2", "-q"]) == 0
-    return drive, cache
+def drive_and_cache(synthetic_drive, pose_cache_of) -> tuple[Path, Path]:
+    # 10 targets: 5 steps of batch 2 before the poses of every target have been asked for once.
+    drive = synthetic_drive(frames=12, seed=8, width=192, height=64, lead_vehicles=1)
+    return drive, pose_cache_of(drive)
 
 
 def _losses(run: Path) -> dict[int, float]:
@@ -98,18 +97,16 @@ def test_service_poses_train_as_the_cache_file_does_and_a_lost_service_is_resume
         assert resumed[s] == pytest.approx(want[s], rel=1e-6, abs=1e-9), s
 
 
-def test_training_refuses_a_service_that_is_down_or_lacks_the_drive(drive_and_cache, tmp_path, capsys) -> None:
+def test_training_refuses_a_service_that_is_down_or_lacks_the_drive(drive_and_cache, synthetic_drive, pose_cache_of,
+                                                                    tmp_path, capsys) -> None:
     drive, _ = drive_and_cache
     args = ["train", "--config", CONFIG, "--drive", str(drive), *COMMON, "--set", "pose.service_retries=0"]
     assert main([*args, "--out", str(tmp_path / "down"), *_service("http://127.0.0.1:9")]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "cannot be reached" in err, err
-    empty = tmp_path / "empty.sqlite"
-    other = write_synthetic_drive(tmp_path / "other", frames=4, seed=9, width=192, height=64, workers=1,
-                                  drive_id=2)
-    assert main(["poses", "build", "--drive", str(other), "--cache", str(empty), "--workers", "1", "-q"]) == 0
+    other = pose_cache_of(synthetic_drive(frames=4, seed=9, width=192, height=64, drive_id=2))
     capsys.readouterr()
-    server = BackgroundServer(Settings(pose_cache=empty))
+    server = BackgroundServer(Settings(pose_cache=other))
     try:
         rc = main([*args, "--out", str(tmp_path / "lacks"), *_service(server.start())])
     finally:

@@ -12,11 +12,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from eigen_reference import frame_metrics, mean_metrics, velodyne_depth
 
 from api.cli.main import main
 from geoservice import jsonio
 from geoservice.depth_png import read_depth_png, write_depth_png
-from geoservice.fileio import atomic_write_bytes, atomic_write_json, write_png
+from geoservice.fileio import atomic_link, atomic_write_bytes, atomic_write_json, write_png
+from geoservice.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.types import PoseStatus
 from learn.evaluation.cdr import plot_cdr, write_cdr_csv
 from learn.runlog import RunLogger
@@ -44,12 +46,27 @@ def test_jsonio_writes_null_for_absent_numbers() -> None:
         jsonio.dumps({"x": object()})
 
 
-def test_evaluate_json_of_a_drive_without_masks_is_json(trained_checkpoint, real_drive_path, capsys) -> None:
-    assert main(["evaluate", "--checkpoint", str(trained_checkpoint), "--drive", str(real_drive_path), "--json",
-                 "-q"]) == 0
+def test_evaluate_json_of_frames_without_masks_is_json(trained_checkpoint, real_drive, data_root, tmp_path,
+                                                       capsys) -> None:
+    from learn.inference import DepthPredictor
+
+    frames = (0, 16, 32, 48)   # Eigen test frames of the drive
+    split = tmp_path / "test.txt"
+    split.write_text("".join(f"2011_09_26/{real_drive.path.name}/image_02/data/{f:010d}.png\n" for f in frames))
+    assert main(["evaluate", "--checkpoint", str(trained_checkpoint), "--kitti-root", str(data_root / "kitti_raw"),
+                 "--split", str(split), "--json", "-q"]) == 0
     out = strict_loads(capsys.readouterr().out)
     assert out["cdr_masks"] == 0 and set(out["cdr"].values()) == {None}   # no masks: no CDR, said as null
-    assert out["metric"]["count"] == 51 and out["metric"]["abs_rel"] > 0
+    assert out["metric"]["count"] == 4 and out["gt_sources"] == {"velodyne": 4}
+    # The numbers are those of the Eigen protocol written out plainly (tests/eigen_reference.py).
+    predictor = DepthPredictor.load(trained_checkpoint, "cpu", "auto")   # what evaluate runs by default
+    per_frame = []
+    for f in frames:
+        pred = predictor.predict(real_drive.image(f), frame_sparse_depth(real_drive, f, SparsifyParams(beams=4))[0])
+        per_frame.append(frame_metrics(pred, velodyne_depth(real_drive.path.parent, real_drive.scan_path(f),
+                                                            pred.shape[::-1])))
+    for k, v in mean_metrics(per_frame).items():
+        assert out["metric"][k] == pytest.approx(v, rel=1e-6), k
 
 
 def test_every_json_of_the_geometry_commands_is_json(synth_root, tmp_path, capsys) -> None:
@@ -100,6 +117,19 @@ def test_written_files_carry_the_mode_of_the_umask(tmp_path, umask) -> None:
     files = sorted(p for p in tmp_path.iterdir())
     assert [p.name for p in files] == ["a.bin", "a.json", "cdr.csv", "cdr.png", "d.png", "p.png"]  # no temporaries
     assert {p.name: _mode(p) for p in files} == {p.name: 0o666 & ~umask for p in files}
+
+
+def test_a_link_names_the_file_until_either_name_is_written_again(tmp_path) -> None:
+    """How best.pt and last.pt share one checkpoint file: a second name, replaced at once, and never
+    changed when the other name gets new content."""
+    atomic_write_bytes(tmp_path / "best.pt", b"step 10")
+    atomic_write_bytes(tmp_path / "last.pt", b"step 5")
+    atomic_link(tmp_path / "best.pt", tmp_path / "last.pt")
+    assert (tmp_path / "last.pt").read_bytes() == b"step 10"
+    assert (tmp_path / "last.pt").stat().st_ino == (tmp_path / "best.pt").stat().st_ino
+    atomic_write_bytes(tmp_path / "last.pt", b"step 20")
+    assert (tmp_path / "best.pt").read_bytes() == b"step 10" and (tmp_path / "last.pt").read_bytes() == b"step 20"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["best.pt", "last.pt"]   # no temporaries
 
 
 def test_sparsify_redoes_a_journalled_frame_whose_png_is_damaged(synth_root, tmp_path, capsys) -> None:

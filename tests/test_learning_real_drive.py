@@ -1,0 +1,79 @@
+"""The learning tier (``make test-learning``): LiDARTouch-Monodepth2-L (PnP poses, photometric + masked
+4-beam LiDAR) trained on frames 1-34 of the real drive, 100 steps at 96x320, judged without rescaling
+on frames 36-49, which it never saw, against their 64-beam scans: through the service where the
+upload holds no LiDAR, and for its metric scale with ``lidartouch evaluate``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from learning_check import held_out_pixels, median_rel
+
+from api.cli.main import main
+from api.service.client_demo import image_upload, lidar_uploads, serve_in_background
+from api.service.settings import Settings
+from geoservice.depth_png import decode_depth_png
+from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+
+pytestmark = pytest.mark.learning
+
+REPO = Path(__file__).resolve().parents[1]
+TRAIN = range(1, 35)
+HELD_OUT_FRAMES = range(36, 50)
+STEPS = 100
+# Measured (make test-learning; docs/testing.md): the bounds a run must stay within.
+HELD_OUT_REL = 0.30
+ABS_REL = 0.30
+SCALE = (0.85, 1.2)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(real_drive, real_pose_cache: Path, tmp_path_factory) -> Path:
+    from learn.config import load_config
+    from learn.trainer import Training, build_dataset, with_resolution
+
+    cfg = with_resolution(load_config(REPO / "configs" / "lidartouch_monodepth2l.yaml",
+                                      [f"optim.max_steps={STEPS}", "optim.lr=2e-4", "data.batch_size=4",
+                                       "run.checkpoint_every=50", "run.precision=fp32", "data.cache_images=true"]),
+                          96, 320)
+    dataset = build_dataset(cfg, [real_drive], real_pose_cache, samples=[(0, t) for t in TRAIN])
+    return Training.create(cfg, dataset, tmp_path_factory.mktemp("md2l") / "run").run().last
+
+
+def test_served_depth_of_an_unseen_frame_agrees_with_its_64_beam_scan(checkpoint: Path, real_drive,
+                                                                      record_property) -> None:
+    from learn.evaluation.ground_truth import ground_truth_depth
+
+    frame = 40
+    files = {"image": image_upload(real_drive, frame), **lidar_uploads(real_drive, frame)}
+    with serve_in_background(Settings(checkpoint=checkpoint, compute_threads=2)) as url, \
+            httpx.Client(base_url=url, timeout=120) as client:
+        r = client.post("/v1/depth", files=files)
+    assert r.status_code == 200, r.text
+    depth = decode_depth_png(r.content)
+    lidar = frame_sparse_depth(real_drive, frame, SparsifyParams(beams=4))[0].depth
+    scan, _ = ground_truth_depth(real_drive, frame, "velodyne")
+    rel = median_rel(depth, scan, held_out_pixels(lidar, scan))
+    record_property("held_out_rel", round(rel, 4))
+    assert rel < HELD_OUT_REL, f"median relative error at the held-out 64-beam pixels {rel:.3f}"
+
+
+def test_the_depth_of_unseen_frames_is_metric(checkpoint: Path, real_drive, data_root: Path, tmp_path: Path,
+                                             capsys, record_property) -> None:
+    split = tmp_path / "held_out.txt"
+    split.write_text("".join(f"2011_09_26/{real_drive.path.name}/image_02/data/{f:010d}.png\n"
+                             for f in HELD_OUT_FRAMES))
+    capsys.readouterr()
+    assert main(["evaluate", "--checkpoint", str(checkpoint), "--kitti-root", str(data_root / "kitti_raw"),
+                 "--split", str(split), "--gt", "velodyne", "--json", "-q"]) == 0
+    metric = json.loads(capsys.readouterr().out)["metric"]
+    assert metric["count"] == len(HELD_OUT_FRAMES)
+    for name in ("abs_rel", "rmse", "a1", "scale_ratio_median"):
+        record_property(name, round(metric[name], 4))
+    assert metric["abs_rel"] < ABS_REL, metric
+    assert SCALE[0] < metric["scale_ratio_median"] < SCALE[1], metric
+    assert np.isfinite(metric["rmse"])
