@@ -54,8 +54,8 @@ class DepthPredictor:
         ``precision``: "fp32", or "auto" / "bf16" / "fp16": channels-last and autocast to that dtype
         where the device computes it (the fast path of ``predict``, ``evaluate`` and the service; the
         network and its decoder converted in place). ``compile``: run the network through
-        ``torch.compile`` (measured on this project's 2-core CPU at 192x640: 46 against 62 ms per
-        forward in bf16, after a first call of about 40 s; worth it for long evaluations and servers)."""
+        ``torch.compile`` (faster forwards after a first call of most of a minute: docs/benchmarks.md;
+        worth it for long evaluations and servers)."""
         self.spec = spec
         self.step = step
         self.source = source

@@ -2,11 +2,11 @@
 precision: ``auto`` is bf16 autocast where the hardware runs it natively, fp32 elsewhere.
 
 On a CPU with AVX-512 bf16 or AMX, channels-last + bf16 autocast runs the conv networks 2-4x faster
-than fp32 (a training step of Monodepth2-L at 192x640: 1108 against 3877 ms on this project's CI
-machine); without those instructions bf16 is emulated and slower, so ``auto`` keeps fp32 there.
-Autocast leaves the losses, the optimiser state and the weights in fp32, and the depth decoder
-computes in fp32 under it (see :class:`learn.networks.depth_decoder.DepthDecoder`). ``auto`` is the
-trainer's default (``RunConfig.precision``); ``fp32`` switches it off.
+than fp32 (bench/train_speed.py; docs/benchmarks.md); without those instructions bf16 is emulated
+and slower, so ``auto`` keeps fp32 there. Autocast leaves the losses, the optimiser state and the
+weights in fp32, and the depth decoder computes in fp32 under it (see
+:class:`learn.networks.depth_decoder.DepthDecoder`). ``auto`` is the trainer's default
+(``RunConfig.precision``); ``fp32`` switches it off.
 """
 
 from __future__ import annotations

@@ -69,5 +69,5 @@ def add_inference_options(p: argparse.ArgumentParser) -> None:
                    help="auto (default): channels-last + bf16 autocast where the device computes bf16 natively, "
                         "else fp32; fp32: the reference path (a .onnx computes in fp32)")
     p.add_argument("--compile", action="store_true",
-                   help="run the network through torch.compile: ~1.35x faster per frame after a first frame that "
-                        "takes ~40 s on 2 cores (for evaluations of hundreds of frames)")
+                   help="run the network through torch.compile: faster frames after a slow first one (for "
+                        "evaluations of hundreds of frames; figures in docs/benchmarks.md)")

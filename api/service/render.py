@@ -15,7 +15,7 @@ NPY_MEDIA_TYPE = "application/x-npy"
 
 def depth_png(depth: np.ndarray) -> bytes:
     """KITTI depth PNG: uint16, metres x 256 (0 = none, at most 255.996 m), uncompressed: a server
-    answers on a fast link (2 against 12 ms of encoding for a 1242x375 map, 0.9 against 0.65 MB)."""
+    answers on a fast link, where encoding time counts more than bytes (docs/benchmarks.md)."""
     return encode_depth_png(depth, fast=True)
 
 

@@ -38,7 +38,7 @@ def _cpus() -> int:
 
 
 class Settings(BaseModel):
-    """Configuration of one service instance (see the README section for each variable)."""
+    """Configuration of one service instance (docs/service.md describes each variable)."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -48,8 +48,8 @@ class Settings(BaseModel):
     precision: Literal["auto", "fp32", "bf16", "fp16"] = Field(
         "auto", description="the depth network's arithmetic: auto = channels-last + bf16 autocast where the device "
                             "computes bf16 natively, else fp32")
-    compile: bool = Field(False, description="run the depth network through torch.compile: faster per request "
-                                             "(46 against 62 ms at 192x640 on 2 cores), ~40 s more at start-up")
+    compile: bool = Field(False, description="run the depth network through torch.compile: faster per request, "
+                                             "slower start-up (docs/benchmarks.md)")
     data_root: Path | None = Field(None, description="folder holding the drives that pose jobs may read")
     pose_cache: Path | None = Field(None, description="SQLite pose cache served by /v1/poses, written by jobs")
     jobs_db: Path | None = Field(None, description="SQLite job store (default: <pose_cache>.jobs.sqlite)")
