@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import pytest
 import torch
 
 from learn.config import LossConfig
@@ -94,6 +95,20 @@ def test_imu_loss_joins_with_its_weight() -> None:
     without = compute_objective(_disps(), _depth, batch, T, valid, cfg.model_copy(update={"imu": 0.0}), trans)
     assert abs(with_imu.parts["imu"] - 2.0) < 1e-6
     assert torch.allclose(with_imu.loss - without.loss, torch.tensor(1.0))
+
+
+def test_the_default_photometric_term_weighs_ssim_by_the_papers_alpha() -> None:
+    """Identity poses on uniform images: the default config's photometric part is, by hand,
+    0.85 (1 - SSIM) / 2 + 0.15 |I_t - I_s| (the paper's alpha, REFERENCE.md)."""
+    from learn.losses.ssim import C1
+
+    batch = _batch()
+    batch = replace(batch, image=torch.full_like(batch.image, 0.2), sources=torch.full_like(batch.sources, 0.5))
+    T = torch.eye(4).expand(2, 2, 4, 4).clone()
+    cfg = LossConfig().model_copy(update={"lidar": "none", "smoothness": 0.0, "automask": False, "scales": 1})
+    obj = compute_objective(_disps(), _depth, batch, T, torch.ones(2, 2, dtype=torch.bool), cfg)
+    s = (2 * 0.2 * 0.5 + C1) / (0.04 + 0.25 + C1)  # variances and covariance of uniform images are 0
+    assert obj.parts["photometric"] == pytest.approx(0.85 * (1 - s) / 2 + 0.15 * 0.3, rel=1e-5)  # float32
 
 
 def test_photometric_objective_is_lowest_at_the_true_depth_with_cached_pnp_poses(synthetic_drive, pose_cache_of
