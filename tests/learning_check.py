@@ -29,7 +29,7 @@ from geoservice.sparsify import SparsifyParams, frame_sparse_depth
 REPO = Path(__file__).resolve().parents[1]
 FRAME = 10
 SIZE = (64, 192)
-STEPS = 30
+STEPS = 40
 LR = 3e-4
 THREADS = 2
 LOSS_RATIO = 0.5
