@@ -16,7 +16,8 @@ vehicle masks, on frames it never trained on and, beside them, on its training f
    exact ground truth and instance masks).
 2. Real: trained on frames 0-34 of the real drive of ../shared/data, evaluated on frames 36-50 (never
    trained on; 35 is only a source image of 34) against their 64-beam scans projected into the image,
-   beside nearest-neighbour filling of the same 4-beam input (a free baseline a learned model must beat).
+   beside the classical completions of the same 4-beam input (nearest fill, ring interpolation: the free
+   baselines a learned model must beat).
 
     python bench/metric_scale.py [--budget 240] [--models md2l,acmnet,...] [--height 96 --width 320]
                                  [--skip-real] [--skip-synthetic] [--steps N] [--precision auto|fp32|bf16]
@@ -29,26 +30,23 @@ hundred steps leave the multi-scale network metric only on the LiDAR rows (scale
 1.65 real at 240 s); with it, 0.99-1.17 synthetic and 0.98 real. The goals (every LiDARTouch network
 metric, scale ratio in [0.9, 1.1]; LiDARTouch-ACMNet at least as good as LiDARTouch-Monodepth2-L on
 AbsRel on the synthetic test drive; the naive ablation far from it; every learned LiDAR model better
-than nearest-neighbour filling on the held-out real frames) are checked and printed under the tables.
+than the best classical completion on the held-out real frames) are checked and printed under the tables.
 """
 
 from __future__ import annotations
 
 import argparse
 import tempfile
-from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
-import numpy as np
 from common import build_pose_cache, real_drive_path
 
 from geoservice.drive import open_drive
 from geoservice.synth.writer import write_synthetic_drive
-from geoservice.types import SparseDepth
 from learn.config import load_config
 from learn.data.dataset import DepthDataset, valid_targets
 from learn.evaluate import Evaluation, evaluate_drive
+from learn.evaluation.classical import ClassicalPredictor
 from learn.inference import DepthPredictor
 from learn.trainer import Training, dataset_config, with_resolution
 
@@ -69,34 +67,7 @@ LIDARTOUCH = ("md2l", "s2d", "nlspn", "acmnet", "san")
 DEFAULT_MODELS = (*LIDARTOUCH, "acmnet_naive", BASELINE)
 REAL_TRAIN = range(0, 35)
 REAL_TEST = range(36, 51)
-NEAREST = "nearest-neighbour fill of the 4 beams"
-
-
-@dataclass
-class _Spec:
-    beams: int
-
-
-class NearestFill:
-    """The free baseline: every pixel takes the depth of the nearest 4-beam return (in the image plane).
-
-    Quacks like :class:`DepthPredictor` for :func:`learn.evaluate.evaluate_drive`."""
-
-    needs_lidar = True
-
-    def __init__(self, beams: int = 4) -> None:
-        self.spec = _Spec(beams)
-
-    def predict(self, image: np.ndarray, sparse: SparseDepth) -> np.ndarray:
-        depth = sparse.depth
-        empty = (depth <= 0).astype(np.uint8)
-        if empty.all():
-            return np.zeros_like(depth)
-        # Labels of the nearest zero pixel of ``empty`` (= a LiDAR pixel), one label per such pixel.
-        _, labels = cv2.distanceTransformWithLabels(empty, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
-        lut = np.zeros(labels.max() + 1, dtype=np.float32)
-        lut[labels[empty == 0]] = depth[empty == 0]
-        return lut[labels]
+CLASSICAL = (ClassicalPredictor("nearest"), ClassicalPredictor("rings"))
 
 
 def _config(name: str, extra: list[str], args):
@@ -147,9 +118,9 @@ def table(title: str, train_drive, train_frames, test_drive, test_frames, args, 
         results[key] = test
         print(f"{label:36s} {steps:6d} | {_cells(test):>41s} | {train.metric.abs_rel:13.3f} "
               f"{train.metric.scale_ratio_median:6.3f}", flush=True)
-    nearest = evaluate_drive(NearestFill(4), test_drive, test_frames)
-    results[NEAREST] = nearest
-    print(f"{NEAREST:36s} {'-':>6s} | {_cells(nearest):>41s} |")
+    for classical in CLASSICAL:
+        results[classical.label] = evaluate_drive(classical, test_drive, test_frames)
+        print(f"{classical.label:36s} {'-':>6s} | {_cells(results[classical.label]):>41s} |")
     goals(results)
     return results
 
@@ -168,12 +139,13 @@ def goals(results: dict[str, Evaluation]) -> None:
     if "acmnet" in results and "acmnet_naive" in results:
         a, n = results["acmnet"].metric.abs_rel, results["acmnet_naive"].metric.abs_rel
         print(f"goal: naive L4 far from LiDARTouch-ACMNet: AbsRel {n:.3f} against {a:.3f} ({n / a:.1f}x)")
-    near = results[NEAREST].metric.abs_rel
+    best = min((c.label for c in CLASSICAL), key=lambda k: results[k].metric.abs_rel)
+    near = results[best].metric.abs_rel
     for key in (*LIDARTOUCH, "acmnet_gt"):
         if key in results:
             a = results[key].metric.abs_rel
-            print(f"goal: {MODELS[key][0]} beats nearest-neighbour filling: AbsRel {a:.3f} < {near:.3f}: "
-                  f"{yes(a < near)}")
+            print(f"goal: {MODELS[key][0]} beats the best classical completion ({best}): AbsRel {a:.3f} < "
+                  f"{near:.3f}: {yes(a < near)}")
     if BASELINE in results and "md2l" in results:
         ours, base = results["md2l"], results[BASELINE]
         if ours.cdr_masks and base.cdr_masks:

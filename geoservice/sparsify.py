@@ -14,13 +14,14 @@ import json
 import os
 import zlib
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from geoservice import jsonio
 from geoservice.allocator import retain_freed_memory
+from geoservice.completion import METHODS, complete
 from geoservice.depth_png import encode_depth_png
 from geoservice.drive import Drive, open_drive
 from geoservice.errors import DataError
@@ -37,16 +38,24 @@ PARAMS = "params.json"
 
 @dataclass(frozen=True)
 class SparsifyParams:
-    """Which beams to keep (``beams`` by the official choice, or explicit ``rings``) and whether to
-    undo the ego motion within the sweep (needs OXTS)."""
+    """Which beams to keep (``beams`` by the official choice, or explicit ``rings``), whether to
+    undo the ego motion within the sweep (needs OXTS), and whether to write the sparse points
+    (``completion`` None) or their classical completion (:data:`geoservice.completion.METHODS`)."""
 
     beams: int | None = 4
     rings: tuple[int, ...] | None = None
     motion_compensation: bool = False
+    completion: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.completion is not None and self.completion not in METHODS:
+            raise ValueError(f"unknown completion {self.completion!r}: one of {', '.join(METHODS)}")
 
     def describe(self) -> dict:
         d = asdict(self)
         d["rings"] = None if self.rings is None else list(self.rings)
+        if self.completion is None:
+            del d["completion"]   # the folders of sparse depth read as they always have
         return d
 
 
@@ -64,13 +73,14 @@ def scan_sparse_depth(scan: Scan, calib: Calibration, size: tuple[int, int], bea
     pts = scan.points[keep]
     xyz = pts[:, :3] if motion is None else motion_compensate(pts, motion)
     sd = sparse_depth(xyz, calib.T_cam_velo, calib.K, size)
+    sd = replace(sd, rings=scan.rings[keep][sd.index])
     counts = {
         "rings": int(scan.num_rings),
         "points": len(scan.points),
         "points_kept": int(keep.sum()),
         "points_in_image": int(sd.in_image),
         "pixels": len(sd.index),
-        "beams_in_image": len(np.unique(scan.rings[keep][sd.index])),
+        "beams_in_image": len(np.unique(sd.rings)),
         "dropped_nonfinite": int(scan.dropped_nonfinite),
     }
     return sd, counts
@@ -129,7 +139,8 @@ def _process(task: tuple[str, int, SparsifyParams, str]) -> dict:
             ox = drive.oxts()
             state["poses"] = None if ox is None else ox.imu_poses()
         sd, entry = frame_sparse_depth(drive, frame, params, state.get("poses"))
-        data = encode_depth_png(sd.depth)
+        depth = sd.depth if params.completion is None else complete(sd, params.completion)
+        data = encode_depth_png(depth)
         atomic_write_bytes(Path(out_dir) / _png_name(frame), data, durable=False)
         return {**entry, "png_bytes": len(data), "png_crc32": zlib.crc32(data)}
     except DataError as exc:

@@ -89,6 +89,8 @@ class SparseDepth:
     index:   (M,) int64 index of each kept point in the input point array.
     in_image: number of input points that projected inside the image in front of the camera
              (before the z-buffer kept the nearest per pixel).
+    rings:   (M,) ring id of each kept point where the scan's rings are known
+             (:func:`geoservice.sparsify.scan_sparse_depth`), else None.
     """
 
     depth: np.ndarray
@@ -97,6 +99,7 @@ class SparseDepth:
     index: np.ndarray
     in_image: int = 0
     extra: dict = field(default_factory=dict)
+    rings: np.ndarray | None = None
 
 
 class PoseStatus(StrEnum):

@@ -70,7 +70,7 @@ def test_health_readiness_metrics_docs(client) -> None:
     _alive(client)
     r = client.get("/readyz")
     assert r.status_code == 200 and r.json()["ready"] and r.json()["checks"]["jobs"] == "running"
-    assert client.get("/v1/models").json() == {"models": []}
+    assert [m["name"] for m in client.get("/v1/models").json()["models"]] == ["classical"]  # no network
     assert "swagger" in client.get("/docs").text.lower()
     paths = client.get("/openapi.json").json()["paths"]
     assert {"/v1/depth", "/v1/sparse-depth", "/v1/pose", "/v1/poses", "/v1/pose-jobs"} <= set(paths)

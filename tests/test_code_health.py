@@ -166,8 +166,8 @@ def _imported(argv: list[str], **kw) -> tuple[subprocess.CompletedProcess, set[s
     return r, set(filter(None, last.removeprefix("IMPORTED").strip().split(",")))
 
 
-@pytest.mark.parametrize("argv", [["--help"], ["sparsify", "--help"], ["info", "--help"], ["poses", "build", "--help"],
-                                  ["synth", "--help"]], ids=" ".join)
+@pytest.mark.parametrize("argv", [["--help"], ["sparsify", "--help"], ["complete", "--help"], ["info", "--help"],
+                                  ["poses", "build", "--help"], ["synth", "--help"]], ids=" ".join)
 def test_geometry_commands_do_not_import_torch(argv: list[str]) -> None:
     r, imported = _imported(argv)
     assert r.returncode == 0, r.stderr

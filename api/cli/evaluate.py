@@ -11,6 +11,7 @@ from geoservice.drive import open_drive
 from learn.data.splits import samples_from_split
 from learn.evaluate import Evaluation, evaluate_drive, evaluate_frames, write_per_frame_csv
 from learn.evaluation.cdr import plot_cdr, write_cdr_csv
+from learn.evaluation.classical import ClassicalPredictor
 from learn.evaluation.ground_truth import GT_SOURCES
 from learn.evaluation.metrics import METRIC_NAMES
 from learn.inference import DepthPredictor
@@ -28,7 +29,9 @@ def configure(p: argparse.ArgumentParser) -> None:
                      "image (camera z, the original Eigen protocol), 'auto' = improved where the frame has it. Garg "
                      "crop, 1e-3 < gt < 80 m, averaged over frames with ground truth (the others are counted and "
                      "listed). Prints the Eigen metrics without rescaling (metric models) and with per-image median "
-                     "rescaling, the median scale ratio, and CDR(tau) where instance masks exist.")
+                     "rescaling, the median scale ratio, and CDR(tau) where instance masks exist; then, on the same "
+                     "frames, the classical completions of the same N-beam input (ring interpolation, nearest fill: "
+                     "no learning), the baseline the model must beat.")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--drive", help="evaluate every frame of this drive that has an image and a scan")
     src.add_argument("--kitti-root", help="KITTI raw root holding date/drive folders (with --split)")
@@ -40,7 +43,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gt", choices=GT_SOURCES, default="auto", help="ground truth (default auto)")
     add_inference_options(p)
     p.add_argument("--out", help="folder for per_frame.csv, and cdr.csv and cdr.png where instance masks exist")
-    p.add_argument("--json", action="store_true", help="print the results as JSON")
+    p.add_argument("--json", action="store_true", help="print the results as JSON (classical rows: 'classical')")
+    p.add_argument("--no-classical", action="store_true", help="skip the classical completions")
     p.add_argument("--quiet", "-q", action="store_true")
     p.set_defaults(func=run)
 
@@ -59,15 +63,22 @@ def print_depth_evaluation(result: Evaluation) -> None:
               + (", ..." if len(result.no_gt) > 5 else ""))
 
 
-def _evaluate(args, predictor: DepthPredictor) -> Evaluation:
+def print_classical(results: dict[str, Evaluation]) -> None:
+    rows = [[label, *(f"{getattr(r.metric, k):.3f}" for k in METRIC_NAMES), f"{r.metric.scale_ratio_median:.3f}",
+             r.metric.count] for label, r in results.items()]
+    print_table(rows, ["classical (no learning), metric", *TABLE_HEADINGS, "scale", "frames"])
+
+
+def _evaluate(args, predictors: list) -> list[Evaluation]:
+    """Each of ``predictors`` on the frames of --drive or --split (one progress bar for all)."""
     quiet = args.quiet or args.json
     if args.drive:
         if args.split:
             raise CommandError("--split goes with --kitti-root, not --drive")
         drive = open_drive(args.drive, args.gt_root)
         frames = sorted(set(drive.image_frames) & set(drive.scan_frames))
-        with progress_bar(len(frames), "evaluate", quiet) as advance:
-            return evaluate_drive(predictor, drive, frames, args.gt, advance)
+        with progress_bar(len(frames) * len(predictors), "evaluate", quiet) as advance:
+            return [evaluate_drive(p, drive, frames, args.gt, advance) for p in predictors]
     if not args.split:
         raise CommandError("--kitti-root needs --split")
     found = samples_from_split(args.split, args.kitti_root, (), args.gt_root)
@@ -76,13 +87,16 @@ def _evaluate(args, predictor: DepthPredictor) -> Evaluation:
         print(f"lidartouch evaluate: warning: {line}", file=sys.stderr)
     if not found.samples:
         raise CommandError(f"none of the frames of {args.split} is under {args.kitti_root}")
-    with progress_bar(len(found.samples), "evaluate", quiet) as advance:
-        return evaluate_frames(predictor, found.items, args.gt, advance)
+    with progress_bar(len(found.samples) * len(predictors), "evaluate", quiet) as advance:
+        return [evaluate_frames(p, found.items, args.gt, advance) for p in predictors]
 
 
 def run(args: argparse.Namespace) -> int:
     predictor = DepthPredictor.load(args.checkpoint, args.device, args.precision, args.compile)
-    result = _evaluate(args, predictor)
+    beams = predictor.spec.beams if predictor.needs_lidar else 4
+    classical = [] if args.no_classical else [ClassicalPredictor(m, beams) for m in ("rings", "nearest")]
+    result, *baselines = _evaluate(args, [predictor, *classical])
+    by_label = {c.label: r for c, r in zip(classical, baselines, strict=True)}
     if not result.frames:
         raise CommandError(f"none of the {len(result.no_gt)} frames has {args.gt} ground truth "
                            f"(first: {result.no_gt[0][0]} {result.no_gt[0][1]}); see --gt and --gt-root")
@@ -94,7 +108,9 @@ def run(args: argparse.Namespace) -> int:
             write_cdr_csv(out / "cdr.csv", {Path(args.checkpoint).stem: result.cdr})
             plot_cdr(out / "cdr.png", {Path(args.checkpoint).stem: result.cdr})
     if args.json:
-        print_json(result.as_dict())
+        print_json({**result.as_dict(), "classical": {k: r.metric.as_dict() for k, r in by_label.items()}})
     else:
         print_depth_evaluation(result)
+        if by_label:
+            print_classical(by_label)
     return 0

@@ -21,6 +21,7 @@ from geoservice.errors import DataError
 COMMANDS = {
     "info": "frames, calibration and rings per scan of a drive",
     "sparsify": "write N-beam sparse depth PNGs (KITTI format) for every scan of a drive",
+    "complete": "write dense depth PNGs completed from the N-beam LiDAR alone (no learning: the baseline)",
     "poses": "build, export and evaluate a pose cache (SIFT + RANSAC PnP + GTSAM)",
     "synth": "render a synthetic drive (KITTI raw or odometry layout) with exact ground truth",
     "train": "train a depth network (Monodepth2 / Monodepth2-L) from camera + few-beam LiDAR",

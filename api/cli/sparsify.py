@@ -1,4 +1,5 @@
-"""``lidartouch sparsify``: N-beam sparse depth PNGs for a drive."""
+"""``lidartouch sparsify``: N-beam sparse depth PNGs for a drive (and, shared with ``lidartouch
+complete``, the job that writes them)."""
 
 from __future__ import annotations
 
@@ -15,6 +16,12 @@ def configure(p: argparse.ArgumentParser) -> None:
                      "official ring choice) or explicit rings, project them into the rectified colour image with a "
                      "z-buffer and write DIR/<frame:010d>.png (uint16, metres x 256) and DIR/summary.json. "
                      "Frames already done are skipped when run again; a broken scan fails its frame only.")
+    add_job_arguments(p)
+    p.set_defaults(func=run)
+
+
+def add_job_arguments(p: argparse.ArgumentParser) -> None:
+    """The arguments of a per-frame depth PNG job of a drive (sparsify, complete)."""
     p.add_argument("--drive", required=True, help="drive folder")
     p.add_argument("--beams", type=int, default=4, help="beams to keep by the official choice (default 4)")
     p.add_argument("--rings", type=int_list,
@@ -26,19 +33,23 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="undo the ego motion within each sweep from OXTS (yaw and translation)")
     p.add_argument("--overwrite", action="store_true", help="redo every frame, even with other settings")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
-    p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    return run_job(args, "sparsify")
+
+
+def run_job(args: argparse.Namespace, command: str, completion: str | None = None) -> int:
+    """Write the PNGs of ``args.drive`` (``completion`` None: the sparse points) and print the summary."""
     if args.beams <= 0:
         raise CommandError("--beams must be positive")
     if args.workers is not None and args.workers < 1:
         raise CommandError("--workers must be at least 1")
     rings = args.rings or None
     params = SparsifyParams(beams=None if rings else args.beams, rings=rings,
-                            motion_compensation=args.motion_compensation)
+                            motion_compensation=args.motion_compensation, completion=completion)
     drive = open_drive(args.drive)
-    with progress_bar(len(drive.scan_frames), "sparsify", args.quiet) as advance:
+    with progress_bar(len(drive.scan_frames), command, args.quiet) as advance:
         report = run_sparsify(drive, args.out, params, workers=args.workers, overwrite=args.overwrite,
                               progress=advance)
     done = report.done
@@ -48,11 +59,11 @@ def run(args: argparse.Namespace) -> int:
         rows += [["rings per scan", "/".join(sorted({str(e["rings"]) for e in done}))],
                  ["beams in image", "/".join(sorted({str(e["beams_in_image"]) for e in done}))],
                  ["points in image (mean)", f"{sum(e['points_in_image'] for e in done) / len(done):.0f}"]]
-    print_table(rows, ["sparsify", str(args.out)])
+    print_table(rows, [command if completion is None else f"{command} ({completion})", str(args.out)])
     for e in report.done:
         if e["dropped_nonfinite"]:
-            print(f"lidartouch sparsify: warning: {drive.scan_path(e['frame'])}: {e['dropped_nonfinite']} "
+            print(f"lidartouch {command}: warning: {drive.scan_path(e['frame'])}: {e['dropped_nonfinite']} "
                   "non-finite points dropped", file=sys.stderr)
     for e in report.failed:
-        print(f"lidartouch sparsify: frame {e['frame']} failed: {e['error']}", file=sys.stderr)
+        print(f"lidartouch {command}: frame {e['frame']} failed: {e['error']}", file=sys.stderr)
     return 1 if report.failed else 0

@@ -1,7 +1,9 @@
-"""``POST /v1/depth``: the depth network on an uploaded frame; ``GET /v1/models``."""
+"""``POST /v1/depth``: the depth network on an uploaded frame, or the classical completion of its
+LiDAR (``model=classical``, no network); ``GET /v1/models``."""
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
@@ -14,14 +16,27 @@ from api.service.inputs import GeometryUploads
 from api.service.schemas import NO_MODEL_ERROR, UPLOAD_ERRORS, DepthStats, ModelOut, ModelsOut
 from api.service.state import ServiceState, State, add_queue_time
 from api.service.uploads import require_multipart
+from geoservice.completion import complete
+from geoservice.types import SparseDepth
 
 router = APIRouter(prefix="/v1", tags=["depth"])
 
-@router.get("/models", response_model=ModelsOut, summary="the depth model this server answers with")
+CLASSICAL = "classical"
+# What model=classical answers with: the best-measured completion of docs/geometry.md.
+CLASSICAL_INFO = {"method": "rings", "description": "ring interpolation of the scan's kept beams (inverse depth "
+                  "linear between the rings per column), no learning: the baseline of a learned model"}
+ModelName = Annotated[Literal["default", "classical"],
+                      Query(description="'default': the server's network (LIDARTOUCH_CHECKPOINT); 'classical': the "
+                                        "classical completion of the uploaded scan (no network; needs scan + calib)")]
+
+
+@router.get("/models", response_model=ModelsOut, summary="the depth models this server answers with")
 def models(state: State) -> ModelsOut:
+    classical = ModelOut(name=CLASSICAL, needs_lidar=True, info=CLASSICAL_INFO)
     if state.model is None:
-        return ModelsOut(models=[])
-    return ModelsOut(models=[ModelOut(name="default", needs_lidar=state.model.needs_lidar, info=state.model.info)])
+        return ModelsOut(models=[classical])
+    return ModelsOut(models=[ModelOut(name="default", needs_lidar=state.model.needs_lidar, info=state.model.info),
+                             classical])
 
 
 @dataclass(frozen=True)
@@ -33,22 +48,30 @@ class _Answer:
 
 
 def _predict(state: ServiceState, image_bytes: bytes, geo: GeometryUploads, beams: int | None, fmt: str,
-             preview: bool) -> _Answer:
+             preview: bool, classical: bool) -> _Answer:
     limit = state.settings.max_image_pixels
     rgb = inputs.image(image_bytes, "image", limit)
     h, w = rgb.shape[:2]
     lidar = inputs.lidar_input(geo, (w, h), beams, limit)
-    model = state.model
-    if model.needs_lidar and lidar.sparse is None:
-        raise HTTPException(422, "this model needs LiDAR: send scan with calib, or sparse_depth")
-    depth, model_s, waited_s = model.predict(rgb, lidar.sparse)
+    if classical:
+        if not isinstance(lidar.sparse, SparseDepth):
+            raise HTTPException(422, "model=classical completes a scan: send scan with calib")
+        t0 = time.perf_counter()
+        depth = complete(lidar.sparse, CLASSICAL_INFO["method"])
+        model_s, waited_s, info, max_depth = time.perf_counter() - t0, 0.0, {"name": CLASSICAL, **CLASSICAL_INFO}, None
+    else:
+        model = state.model
+        if model.needs_lidar and lidar.sparse is None:
+            raise HTTPException(422, "this model needs LiDAR: send scan with calib, or sparse_depth")
+        depth, model_s, waited_s = model.predict(rgb, lidar.sparse)
+        info, max_depth = model.info, model.info.get("max_depth")
     if preview:
-        return _Answer(render.preview_png(depth, model.info.get("max_depth")), "image/png", model_s, waited_s)
+        return _Answer(render.preview_png(depth, max_depth), "image/png", model_s, waited_s)
     if fmt == "npy":
         return _Answer(render.npy(depth), render.NPY_MEDIA_TYPE, model_s, waited_s)
     if fmt == "json":
         stats = render.depth_stats(depth, lidar.depth_map)
-        return _Answer(DepthStats(**stats, model_ms=round(model_s * 1000, 3), model=model.info).model_dump(),
+        return _Answer(DepthStats(**stats, model_ms=round(model_s * 1000, 3), model=info).model_dump(),
                        "application/json", model_s, waited_s)
     return _Answer(render.depth_png(depth), "image/png", model_s, waited_s)
 
@@ -68,14 +91,20 @@ async def depth(request: Request, state: State,
                 format: Annotated[Literal["png", "npy", "json"], Query(description="answer format")] = "png",
                 preview: Annotated[bool, Query(description="a colourised PNG instead of the depth values (format is "
                                                                      "then not used)")] = False,
+                model: ModelName = "default",
                 ) -> Response:
-    if state.model is None:
-        raise HTTPException(503, "this server has no depth model (start it with LIDARTOUCH_CHECKPOINT)")
+    classical = model == CLASSICAL
+    if classical and geo.scan is None:
+        raise HTTPException(422, "model=classical completes a scan: send scan with calib")
+    if not classical and state.model is None:
+        raise HTTPException(503, "this server has no depth model (start it with LIDARTOUCH_CHECKPOINT); "
+                                 "model=classical needs none")
     image_bytes = await uploads.read_file(image, "image", uploads.IMAGE)
-    answer = await state.compute(request, _predict, state, image_bytes, geo, beams_or_all(beams), format, preview)
+    answer = await state.compute(request, _predict, state, image_bytes, geo, beams_or_all(beams), format, preview,
+                                 classical)
     request.state.compute_s = answer.model_s
     add_queue_time(request, answer.waited_s)
-    state.metrics.compute.labels("depth_model").observe(answer.model_s)
+    state.metrics.compute.labels("depth_classical" if classical else "depth_model").observe(answer.model_s)
     if isinstance(answer.body, dict):
         return JSONResponse(answer.body)
     return Response(answer.body, media_type=answer.media_type)
