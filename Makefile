@@ -1,7 +1,7 @@
 # Set-up and the two everyday commands. Everything installs into .venv; nothing else is needed.
 #   make demo   - install, then run the end-to-end demo on a synthetic drive it renders itself
 #   make test   - install (with the dev tools), then run the test suite (what CI runs: minutes)
-#   make test-learning - the learning tier: short trainings on real frames (about an hour on 2 cores)
+#   make test-learning - the learning tier: short trainings on real frames (about 23 minutes on 2 cores)
 
 PYTHON ?= python3
 VENV ?= .venv
