@@ -114,7 +114,8 @@ def test_raw_pixels_and_a_sparse_depth_png_give_the_depth_of_the_png_files(clien
 
 def test_models_readiness_and_bad_depth_requests(client, frame) -> None:
     models = client.get("/v1/models").json()["models"]
-    assert len(models) == 1 and models[0]["needs_lidar"] and models[0]["info"]["arch"]
+    assert [m["name"] for m in models] == ["default", "classical"]
+    assert models[0]["needs_lidar"] and models[0]["info"]["arch"]
     assert "/" not in models[0]["info"]["checkpoint"]  # no server paths in answers
     assert client.get("/readyz").json()["checks"]["model"] == "loaded"
     r = client.post("/v1/depth", files={"image": frame["image"]})

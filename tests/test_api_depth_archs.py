@@ -57,7 +57,8 @@ def test_each_network_answers_depth_near_the_64_beam_scan(arch: str, real_drive,
     with serve_in_background(Settings(checkpoint=checkpoint, compute_threads=2)) as url, \
             httpx.Client(base_url=url, timeout=120) as client:
         models = client.get("/v1/models").json()["models"]
-        assert [m["info"]["arch"] for m in models] == [arch] and models[0]["needs_lidar"]
+        assert [m["name"] for m in models] == ["default", "classical"]
+        assert models[0]["info"]["arch"] == arch and models[0]["needs_lidar"]
         r = client.post("/v1/depth", files=files)
         assert r.status_code == 200, r.text
         r_without = client.post("/v1/depth", files={"image": files["image"]})

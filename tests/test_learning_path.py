@@ -72,7 +72,7 @@ def test_a_checkpoint_gives_one_depth_through_predict_the_service_and_onnx(arch:
     with serve_in_background(Settings(checkpoint=checkpoint, precision="fp32", compute_threads=1)) as url, \
             httpx.Client(base_url=url, timeout=120) as client:
         models = client.get("/v1/models").json()["models"]
-        assert [m["info"]["arch"] for m in models] == [arch]
+        assert [m["name"] for m in models] == ["default", "classical"] and models[0]["info"]["arch"] == arch
         assert models[0]["needs_lidar"] == (arch in LIDAR_ARCHS)
         npy = client.post("/v1/depth", files=files, params={"format": "npy"})
         assert npy.status_code == 200, npy.text
