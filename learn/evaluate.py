@@ -64,33 +64,60 @@ def predict_frame(predictor: DepthPredictor, drive: Drive, frame: int) -> np.nda
     return predictor.predict(drive.image(frame), sparse)
 
 
-def evaluate_frames(predictor: DepthPredictor, items: Sequence[tuple[Drive, int]], gt_source: str = "auto",
-                    progress: Callable[[int], None] | None = None) -> Evaluation:
-    """Metrics over the (drive, frame) ``items``, in order. A frame whose requested ground truth is
-    not on disk (``improved`` without its PNG) is predicted nowhere and listed in ``no_gt``; one whose
-    ground truth has no valid pixel in the crop is counted as skipped by the summaries."""
+class _Scores:
+    """What one predictor's evaluation accumulates, frame by frame."""
+
+    def __init__(self) -> None:
+        self.metric = MetricsAccumulator(rescale=False)
+        self.rescaled = MetricsAccumulator(rescale=True)
+        self.cdr = CDRAccumulator()
+        self.sources: dict[str, int] = {}
+        self.rows: list[FrameResult] = []
+
+    def add(self, drive: Drive, frame: int, kind: str, pred: np.ndarray, gt: np.ndarray) -> None:
+        self.sources[kind] = self.sources.get(kind, 0) + 1
+        self.rows.append(FrameResult(drive.name, frame, kind, self.metric.update(pred, gt)[0]))
+        self.rescaled.update(pred, gt)
+        self.cdr.add(pred, gt, drive.instances(frame), key=(drive.name, frame))
+
+    def result(self, no_gt: list[tuple[str, int]]) -> Evaluation:
+        return Evaluation(self.metric.result(), self.rescaled.result(), self.cdr.curve(), len(self.cdr.ratios),
+                          len(self.rows), self.sources, self.rows, list(no_gt))
+
+
+def evaluate_each(predictors: Sequence[DepthPredictor], items: Sequence[tuple[Drive, int]], gt_source: str = "auto",
+                  progress: Callable[[int], None] | None = None) -> list[Evaluation]:
+    """:func:`evaluate_frames` of each of ``predictors`` on the same ``items``, reading each frame's
+    image, ground truth and sparse depth (per beam count) once for all of them."""
     if not items:
         raise ValueError("no frame to evaluate")
-    metric = MetricsAccumulator(rescale=False)
-    rescaled = MetricsAccumulator(rescale=True)
-    cdr = CDRAccumulator()
-    sources: dict[str, int] = {}
-    rows: list[FrameResult] = []
+    scores = [_Scores() for _ in predictors]
     no_gt: list[tuple[str, int]] = []
     for drive, f in items:
         gt, kind = find_ground_truth(drive, f, gt_source)
         if gt is None:
             no_gt.append((drive.name, f))
         else:
-            pred = predict_frame(predictor, drive, f)
-            sources[kind] = sources.get(kind, 0) + 1
-            rows.append(FrameResult(drive.name, f, kind, metric.update(pred, gt)[0]))
-            rescaled.update(pred, gt)
-            cdr.add(pred, gt, drive.instances(f), key=(drive.name, f))
+            image, sparse = drive.image(f), {}
+            for predictor, score in zip(predictors, scores, strict=True):
+                lidar = None
+                if predictor.needs_lidar:
+                    beams = predictor.spec.beams
+                    if beams not in sparse:
+                        sparse[beams] = frame_sparse_depth(drive, f, SparsifyParams(beams=beams))[0]
+                    lidar = sparse[beams]
+                score.add(drive, f, kind, predictor.predict(image, lidar), gt)
         if progress:
             progress(1)
-    return Evaluation(metric.result(), rescaled.result(), cdr.curve(), len(cdr.ratios), len(rows), sources,
-                      rows, no_gt)
+    return [score.result(no_gt) for score in scores]
+
+
+def evaluate_frames(predictor: DepthPredictor, items: Sequence[tuple[Drive, int]], gt_source: str = "auto",
+                    progress: Callable[[int], None] | None = None) -> Evaluation:
+    """Metrics over the (drive, frame) ``items``, in order. A frame whose requested ground truth is
+    not on disk (``improved`` without its PNG) is predicted nowhere and listed in ``no_gt``; one whose
+    ground truth has no valid pixel in the crop is counted as skipped by the summaries."""
+    return evaluate_each([predictor], items, gt_source, progress)[0]
 
 
 def evaluate_drive(predictor: DepthPredictor, drive: Drive, frames: Sequence[int] | None = None,

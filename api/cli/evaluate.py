@@ -8,8 +8,9 @@ from pathlib import Path
 
 from api.cli.common import CommandError, add_inference_options, print_json, print_table, progress_bar
 from geoservice.drive import open_drive
+from geoservice.errors import DataError
 from learn.data.splits import samples_from_split
-from learn.evaluate import Evaluation, evaluate_drive, evaluate_frames, write_per_frame_csv
+from learn.evaluate import Evaluation, evaluate_each, write_per_frame_csv
 from learn.evaluation.cdr import plot_cdr, write_cdr_csv
 from learn.evaluation.classical import ClassicalPredictor
 from learn.evaluation.ground_truth import GT_SOURCES
@@ -70,25 +71,27 @@ def print_classical(results: dict[str, Evaluation]) -> None:
 
 
 def _evaluate(args, predictors: list) -> list[Evaluation]:
-    """Each of ``predictors`` on the frames of --drive or --split (one progress bar for all)."""
+    """Each of ``predictors`` on the frames of --drive or --split, each frame read once for all."""
     quiet = args.quiet or args.json
     if args.drive:
         if args.split:
             raise CommandError("--split goes with --kitti-root, not --drive")
         drive = open_drive(args.drive, args.gt_root)
-        frames = sorted(set(drive.image_frames) & set(drive.scan_frames))
-        with progress_bar(len(frames) * len(predictors), "evaluate", quiet) as advance:
-            return [evaluate_drive(p, drive, frames, args.gt, advance) for p in predictors]
-    if not args.split:
-        raise CommandError("--kitti-root needs --split")
-    found = samples_from_split(args.split, args.kitti_root, (), args.gt_root)
-    line = found.report(f"split {args.split}")
-    if line:
-        print(f"lidartouch evaluate: warning: {line}", file=sys.stderr)
-    if not found.samples:
-        raise CommandError(f"none of the frames of {args.split} is under {args.kitti_root}")
-    with progress_bar(len(found.samples) * len(predictors), "evaluate", quiet) as advance:
-        return [evaluate_frames(p, found.items, args.gt, advance) for p in predictors]
+        items = [(drive, f) for f in sorted(set(drive.image_frames) & set(drive.scan_frames))]
+        if not items:
+            raise DataError(drive.path, "has no frame with both an image and a scan to evaluate")
+    else:
+        if not args.split:
+            raise CommandError("--kitti-root needs --split")
+        found = samples_from_split(args.split, args.kitti_root, (), args.gt_root)
+        line = found.report(f"split {args.split}")
+        if line:
+            print(f"lidartouch evaluate: warning: {line}", file=sys.stderr)
+        if not found.samples:
+            raise CommandError(f"none of the frames of {args.split} is under {args.kitti_root}")
+        items = found.items
+    with progress_bar(len(items), "evaluate", quiet) as advance:
+        return evaluate_each(predictors, items, args.gt, advance)
 
 
 def run(args: argparse.Namespace) -> int:
