@@ -31,7 +31,7 @@ from geoservice.matching import MatchParams, TargetPoints, correspondences, targ
 from geoservice.parallel import run_tasks
 from geoservice.pnp import PnPParams, solve_pnp
 from geoservice.posecache import PoseCache
-from geoservice.rejection import RejectionParams, reject_by_translation_median
+from geoservice.rejection import RejectionParams, reject_outliers
 from geoservice.smoothing import SmoothingParams, smooth
 from geoservice.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.types import PoseStatus, RelativePose
@@ -267,23 +267,32 @@ def finalize_drive(cache: PoseCache, plan: DrivePlan, params: PoseBuildParams) -
     pnp = [p for _, p in cache.poses(drive.name, "pnp", requested_only=False)]
     wanted = set(plan.pairs)
     pnp = [p for p in pnp if (p.target, p.source) in wanted]
-    filtered = reject_by_translation_median(pnp, params.rejection)
+    priors = drive.oxts_camera_poses() if params.oxts_priors else None
+    filtered = reject_outliers(pnp, params.rejection, priors)
     smoothed: list[RelativePose] = []
     trajectory = None
     if params.smooth == "gtsam":
-        priors = drive.oxts_camera_poses() if params.oxts_priors else None
         result = smooth(plan.frames, filtered, plan.pairs, priors, params.smoothing)
         trajectory = result.poses
         by_pair = {(p.target, p.source): p for p in filtered}
         for t, s in plan.pairs:
-            if (t, s) not in result.pairs:
-                continue
-            T, cov = result.pairs[(t, s)]
-            f = by_pair[(t, s)]
-            status = PoseStatus.OK if f.usable else PoseStatus.SMOOTHED
-            reason = "" if f.usable else f"filled by the pose graph ({f.status})"
-            smoothed.append(replace(f, T=T, covariance=cov, status=status, method="smoothed", reason=reason))
+            if (t, s) in result.pairs:
+                T, cov = result.pairs[(t, s)]
+                smoothed.append(replace(by_pair[(t, s)], T=T, covariance=cov, method="smoothed",
+                                        **smoothed_status(by_pair[(t, s)], result.dropped.get((t, s)), params)))
     cache.replace_stage(drive.name, filtered, smoothed, trajectory, set(plan.requested))
+
+
+def smoothed_status(filtered: RelativePose, dropped_sigma: float | None, params: PoseBuildParams) -> dict:
+    """The status and reason of a pair's smoothed pose: its filtered one's where the graph used it,
+    ``dropped_by_smoothing`` where the robust pass dropped it, ``smoothed`` where it had none."""
+    if dropped_sigma is not None:
+        return {"status": PoseStatus.DROPPED_BY_SMOOTHING,
+                "reason": f"{dropped_sigma:.1f} standard deviations from the graph (limit "
+                          f"{params.smoothing.robust_sigma:g}): dropped, the pose is the graph's"}
+    if filtered.usable:
+        return {"status": filtered.status, "reason": filtered.reason}
+    return {"status": PoseStatus.SMOOTHED, "reason": f"filled by the pose graph ({filtered.status})"}
 
 
 # --- the build --------------------------------------------------------------------------------------
@@ -295,6 +304,7 @@ class DriveReport:
     ok: int = 0
     failed: int = 0
     rejected: int = 0
+    dropped: int = 0
     filled: int = 0
     median_t: float = float("nan")
     seconds: float = 0.0
@@ -310,7 +320,8 @@ def _report(cache: PoseCache, plan: DrivePlan, seconds: float, computed: int) ->
     ok = [p for p in pnp if p.status == PoseStatus.OK]
     return DriveReport(
         drive=name, pairs=len(plan.requested), ok=len(ok), failed=len(pnp) - len(ok),
-        rejected=sum(p.status == PoseStatus.REJECTED_BY_MEDIAN for p in filt.values()),
+        rejected=sum(PoseStatus(p.status).rejected for p in filt.values()),
+        dropped=sum(p.status == PoseStatus.DROPPED_BY_SMOOTHING for p in sm),
         filled=sum(p.status == PoseStatus.SMOOTHED for p in sm),
         median_t=float(np.median([p.translation_norm for p in ok])) if ok else float("nan"),
         seconds=seconds, computed=computed,

@@ -17,7 +17,7 @@ from geoservice.drive import Drive, open_drive, read_poses_file
 from geoservice.errors import DataError
 from geoservice.posecache import PoseCache
 from geoservice.se3 import invert, rotation_error_deg, translation_error
-from geoservice.types import POSE_METHODS, PoseMethod, RelativePose
+from geoservice.types import POSE_METHODS, PoseMethod, PoseStatus, RelativePose
 
 # Named references; anything else given as a reference is a KITTI poses file.
 REFERENCES = ("auto", "gt", "oxts")
@@ -123,16 +123,55 @@ def summarize(errors: list[PairError], missing: int, threshold_m: float = OUTLIE
 
 
 @dataclass(frozen=True)
+class FlaggedPair:
+    """A requested pair whose PnP pose the rules rejected (stage filtered), the robust pass dropped
+    (stage smoothed) or that was marked few_inliers, with the reason and the PnP pose's error against
+    the reference (m, degrees; None without one): was the pose that was set aside wrong?"""
+
+    drive: str
+    target: int
+    source: int
+    stage: PoseMethod
+    status: str
+    reason: str
+    pnp_translation_m: float | None
+    pnp_rotation_deg: float | None
+
+
+def flagged_pairs(cache: PoseCache, reference: dict[str, dict[int, np.ndarray]]) -> list[FlaggedPair]:
+    """The :class:`FlaggedPair` rows of a cache, by drive, target, source and stage."""
+    pnp = {(d, p.target, p.source): p for d, p in cache.poses(None, "pnp")}
+    out = []
+    for stage in ("filtered", "smoothed"):
+        for d, p in cache.poses(None, stage):
+            status = PoseStatus(p.status)
+            if not (status.rejected or status in (PoseStatus.DROPPED_BY_SMOOTHING, PoseStatus.FEW_INLIERS)):
+                continue
+            if stage == "smoothed" and status == PoseStatus.FEW_INLIERS:
+                continue  # the filtered row says it
+            raw = pnp.get((d, p.target, p.source))
+            ref = reference.get(d, {})
+            err = (pair_error(d, raw, ref) if raw is not None and raw.T is not None and p.target in ref
+                   and p.source in ref else None)
+            out.append(FlaggedPair(d, p.target, p.source, stage, status.value, p.reason,
+                                   None if err is None else err.translation_m,
+                                   None if err is None else err.rotation_deg))
+    return sorted(out, key=lambda f: (f.drive, f.target, f.source, f.stage))
+
+
+@dataclass(frozen=True)
 class CacheEvaluation:
-    """The errors of every method of a pose cache against one reference."""
+    """The errors of every method of a pose cache against one reference, and the pairs set aside."""
 
     reference: str
     summaries: dict[PoseMethod, ErrorSummary]
     pairs: dict[PoseMethod, list[PairError]]
+    flagged: list[FlaggedPair]
 
     def as_dict(self) -> dict:
         return {"reference": self.reference, "methods": {m: asdict(s) for m, s in self.summaries.items()},
-                "pairs": {m: [asdict(e) for e in errors] for m, errors in self.pairs.items()}}
+                "pairs": {m: [asdict(e) for e in errors] for m, errors in self.pairs.items()},
+                "flagged": [asdict(f) for f in self.flagged]}
 
 
 def evaluate_cache(cache: PoseCache, how: str = "auto") -> CacheEvaluation:
@@ -153,4 +192,4 @@ def evaluate_cache(cache: PoseCache, how: str = "auto") -> CacheEvaluation:
         errors, missing = pair_errors(cache.poses(None, method), reference)
         summaries[method] = summarize(errors, missing)
         pairs[method] = errors
-    return CacheEvaluation("/".join(sorted(names)), summaries, pairs)
+    return CacheEvaluation("/".join(sorted(names)), summaries, pairs, flagged_pairs(cache, reference))

@@ -103,19 +103,34 @@ class SparseDepth:
 
 
 class PoseStatus(StrEnum):
-    """Status of a relative pose (stored and answered as its value). ``ok`` and ``smoothed`` carry a
-    usable transform."""
+    """Status of a relative pose (stored and answered as its value). ``ok``, ``few_inliers``,
+    ``smoothed`` and ``dropped_by_smoothing`` carry a usable transform.
+
+    few_inliers: kept, but with too few inliers for its covariance to mean anything: the pose graph
+    weighs it by the fallback sigmas. rejected_by_*: the rules of :mod:`geoservice.rejection` (the
+    transform is kept for inspection, not used). smoothed: no usable measurement, the pose is the
+    graph's. dropped_by_smoothing: the robust pass of the graph dropped its measurement as beyond its
+    covariance; the pose is the graph's without it."""
 
     OK = "ok"
+    FEW_INLIERS = "few_inliers"
     TOO_FEW_POINTS = "too_few_points"
     RANSAC_FAILED = "ransac_failed"
     REJECTED_BY_MEDIAN = "rejected_by_median"
+    REJECTED_BY_DIRECTION = "rejected_by_direction"
+    REJECTED_BY_CONSISTENCY = "rejected_by_consistency"
+    REJECTED_BY_OXTS = "rejected_by_oxts"
     SMOOTHED = "smoothed"
+    DROPPED_BY_SMOOTHING = "dropped_by_smoothing"
     INPUT_ERROR = "input_error"
 
     @property
     def usable(self) -> bool:
-        return self in (PoseStatus.OK, PoseStatus.SMOOTHED)
+        return self in (PoseStatus.OK, PoseStatus.FEW_INLIERS, PoseStatus.SMOOTHED, PoseStatus.DROPPED_BY_SMOOTHING)
+
+    @property
+    def rejected(self) -> bool:
+        return self.value.startswith("rejected_by_")
 
 
 # Which pose of a pair: raw RANSAC PnP, after translation-median rejection, or from the GTSAM pose graph.

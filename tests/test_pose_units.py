@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
@@ -13,10 +15,11 @@ from geoservice.matching import lidar_depth_at, match_descriptors
 from geoservice.pnp import PnPParams, solve_pnp
 from geoservice.posebuild import PoseBuildParams, one_library_thread
 from geoservice.projection import project
-from geoservice.rejection import RejectionParams, reject_by_translation_median
+from geoservice.rejection import RejectionParams, loop_residual, reject_by_translation_median, reject_outliers
 from geoservice.se3 import invert, make_T, relative, rotation_error_deg, rpy_to_R, transform_points
-from geoservice.smoothing import smooth
+from geoservice.smoothing import SmoothingParams, smooth
 from geoservice.splits import read_split
+from geoservice.synth.outliers import direction_outliers, turned
 from geoservice.trajectory import chain_trajectory, format_kitti_trajectory, format_tum_trajectory
 from geoservice.types import PoseStatus, RelativePose
 
@@ -233,6 +236,150 @@ def test_smoothing_links_a_frame_with_no_pose_at_all() -> None:
     assert res.gap_links == [(2, 3)]
     assert set(res.pairs) == set(wanted)
     assert np.linalg.norm(res.pairs[(2, 3)][0][:3, 3] - relative(world[2], world[3])[:3, 3]) < 0.1
+
+
+# --- whole-motion rejection and the robust pass, on hand-made graphs -----------------------------------
+
+def _pairs(n: int, offsets=(-1, 1)) -> list[tuple[int, int]]:
+    return [(t, t + o) for t in range(n) for o in offsets if 0 <= t + o < n]
+
+
+def _measured(world: dict[int, np.ndarray], pairs, noise_m: float = 0.0, seed: int = 0) -> list[RelativePose]:
+    """Relative poses of ``pairs`` of the trajectory ``world``, their translations with Gaussian noise
+    of ``noise_m`` per axis, and the covariance that says so (rotation 1e-4 rad)."""
+    rng = np.random.default_rng(seed)
+    cov = np.diag([1e-8] * 3 + [max(noise_m, 1e-3) ** 2] * 3)
+    out = []
+    for t, s in pairs:
+        T = relative(world[t], world[s])
+        T[:3, 3] += rng.normal(0.0, noise_m, 3) if noise_m else 0.0
+        out.append(replace(_pose(t, s, T), covariance=cov, inliers=30))
+    return out
+
+
+def _turn(p: RelativePose, deg: float, seed: int = 0) -> RelativePose:
+    T = p.T.copy()
+    T[:3, 3] = turned(T[:3, 3], np.radians(deg), np.random.default_rng(seed))
+    return replace(p, T=T)
+
+
+def _statuses(poses: list[RelativePose]) -> dict[tuple[int, int], str]:
+    return {(p.target, p.source): p.status for p in poses if p.status != PoseStatus.OK}
+
+
+def test_the_direction_rule_rejects_a_step_of_the_right_length_pointing_wrong_and_keeps_a_turn_and_a_stop() -> None:
+    world = _trajectory(20)                      # 1 m a frame, turning 0.5 degrees a frame
+    poses = _measured(world, _pairs(20))
+    i = next(k for k, p in enumerate(poses) if (p.target, p.source) == (10, 11))
+    poses[i] = _turn(poses[i], 40.0)
+    assert reject_by_translation_median(poses)[i].status == PoseStatus.OK    # its length is right
+    out = reject_outliers(poses)
+    assert _statuses(out) == {(10, 11): PoseStatus.REJECTED_BY_DIRECTION}
+    assert "deg" in out[i].reason and out[i].T is not None
+    # a car at a stop: 1 cm steps in every direction are not judged (their end moves < direction_m)
+    still = {f: make_T(np.eye(3), np.random.default_rng(f).normal(0, 0.01, 3)) for f in range(12)}
+    assert _statuses(reject_outliers(_measured(still, _pairs(12)))) == {}
+
+
+def test_the_consistency_rule_rejects_the_one_of_two_opposite_poses_that_disagrees_with_its_neighbours() -> None:
+    world = _trajectory(16)
+    alone = RejectionParams(direction_deg=180.0)   # the direction rule off: the consistency rule decides
+    poses = _measured(world, _pairs(16))
+    at = {(p.target, p.source): k for k, p in enumerate(poses)}
+    poses[at[(8, 7)]] = _turn(poses[at[(8, 7)]], 20.0)
+    m, _ = loop_residual(poses[at[(8, 7)]].T, poses[at[(7, 8)]].T)
+    assert m > 0.3
+    out = reject_outliers(poses, alone)
+    assert _statuses(out) == {(8, 7): PoseStatus.REJECTED_BY_CONSISTENCY}
+    assert "with 7->8" in out[at[(8, 7)]].reason
+    # a rotation that does not close the loop (3 degrees), no direction to tell them apart: the fewer inliers
+    R = rpy_to_R(np.radians(3.0), 0.0, 0.0)
+    poses = _measured(world, _pairs(16))
+    k = at[(4, 5)]
+    poses[k] = replace(poses[k], T=make_T(R @ poses[k].T[:3, :3], poses[k].T[:3, 3]), inliers=20)
+    assert _statuses(reject_outliers(poses, alone)) == {(4, 5): PoseStatus.REJECTED_BY_CONSISTENCY}
+
+
+def test_the_oxts_rule_rejects_what_oxts_contradicts_only_when_given_oxts() -> None:
+    world = _trajectory(12)
+    poses = _measured(world, _pairs(12, (1,)))
+    poses[6] = replace(poses[6], T=poses[6].T @ make_T(np.eye(3), np.array([0.0, 0.0, 0.28])))
+    assert _statuses(reject_outliers(poses)) == {}                # 28 % longer: inside the length band
+    out = reject_outliers(poses, oxts=world)
+    assert _statuses(out) == {(6, 7): PoseStatus.REJECTED_BY_OXTS} and "from OXTS" in out[6].reason
+
+
+def test_a_pose_with_too_few_inliers_is_marked_and_weighed_by_the_fallback_sigmas() -> None:
+    world = _trajectory(12)
+    pairs = _pairs(12, (-2, -1, 1, 2))
+    poses = _measured(world, pairs)
+    k = pairs.index((5, 6))
+    biased = poses[k].T.copy()
+    biased[:3, 3] += [0.04, 0.0, 0.0]                     # 4 cm off with a 1 mm covariance and 7 inliers
+    poses[k] = replace(poses[k], T=biased, inliers=7)
+    marked = reject_outliers(poses)
+    assert _statuses(marked) == {(5, 6): PoseStatus.FEW_INLIERS} and marked[k].usable
+    trusted = reject_outliers(poses, RejectionParams(trusted_inliers=0))
+    assert _statuses(trusted) == {}
+    off = {name: translation_error_of(smooth(list(world), f, [(5, 6)]).pairs[(5, 6)][0], world, 5, 6)
+           for name, f in (("marked", marked), ("trusted", trusted))}
+    assert off["marked"] < 0.5 * off["trusted"], off
+
+
+def translation_error_of(T: np.ndarray, world: dict[int, np.ndarray], t: int, s: int) -> float:
+    return float(np.linalg.norm(T[:3, 3] - relative(world[t], world[s])[:3, 3]))
+
+
+def _moved(a, b, pairs) -> float:
+    """The largest translation difference (m) between two smoothing results over ``pairs``."""
+    return max(float(np.linalg.norm(a.pairs[p][0][:3, 3] - b.pairs[p][0][:3, 3])) for p in pairs)
+
+
+def test_the_robust_pass_drops_a_bad_measurement_and_leaves_the_graph_as_without_it() -> None:
+    world = _trajectory(20)
+    pairs = _pairs(20, (-2, -1, 1, 2))
+    wanted = _pairs(20)
+    poses = _measured(world, pairs, noise_m=0.005, seed=3)
+    k = pairs.index((9, 10))
+    poses[k] = _turn(poses[k], 90.0)
+    res = smooth(list(world), poses, wanted)
+    assert set(res.dropped) == {(9, 10)} and res.dropped[(9, 10)] > SmoothingParams().robust_sigma
+    without = smooth(list(world), poses[:k] + poses[k + 1:], wanted)
+    assert without.dropped == {}
+    assert _moved(res, without, wanted) < 1e-5    # the same optimum, to LM's tolerance
+    huber_only = smooth(list(world), poses, wanted, params=SmoothingParams(robust_rounds=0))
+    assert _moved(huber_only, without, wanted) > 1e-3    # Huber alone still lets the bad pose pull
+
+
+def test_the_robust_pass_drops_nothing_where_only_a_pair_and_its_reverse_join_two_frames() -> None:
+    world = _trajectory(12)
+    poses = _measured(world, _pairs(12), noise_m=0.005)
+    poses[8] = _turn(poses[8], 90.0)
+    assert smooth(list(world), poses, _pairs(12)).dropped == {}
+
+
+@pytest.mark.parametrize("offsets", [(-1, 1), (-2, -1, 1, 2)])
+def test_injected_outliers_of_the_wrong_direction_are_caught_and_leave_the_good_poses_alone(offsets) -> None:
+    world = _trajectory(40)
+    pairs = _pairs(40, offsets)
+    wanted = _pairs(40)
+    clean = _measured(world, pairs, noise_m=0.01, seed=5)
+
+    def new(poses):
+        return smooth(list(world), reject_outliers(poses), wanted)
+
+    today = smooth(list(world), reject_by_translation_median(clean), wanted, params=SmoothingParams(robust_rounds=0))
+    assert _moved(new(clean), today, wanted) < 1e-3
+    for seed in range(3):
+        bad, injected = direction_outliers(clean, 0.05, seed)
+        assert len(injected) == round(0.05 * len(pairs))
+        res = new(bad)
+        assert max(translation_error_of(res.pairs[p][0], world, *p) for p in wanted) < 0.5
+        assert {(p.target, p.source) for p in reject_outliers(bad) if PoseStatus(p.status).rejected} == injected
+        without = new([p for p in clean if (p.target, p.source) not in injected])
+        good = [p for p in wanted if p not in injected]
+        # the issue asks 1 cm; every outlier caught leaves them where they are without it (Huber alone: 6-25 mm)
+        assert _moved(res, without, good) < 1e-3
 
 
 def test_chain_trajectory_and_text_formats() -> None:

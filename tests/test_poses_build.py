@@ -10,6 +10,7 @@ import sqlite3
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -17,9 +18,10 @@ import pytest
 
 from api.cli.main import main
 from geoservice.drive import open_drive
-from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
+from geoservice.posebuild import PoseBuildParams, build_poses, finalize_drive, plan_drive
 from geoservice.posecache import PoseCache
 from geoservice.se3 import relative, rotation_error_deg, translation_error
+from geoservice.synth.outliers import turned
 from geoservice.synth.writer import synthetic_ground_truth
 from geoservice.types import PoseStatus
 
@@ -67,6 +69,46 @@ def test_synthetic_drive_poses_are_exact_to_a_centimetre(synth10, tmp_path, caps
     assert report["methods"]["smoothed"]["usable"] == 16
 
 
+def test_a_pose_of_the_wrong_direction_is_rejected_or_dropped_and_said_so_by_eval_and_export(
+        synth10, pose_cache_of, tmp_path, capsys) -> None:
+    params = PoseBuildParams(offsets=(-1, 1), graph_offsets=(-2, 2))
+    path = tmp_path / "poses.sqlite"
+    shutil.copy(pose_cache_of(synth10, offsets=(-1, 1), graph_offsets=(-2, 2)), path)
+    plan = plan_drive(open_drive(synth10), params)
+    with PoseCache(path, params.to_dict()) as cache:
+        name = plan.drive.name
+        pnp = {(p.target, p.source): p for _, p in cache.poses(name, "pnp", requested_only=False)}
+        bad = pnp[(4, 5)]
+        T = bad.T.copy()
+        T[:3, 3] = turned(T[:3, 3], np.radians(90.0), np.random.default_rng(0))   # its length kept
+        cache.add_poses(name, [replace(bad, T=T, inliers=15)], set(plan.requested))
+        finalize_drive(cache, plan, params)
+        filtered = {(p.target, p.source): p for _, p in cache.poses(name, "filtered")}
+        smoothed = {(p.target, p.source): p for _, p in cache.poses(name, "smoothed")}
+        assert filtered[(4, 5)].status == PoseStatus.REJECTED_BY_DIRECTION
+        assert [pair for pair, p in filtered.items() if p.status != PoseStatus.OK] == [(4, 5)]
+        assert smoothed[(4, 5)].status == PoseStatus.SMOOTHED and "rejected_by_direction" in smoothed[(4, 5)].reason
+        # with the rules blind to it, the robust pass of the graph drops it instead
+        blind = replace(params.rejection, direction_deg=180.0, consistency_m=100.0, consistency_deg=180.0)
+        finalize_drive(cache, plan, replace(params, rejection=blind))
+        smoothed = {(p.target, p.source): p for _, p in cache.poses(name, "smoothed")}
+        assert smoothed[(4, 5)].status == PoseStatus.DROPPED_BY_SMOOTHING and smoothed[(4, 5)].usable
+        assert "standard deviations" in smoothed[(4, 5)].reason
+        assert [pair for pair, p in smoothed.items() if p.status != PoseStatus.OK] == [(4, 5)]
+    gt = synthetic_ground_truth(synth10)["T_world_cam"]
+    assert translation_error(smoothed[(4, 5)].T, relative(gt[4], gt[5])) < 0.05
+    rc, out, _ = _cli(capsys, "poses", "eval", "--cache", str(path), "--json")
+    flagged = json.loads(out)["flagged"]
+    assert rc == 0 and [(f["target"], f["source"], f["stage"], f["status"]) for f in flagged] == [
+        (4, 5, "smoothed", "dropped_by_smoothing")]
+    assert flagged[0]["pnp_translation_m"] > 1.0           # the pose set aside was wrong
+    rc, out, _ = _cli(capsys, "poses", "eval", "--cache", str(path))
+    assert rc == 0 and "pairs set aside (1)" in out and "dropped_by_smoothing" in out
+    rc, out, _ = _cli(capsys, "poses", "export", "--cache", str(path), "--format", "json")
+    row = next(r for r in json.loads(out) if (r["target"], r["source"]) == (4, 5))
+    assert row["status"] == "dropped_by_smoothing" and "standard deviations" in row["reason"]
+
+
 # --- 2. the real drive against OXTS ------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
@@ -100,7 +142,7 @@ def test_real_cache_export_formats(real_cache, tmp_path, capsys) -> None:
     rows = json.loads(out)
     assert rc == 0 and len(rows) == 98
     r = rows[0]
-    assert set(r) == {"drive", "target", "source", "T", "status", "method", "inliers"}
+    assert set(r) == {"drive", "target", "source", "T", "status", "method", "inliers", "reason"}
     T = np.array(r["T"])
     assert T.shape == (4, 4) and np.allclose(T[3], [0, 0, 0, 1]) and r["method"] == "smoothed"
     # forward motion: the target camera sits ~1 m behind the next frame's camera

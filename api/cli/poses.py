@@ -27,7 +27,8 @@ from geoservice.types import POSE_METHODS, PoseMethod
 def configure(p: argparse.ArgumentParser) -> None:
     p.description = ("Metric relative poses between frames: SIFT once per frame, matches with "
                      "Lowe's ratio, 3D-2D correspondences from the target's N-beam LiDAR, RANSAC PnP, "
-                     "translation-median rejection, GTSAM smoothing, all kept in an SQLite cache.")
+                     "rejection of outliers (length, direction, forward-backward consistency, OXTS), "
+                     "robust GTSAM smoothing, all kept in an SQLite cache.")
     psub = p.add_subparsers(dest="poses_command", metavar="ACTION", required=True)
 
     b = psub.add_parser("build", help="compute the poses of drives into a cache (resumable)",
@@ -73,8 +74,9 @@ def configure(p: argparse.ArgumentParser) -> None:
 
     e = psub.add_parser("export", help="write the poses of a cache as JSON, KITTI or TUM",
                         description="JSON: a list of {drive, target, source, T (4x4 row-major, target camera -> "
-                                    "source camera, metres), status, method, inliers}. kitti / tum: the chained "
-                                    "trajectory of the colour camera, relative to its first frame.")
+                                    "source camera, metres), status, method, inliers, reason} (status and reason "
+                                    "say which rule rejected a pose or whether smoothing dropped it). kitti / tum: "
+                                    "the chained trajectory of the colour camera, relative to its first frame.")
     e.add_argument("--cache", required=True)
     e.add_argument("--format", choices=["json", "kitti", "tum"], default="json")
     e.add_argument("--method", choices=POSE_METHODS, default="smoothed",
@@ -86,7 +88,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     v = psub.add_parser("eval", help="errors of the cached poses against reference poses",
                         description="Per pair: translation error, rotation error and magnitude ratio against the "
                                     "reference; a table of median / p90 / max and the count above 0.5 m for raw PnP, "
-                                    "filtered and smoothed poses.")
+                                    "filtered and smoothed poses; then every pair the rules rejected or smoothing "
+                                    "dropped, with its reason and its PnP pose's error.")
     v.add_argument("--cache", required=True)
     v.add_argument("--reference", default="auto",
                    help="oxts, gt (the drive's ground-truth poses), a KITTI poses FILE.txt (cam0 poses of the "
@@ -162,9 +165,10 @@ def run_build(args: argparse.Namespace) -> int:
 
 def print_build_reports(reports: list[DriveReport]) -> None:
     """The summary table of a build on standard output; failed pairs with their reasons on standard error."""
-    rows = [[r.drive, r.pairs, r.ok, r.failed, r.rejected, r.filled, f"{r.median_t:.3f}", f"{r.seconds:.1f}"]
+    rows = [[r.drive, r.pairs, r.ok, r.failed, r.rejected, r.dropped, r.filled, f"{r.median_t:.3f}", f"{r.seconds:.1f}"]
             for r in reports]
-    print_table(rows, ["drive", "pairs", "ok", "failed", "rejected", "filled by smoothing", "median |t| m", "time s"])
+    print_table(rows, ["drive", "pairs", "ok", "failed", "rejected", "dropped by smoothing", "filled by smoothing",
+                       "median |t| m", "time s"])
     for r in reports:
         for f in r.failures[:10]:
             print(f"lidartouch poses build: {r.drive} pair {f}", file=sys.stderr)
@@ -204,7 +208,7 @@ def _trajectory(cache: PoseCache, drive: str, method: PoseMethod) -> dict[int, n
 def _export_text(cache: PoseCache, args: argparse.Namespace) -> str:
     if args.format == "json":
         rows = [{"drive": d, "target": p.target, "source": p.source, "T": p.T, "status": p.status, "method": p.method,
-                 "inliers": p.inliers} for d, p in cache.poses(args.drive, args.method)]
+                 "inliers": p.inliers, "reason": p.reason} for d, p in cache.poses(args.drive, args.method)]
         return jsonio.dumps(rows, indent=1) + "\n"
     drive = _one_drive(cache, args.drive)
     traj = _trajectory(cache, drive, args.method)
@@ -243,6 +247,13 @@ def print_evaluation(ev: CacheEvaluation) -> None:
     print(f"reference: {ev.reference}")
     print_table(rows, ["method", "usable", "t med m", "t p90 m", "t max m", f"> {threshold:g} m", "rot med deg",
                        "rot p90 deg", "|t| ratio"])
+    if ev.flagged:
+        print(f"\npairs set aside ({len(ev.flagged)}), with their PnP pose's error against the reference:")
+        print_table([[f.drive, f"{f.target}->{f.source}", f.stage, f.status,
+                      "-" if f.pnp_translation_m is None else f"{f.pnp_translation_m:.3f}",
+                      "-" if f.pnp_rotation_deg is None else f"{f.pnp_rotation_deg:.2f}", f.reason]
+                     for f in ev.flagged],
+                    ["drive", "pair", "stage", "status", "PnP t err m", "PnP rot err deg", "reason"])
 
 
 def run_eval(args: argparse.Namespace) -> int:

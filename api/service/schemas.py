@@ -39,7 +39,7 @@ class PoseOut(BaseModel):
     """A relative pose: T maps points of the TARGET camera frame into the SOURCE camera frame (metres)."""
 
     T: list[list[float]] | None = Field(description="4x4 row-major, target camera -> source camera; null on failure")
-    status: PoseStatus = Field(description="ok and smoothed carry a usable T")
+    status: PoseStatus = Field(description="ok, few_inliers, smoothed and dropped_by_smoothing carry a usable T")
     method: PoseMethod = Field(description="pnp (raw RANSAC PnP), filtered or smoothed (GTSAM pose graph)")
     usable: bool
     translation_m: float | None = Field(description="|t| in metres")
