@@ -23,8 +23,11 @@ The rules run in this order on the successful PnP poses, each on what the previo
 4. **OXTS** (``rejected_by_oxts``), when the build has OXTS priors: the pose against the relative motion
    of the OXTS poses, beyond ``max(oxts_rel * |t_oxts|, oxts_m)`` or ``oxts_deg``.
 
-A kept pose with fewer than ``trusted_inliers`` inliers is marked ``few_inliers``: its covariance, from
-so few reprojection residuals, says little, and the pose graph weighs it by its fallback sigmas.
+A kept pose with fewer than ``trusted_inliers`` inliers is marked ``few_inliers``: measured on a
+synthetic drive with exact poses, below 10 inliers a PnP covariance stops describing the pose's error
+(the error in its own standard deviations: p90 20-23 below 10, 8 at 10-12, 3 at 16-20) and a third
+of those poses are off by more than 0.3 m. The mark says so to whoever reads the cache; the rules and
+the robust pass judge such poses like any other.
 
 The thresholds were set from the spread measured on the shared drives (docs/geometry.md#rejection):
 good poses stay many times inside them, and the outliers they are for (a wrong direction of 30 degrees
@@ -60,7 +63,7 @@ class RejectionParams:
     oxts_rel: float = 0.25
     oxts_m: float = 0.25
     oxts_deg: float = 1.5
-    trusted_inliers: int = 8
+    trusted_inliers: int = 10
 
 
 def _kept(poses: list[RelativePose]) -> list[int]:
@@ -206,8 +209,8 @@ def reject_outliers(poses: list[RelativePose], params: RejectionParams = Rejecti
     for i in _kept(out):
         if out[i].inliers < params.trusted_inliers:
             out[i] = replace(out[i], status=PoseStatus.FEW_INLIERS,
-                             reason=f"{out[i].inliers} inliers (under {params.trusted_inliers}): weighted by the "
-                                    "fallback sigmas, not its covariance")
+                             reason=f"{out[i].inliers} inliers (under {params.trusted_inliers}): its covariance "
+                                    "says little about its error")
     return out
 
 

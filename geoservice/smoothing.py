@@ -1,10 +1,11 @@
 """GTSAM pose-graph smoothing of the relative poses of a drive.
 
 One Pose3 variable per frame (the colour camera, T_world_cam), one BetweenFactorPose3 per usable
-relative pose, weighted by its PnP covariance (which holds its quality: the reprojection RMSE and the
-geometry of its inliers) and wrapped in a Huber loss; a pose with too few inliers for its covariance to
-mean anything (status ``few_inliers``) is weighted by the fallback sigmas instead; optional OXTS priors
-(GPS position and roll/pitch, yaw left free); Levenberg-Marquardt.
+relative pose, weighted by its PnP covariance (which holds its quality: the reprojection RMSE, the
+number and geometry of its inliers) and wrapped in a Huber loss; optional OXTS priors (GPS position
+and roll/pitch, yaw left free); Levenberg-Marquardt. A ``few_inliers`` pose keeps its covariance:
+weighting those by the fallback sigmas or an inflated covariance was measured not to help
+(docs/geometry.md#rejection).
 
 Then a robust pass (iteratively re-weighted, with weights 0 or 1): a measurement whose whitened
 residual in the optimised graph is beyond ``robust_sigma`` standard deviations, and the largest of
@@ -25,7 +26,7 @@ import numpy as np
 
 from geoservice.se3 import invert
 from geoservice.trajectory import chain_poses
-from geoservice.types import PoseStatus, RelativePose
+from geoservice.types import RelativePose
 
 
 @dataclass(frozen=True)
@@ -88,7 +89,7 @@ class _FactorNoise:
 
     def gaussian(self, m: RelativePose):
         """The measurement's noise without the Huber loss (its residual is judged in it)."""
-        if m.covariance is None or m.status == PoseStatus.FEW_INLIERS:
+        if m.covariance is None:
             return self.fallback
         return gtsam.noiseModel.Gaussian.Covariance(self.scale * m.covariance + self.floor)
 

@@ -106,11 +106,11 @@ class PoseStatus(StrEnum):
     """Status of a relative pose (stored and answered as its value). ``ok``, ``few_inliers``,
     ``smoothed`` and ``dropped_by_smoothing`` carry a usable transform.
 
-    few_inliers: kept, but with too few inliers for its covariance to mean anything: the pose graph
-    weighs it by the fallback sigmas. rejected_by_*: the rules of :mod:`geoservice.rejection` (the
-    transform is kept for inspection, not used). smoothed: no usable measurement, the pose is the
-    graph's. dropped_by_smoothing: the robust pass of the graph dropped its measurement as beyond its
-    covariance; the pose is the graph's without it."""
+    few_inliers: kept, but with too few inliers for its covariance to mean anything. rejected_by_*:
+    the rules of :mod:`geoservice.rejection` (the transform is kept for inspection, not used).
+    smoothed: no usable measurement, the pose is the graph's. dropped_by_smoothing: the robust pass
+    of the graph dropped its measurement as beyond its covariance; the pose is the graph's without it.
+    """
 
     OK = "ok"
     FEW_INLIERS = "few_inliers"

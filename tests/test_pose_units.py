@@ -309,21 +309,18 @@ def test_the_oxts_rule_rejects_what_oxts_contradicts_only_when_given_oxts() -> N
     assert _statuses(out) == {(6, 7): PoseStatus.REJECTED_BY_OXTS} and "from OXTS" in out[6].reason
 
 
-def test_a_pose_with_too_few_inliers_is_marked_and_weighed_by_the_fallback_sigmas() -> None:
+def test_a_pose_with_too_few_inliers_is_marked_and_weighed_as_before() -> None:
     world = _trajectory(12)
     pairs = _pairs(12, (-2, -1, 1, 2))
     poses = _measured(world, pairs)
     k = pairs.index((5, 6))
-    biased = poses[k].T.copy()
-    biased[:3, 3] += [0.04, 0.0, 0.0]                     # 4 cm off with a 1 mm covariance and 7 inliers
-    poses[k] = replace(poses[k], T=biased, inliers=7)
+    poses[k] = replace(poses[k], inliers=9)
     marked = reject_outliers(poses)
     assert _statuses(marked) == {(5, 6): PoseStatus.FEW_INLIERS} and marked[k].usable
-    trusted = reject_outliers(poses, RejectionParams(trusted_inliers=0))
-    assert _statuses(trusted) == {}
-    off = {name: translation_error_of(smooth(list(world), f, [(5, 6)]).pairs[(5, 6)][0], world, 5, 6)
-           for name, f in (("marked", marked), ("trusted", trusted))}
-    assert off["marked"] < 0.5 * off["trusted"], off
+    assert "9 inliers" in marked[k].reason
+    assert _statuses(reject_outliers(poses, RejectionParams(trusted_inliers=9))) == {}
+    # weighting them otherwise was measured not to help (docs/geometry.md#rejection): the graph is the same
+    assert _moved(smooth(list(world), marked, pairs), smooth(list(world), poses, pairs), pairs) == 0.0
 
 
 def translation_error_of(T: np.ndarray, world: dict[int, np.ndarray], t: int, s: int) -> float:
