@@ -2,7 +2,8 @@
 
 Starts ``lidartouch serve`` in a subprocess on a free loopback port (or uses --url), uploads frame 10
 (and 11 for the pose) of the real KITTI drive, and prints one table per run: requests/s, client
-latency p50/p99, errors (must be 0), the server's own split of each answer from its Server-Timing
+latency p50/p99, errors (must be 0; a 503 with Retry-After from a full queue is counted apart), the
+server's own split of each answer from its Server-Timing
 header (compute = the model or the geometry alone; API = the rest of the server's time: parsing the
 upload, decoding, encoding; transport = client latency minus the server's time), and the server's
 resident memory (from /metrics) before and after. For depth, "outside %" is the client latency
@@ -20,6 +21,17 @@ untrained network of that size (speed needs no training).
     python bench/load.py --checkpoint RUN/checkpoints/last.pt [--onnx] [--clients 1,4] [--requests 40]
     python bench/load.py --model monodepth2l@192x640 --onnx --only depth [--upload raw]
     python bench/load.py --url http://127.0.0.1:8000 [--api-key KEY]
+
+--burst N: N clients send one depth request each at the same instant (then one more after the burst),
+while a prober asks /healthz every 0.1 s: accepted requests' p50/p99, the refused ones (503 with
+Retry-After) and how fast they were refused, any other error, /healthz's slowest answer, and whether
+the server serves normally right after. --soak N: N requests, depth and pose alternating, from
+--clients' first count of clients: the server's resident memory every 500 requests, the refused
+fraction, p50/p99 of the accepted, errors.
+
+    python bench/load.py --model monodepth2l@96x320 --burst 64
+    python bench/load.py --model monodepth2l@96x320 --soak 10000 --clients 4
+    python bench/load.py --url http://127.0.0.1:8000 --burst 64      # e.g. the container (make image-run)
 """
 
 from __future__ import annotations
@@ -52,6 +64,7 @@ from geoservice.sparsify import SparsifyParams, frame_sparse_depth
 class Sample:
     ok: bool
     latency_s: float
+    refused: bool = False           # 503 with Retry-After: a full queue
     total_ms: float = float("nan")
     queue_ms: float = float("nan")
     compute_ms: float = float("nan")
@@ -120,7 +133,9 @@ def run_load(url: str, ep: Endpoint, clients: int, requests: int, headers: dict)
                 t0 = time.perf_counter()
                 try:
                     r = c.request(ep.method, ep.path, files=ep.files or None, params=ep.params)
-                    s = Sample(r.status_code == 200, time.perf_counter() - t0, *_timing(r.headers.get("server-timing")))
+                    s = Sample(r.status_code == 200, time.perf_counter() - t0,
+                               r.status_code == 503 and "retry-after" in r.headers,
+                               *_timing(r.headers.get("server-timing")))
                 except httpx.HTTPError:
                     s = Sample(False, time.perf_counter() - t0)
                 with lock:
@@ -132,6 +147,116 @@ def run_load(url: str, ep: Endpoint, clients: int, requests: int, headers: dict)
     for t in threads:
         t.join()
     return samples
+
+
+def _send(c: httpx.Client, ep: Endpoint) -> tuple[int, float, bool, float]:
+    """(status, seconds, Retry-After present, the server's own milliseconds from its Server-Timing) of
+    one request; status 0 for a transport error."""
+    t0 = time.perf_counter()
+    try:
+        r = c.request(ep.method, ep.path, files=ep.files or None, params=ep.params)
+    except httpx.HTTPError:
+        return 0, time.perf_counter() - t0, False, float("nan")
+    return (r.status_code, time.perf_counter() - t0, "retry-after" in r.headers,
+            _timing(r.headers.get("server-timing"))[0])
+
+
+def burst(url: str, ep: Endpoint, n: int, headers: dict) -> int:
+    """``n`` clients, one request each, released together; /healthz probed meanwhile. Prints the table;
+    returns 1 when an answer was neither 200 nor 503 with Retry-After."""
+    clients = [httpx.Client(base_url=url, timeout=300, headers=headers) for _ in range(n)]
+    for c in clients:  # connections open before the burst
+        c.get("/healthz")
+    results: list[tuple[int, float, bool, float]] = []
+    go, done = threading.Barrier(n + 1), threading.Event()
+    health: list[float] = []
+
+    def one(c: httpx.Client) -> None:
+        go.wait()
+        results.append(_send(c, ep))
+
+    def probe() -> None:
+        with httpx.Client(base_url=url, timeout=30, headers=headers) as c:
+            while not done.is_set():
+                t0 = time.perf_counter()
+                ok = c.get("/healthz").status_code == 200
+                health.append(time.perf_counter() - t0 if ok else float("inf"))
+                time.sleep(0.1)
+
+    threads = [threading.Thread(target=one, args=(c,)) for c in clients]
+    for t in threads:
+        t.start()
+    prober = threading.Thread(target=probe)
+    prober.start()
+    go.wait()
+    t0 = time.perf_counter()
+    for t in threads:
+        t.join()
+    wall = time.perf_counter() - t0
+    done.set()
+    prober.join()
+    after = _send(clients[0], ep)[0]
+    for c in clients:
+        c.close()
+    accepted = [s for code, s, _, _ in results if code == 200]
+    refused = [(s, server) for code, s, ra, server in results if code == 503 and ra]
+    other = [code for code, _, ra, _ in results if code != 200 and not (code == 503 and ra)]
+    slowest = max(refused, default=(float("nan"), float("nan")))
+    print_table([[ep.name, n, len(accepted), f"{_p([s * 1000 for s in accepted], 50):.0f}",
+                  f"{_p([s * 1000 for s in accepted], 99):.0f}", len(refused),
+                  f"{max((s for _, s in refused), default=float('nan')):.2f}", f"{slowest[0] * 1000:.1f}", len(other),
+                  f"{max(health) * 1000:.1f}", len(health), after, f"{wall:.2f}"]],
+                ["endpoint", "clients", "accepted", "p50 ms", "p99 ms", "503 + Retry-After", "slowest 503 server ms",
+                 "slowest 503 client ms", "other errors", "healthz max ms", "probes", "after the burst", "burst s"])
+    print("server ms: from the request's arrival to its answer (Server-Timing total); client ms also holds "
+          "sending the 1.3 MB upload from one of the bench's threads")
+    return 1 if other or after != 200 else 0
+
+
+def soak(url: str, eps: list[Endpoint], n: int, clients: int, headers: dict) -> int:
+    """``n`` requests cycling through ``eps`` from ``clients`` threads; the server's RSS every 500."""
+    lock = threading.Lock()
+    counter = iter(range(n))
+    codes: list[int] = []
+    lat: list[float] = []
+    rss: list[tuple[int, float]] = []
+    with httpx.Client(base_url=url, timeout=60, headers=headers) as m:
+        rss.append((0, rss_mb(m)))
+
+        def loop() -> None:
+            with httpx.Client(base_url=url, timeout=300, headers=headers) as c:
+                while True:
+                    with lock:
+                        i = next(counter, None)
+                    if i is None:
+                        return
+                    code, s, _, _ = _send(c, eps[i % len(eps)])
+                    with lock:
+                        codes.append(code)
+                        if code == 200:
+                            lat.append(s * 1000)
+                        if len(codes) % 500 == 0:
+                            rss.append((len(codes), rss_mb(m)))
+
+        t0 = time.perf_counter()
+        threads = [threading.Thread(target=loop) for _ in range(clients)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        wall = time.perf_counter() - t0
+        rss.append((len(codes), rss_mb(m)))
+    refused = sum(c == 503 for c in codes)
+    errors = sum(c not in (200, 503) for c in codes)
+    base = next((mb for k, mb in rss if k >= 500), rss[-1][1])
+    print(f"soak: {n} requests ({', '.join(e.name for e in eps)} alternating), {clients} clients, {wall:.0f} s, "
+          f"{n / wall:.2f} req/s")
+    print_table([[k, f"{mb:.0f}", f"{100 * (mb / base - 1):+.1f}"] for k, mb in rss],
+                ["requests done", "server RSS MB", "vs request 500 %"])
+    print_table([[n, errors, f"{100 * refused / n:.2f}", f"{_p(lat, 50):.0f}", f"{_p(lat, 99):.0f}",
+                  f"{100 * (rss[-1][1] / base - 1):+.1f}"]],
+                ["requests", "errors", "503 %", "p50 ms", "p99 ms", "RSS growth after 500 %"])
+    return 1 if errors else 0
 
 
 def _free_port() -> int:
@@ -182,11 +307,15 @@ def main() -> int:
     ap.add_argument("--only", help="comma-separated endpoints to load (depth, pose, sparse-depth)")
     ap.add_argument("--upload", choices=["png", "raw"], default="png",
                     help="depth requests with the KITTI files (png, default) or raw pixels + sparse depth (raw)")
+    ap.add_argument("--burst", type=int, help="N clients, one depth request each at the same instant")
+    ap.add_argument("--soak", type=int, help="N requests, depth and pose alternating, from --clients' first count")
     args = ap.parse_args()
     headers = {"X-API-Key": args.api_key} if args.api_key else {}
     files = inputs()
+    args.failed = 0
     if args.url:
-        return report(load_server(args.url, args, headers, files), args.url)
+        rows = load_server(args.url, args, headers, files)
+        return report(rows, args.url) if rows else args.failed
     with tempfile.TemporaryDirectory() as tmp:
         checkpoint = args.checkpoint
         if args.model:
@@ -207,16 +336,25 @@ def main() -> int:
             finally:
                 proc.terminate()
                 proc.wait(60)
-        return report(rows, "started here", backend_column=True)
+        return report(rows, "started here", backend_column=True) if rows else args.failed
 
 
 def load_server(url: str, args: argparse.Namespace, headers: dict, files: dict) -> list[list]:
     """The table rows of every endpoint and client count against the server at ``url`` (``files``: what
-    :func:`inputs` returns)."""
+    :func:`inputs` returns); with --burst or --soak, their tables instead (and no rows)."""
     client_counts = [int(n) for n in args.clients.split(",")]
     with httpx.Client(base_url=url, timeout=60, headers=headers) as c:
-        has_model = bool(c.get("/v1/models").json()["models"])
+        has_model = any(m["name"] == "default" for m in c.get("/v1/models").json()["models"])
         eps = endpoints(files, has_model, args.upload)
+        if args.burst or args.soak:
+            depth_pose = [e for e in eps if e.name in ("depth", "pose")]
+            for ep in depth_pose:
+                run_load(url, ep, 1, 2, headers)  # warm-up
+            if args.burst:
+                args.failed = burst(url, depth_pose[0], args.burst, headers)
+            if args.soak:
+                args.failed = soak(url, depth_pose, args.soak, client_counts[0], headers) or args.failed
+            return []
         if args.only:
             eps = [e for e in eps if e.name in args.only.split(",")]
         rows = []
@@ -227,8 +365,8 @@ def load_server(url: str, args: argparse.Namespace, headers: dict, files: dict) 
         return rows
 
 
-HEADER = ["endpoint", "clients", "requests", "errors", "req/s", "p50 ms", "p99 ms", "compute p50 ms", "queue p50 ms",
-          "API p50 ms", "transport p50 ms", "outside %", "RSS before MB", "RSS after MB"]
+HEADER = ["endpoint", "clients", "requests", "errors", "503", "req/s", "p50 ms", "p99 ms", "compute p50 ms",
+          "queue p50 ms", "API p50 ms", "transport p50 ms", "outside %", "RSS before MB", "RSS after MB"]
 
 
 def report(rows: list[list], where: str, backend_column: bool = False) -> int:
@@ -252,9 +390,10 @@ def _row(url: str, ep: Endpoint, clients: int, requests: int, headers: dict, c: 
     transport = [s.latency_s * 1000 - s.total_ms for s in ok]
     compute = _p([s.compute_ms for s in ok], 50)
     outside = 100 * (_p(lat, 50) - compute) / compute
-    return [ep.name, clients, len(samples), len(samples) - len(ok), f"{len(ok) / wall:.2f}", f"{_p(lat, 50):.1f}",
-            f"{_p(lat, 99):.1f}", f"{compute:.1f}", f"{_p([s.queue_ms for s in ok], 50):.1f}", f"{_p(api, 50):.1f}",
-            f"{_p(transport, 50):.1f}", f"{outside:.0f}", f"{before:.0f}", f"{after:.0f}"]
+    refused = sum(s.refused for s in samples)
+    return [ep.name, clients, len(samples), len(samples) - len(ok) - refused, refused, f"{len(ok) / wall:.2f}",
+            f"{_p(lat, 50):.1f}", f"{_p(lat, 99):.1f}", f"{compute:.1f}", f"{_p([s.queue_ms for s in ok], 50):.1f}",
+            f"{_p(api, 50):.1f}", f"{_p(transport, 50):.1f}", f"{outside:.0f}", f"{before:.0f}", f"{after:.0f}"]
 
 
 if __name__ == "__main__":

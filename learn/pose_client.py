@@ -22,6 +22,7 @@ import numpy as np
 from geoservice import jsonio
 from geoservice.errors import DataError
 from geoservice.types import POSE_METHODS, PoseMethod, PoseStatus, RelativePose
+from learn.retry import RetryPolicy, gave_up
 
 
 class HttpPoseSource:
@@ -30,11 +31,13 @@ class HttpPoseSource:
     ``get`` returns None when the service has no such pose (404: unknown frames; a pair the cache lacks);
     an unknown drive of announced pairs, an unreachable server, a refused key or a server error raise
     DataError naming the URL. A connection error is retried ``retries`` times, ``backoff_s`` apart,
-    doubling. ``block``: announced pairs fetched per request.
+    doubling; an overloaded server (503) as ``overload`` says (:class:`learn.retry.RetryPolicy`: its
+    Retry-After, with jitter, a bounded number of times). ``block``: announced pairs fetched per request.
     """
 
     def __init__(self, base_url: str, api_key: str | None = None, method: str = "smoothed", timeout_s: float = 120.0,
-                 retries: int = 2, backoff_s: float = 0.5, block: int = 256) -> None:
+                 retries: int = 2, backoff_s: float = 0.5, block: int = 256,
+                 overload: RetryPolicy | None = None) -> None:
         if not base_url.startswith(("http://", "https://")):
             raise ValueError(f"base_url must start with http:// or https://, got {base_url!r}")
         self.base_url = base_url.rstrip("/")
@@ -44,6 +47,7 @@ class HttpPoseSource:
         self.retries = retries
         self.backoff_s = backoff_s
         self.block = max(1, int(block))
+        self.overload = overload or RetryPolicy()
         # Announced pairs per drive, sorted (block k = pairs k*block .. (k+1)*block - 1); fetched poses,
         # per (drive, t, s, method).
         self._pairs: dict[str, list[tuple[int, int]]] = {}
@@ -85,25 +89,36 @@ class HttpPoseSource:
         if body is not None:
             data = jsonio.dumps(body).encode("utf-8")
             headers["Content-Type"] = "application/json"
+        request = urllib.request.Request(url, data=data, headers=headers)
         delay = self.backoff_s
-        for attempt in range(self.retries + 1):
+        lost = busy = 0
+        while True:
             try:
-                request = urllib.request.Request(url, data=data, headers=headers)
                 with urllib.request.urlopen(request, timeout=self.timeout_s) as r:
                     return json.loads(r.read().decode("utf-8"))
             except urllib.error.HTTPError as exc:
                 if exc.code == 404:
                     return None
-                raise DataError(url, f"the pose service answered {exc.code}: {_detail(exc)}") from None
+                busy = self._wait_or_raise(url, exc, busy)
             except (urllib.error.URLError, TimeoutError, ConnectionError) as exc:
-                if attempt == self.retries:
+                if lost == self.retries:
                     reason = getattr(exc, "reason", exc)
                     raise DataError(url, f"the pose service cannot be reached ({reason})") from None
+                lost += 1
                 time.sleep(delay)
                 delay *= 2
             except (ValueError, UnicodeDecodeError):
                 raise DataError(url, "the pose service did not answer JSON") from None
-        return None  # not reached
+
+    def _wait_or_raise(self, url: str, exc: urllib.error.HTTPError, busy: int) -> int:
+        """After a 503, wait as the overload policy says and return the retries made; DataError for any
+        other error answer, or a 503 past the policy's retries."""
+        if exc.code != 503:
+            raise DataError(url, f"the pose service answered {exc.code}: {_detail(exc)}") from None
+        if busy >= self.overload.retries:
+            raise DataError(url, gave_up("the pose service", busy, _detail(exc))) from None
+        time.sleep(self.overload.wait_s(exc.headers.get("Retry-After")))
+        return busy + 1
 
     def get(self, drive: str, target: int, source: int, method: str | None = None) -> RelativePose | None:
         """The pose T (target camera -> source camera) of a pair, or None when the service has none."""

@@ -7,6 +7,7 @@ from contextlib import asynccontextmanager
 from fastapi import Depends, FastAPI
 from starlette.formparsers import MultiPartParser
 
+from api.service.admission import AdmissionMiddleware
 from api.service.errors import install_error_handlers
 from api.service.metrics import MetricsMiddleware
 from api.service.openapi import install_contract
@@ -43,8 +44,9 @@ def create_app(settings: Settings) -> FastAPI:
     secured = [Depends(require_api_key)]
     for module in (depth, sparse_depth, poses, jobs):
         app.include_router(module.router, dependencies=secured)
-    # Added innermost first: metrics see every answer, the key is checked before the size, and
-    # neither reads a body it refuses.
+    # Added innermost first: metrics see every answer, the key is checked before the size and the
+    # admission, and none reads a body it refuses.
+    app.add_middleware(AdmissionMiddleware, gates=state.gates)
     app.add_middleware(BodyLimitMiddleware, limit=settings.max_upload_bytes)
     app.add_middleware(ApiKeyMiddleware, keys=settings.api_keys)
     app.add_middleware(MetricsMiddleware, metrics=state.metrics)

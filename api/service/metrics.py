@@ -55,6 +55,13 @@ class Metrics:
         self.pose_lookups = Counter("lidartouch_pose_lookups", "GET /v1/poses answers by origin", ["origin"],
                                     registry=r)
         self.model_loaded = Gauge("lidartouch_model_loaded", "1 when a depth model is loaded", registry=r)
+        self.queued = Gauge("lidartouch_queue_depth", "Requests waiting for a compute slot, by kind", ["kind"],
+                            registry=r)
+        self.computing = Gauge("lidartouch_in_compute", "Requests in compute, by kind", ["kind"], registry=r)
+        self.rejected = Counter("lidartouch_rejected", "Requests answered 503 before compute, by kind and reason "
+                                "(queue_full, deadline)", ["kind", "reason"], registry=r)
+        self.queue_wait = Histogram("lidartouch_queue_wait_seconds", "Time a request waited for a compute slot",
+                                    ["kind"], buckets=_BUCKETS, registry=r)
 
     def watch_jobs(self, counts: Callable[[], dict[str, int]]) -> None:
         self.registry.register(_JobsCollector(counts))
@@ -76,6 +83,7 @@ class MetricsMiddleware:
         t0 = time.perf_counter()
         status = 500
         state = scope.setdefault("state", {})
+        state["arrived"] = t0   # a request's deadline counts from here (api/service/admission.py)
 
         async def timed_send(message: Message) -> None:
             nonlocal status

@@ -32,7 +32,12 @@ UPLOAD_ERRORS = {413: {"model": ErrorOut, "description": "request too large"},
                  415: {"model": ErrorOut, "description": "not multipart, or a part of the wrong type"},
                  422: {"model": ErrorOut,
                        "description": "a field that cannot be used (undecodable, wrong calibration)"}}
-NO_MODEL_ERROR = {503: {"model": ErrorOut, "description": "this server has no depth model"}}
+RETRY_AFTER = {"Retry-After": {"description": "seconds after which the queue should have room",
+                               "schema": {"type": "integer"}}}
+OVERLOADED = "the queue of this kind of work is full, or the request waited past its deadline (Retry-After)"
+OVERLOAD_ERROR = {503: {"model": ErrorOut, "description": OVERLOADED, "headers": RETRY_AFTER}}
+NO_MODEL_ERROR = {503: {"model": ErrorOut, "description": f"this server has no depth model; or {OVERLOADED}",
+                        "headers": RETRY_AFTER}}
 
 
 class PoseOut(BaseModel):

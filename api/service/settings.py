@@ -59,7 +59,21 @@ class Settings(BaseModel):
     api_keys: Annotated[tuple[str, ...], NoDecode] = Field((), description="comma-separated keys; empty: no "
                                                                              "authentication")
     compute_threads: int = Field(default_factory=_cpus, ge=1, le=256,
-                                 description="requests computed at the same time (SIFT, PnP, the model)")
+                                 description="requests of each geometry kind (pose, sparse depth, job submissions) "
+                                             "computed at the same time")
+    depth_concurrency: int = Field(2, ge=1, le=256,
+                                   description="depth requests in compute at the same time (decoding and projection "
+                                               "beside the model, which runs one at a time)")
+    depth_queue: int = Field(6, ge=0, le=100_000, description="depth requests waiting beyond those in compute; "
+                                                              "past it: 503 with Retry-After")
+    pose_queue: int = Field(16, ge=0, le=100_000, description="pose requests (/v1/pose, /v1/poses, /v1/poses/batch) "
+                                                              "waiting beyond those in compute")
+    sparse_depth_queue: int = Field(16, ge=0, le=100_000, description="sparse-depth and model=classical depth "
+                                                                      "requests waiting beyond those in compute")
+    jobs_queue: int = Field(16, ge=0, le=100_000, description="pose-job submissions waiting beyond those in compute")
+    request_deadline_s: float = Field(10.0, gt=0, le=3600,
+                                      description="a request still queued this long after its arrival (or after "
+                                                  "its X-Request-Timeout, when lower) is answered 503, uncomputed")
     job_workers: int = Field(default_factory=_cpus, ge=1, le=256, description="worker processes of a pose job")
     job_chunk_size: int = Field(8, ge=1, le=4096, description="target frames per unit of work of a pose job")
     job_max_interruptions: int = Field(3, ge=1, le=100,

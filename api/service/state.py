@@ -12,6 +12,7 @@ import anyio
 from anyio import to_thread
 from fastapi import Depends, Request
 
+from api.service.admission import ADMITTED, Gate, Kind, deadline_of, make_gates
 from api.service.jobs import JobRunner, JobStore, RunnerConfig
 from api.service.metrics import Metrics
 from api.service.model import DepthModel
@@ -32,6 +33,7 @@ class ServiceState:
     runner: JobRunner | None = None
     started: float = field(default_factory=time.time)
     draining: bool = False
+    gates: dict[str, Gate] = field(default_factory=dict)
     _limiter: anyio.CapacityLimiter | None = None
 
     @classmethod
@@ -43,7 +45,12 @@ class ServiceState:
             model = DepthModel.load(settings.checkpoint, settings.device, settings.precision, settings.compile)
             log.info("depth model %s loaded on %s", settings.checkpoint.name, settings.device)
         metrics.model_loaded.set(1 if model is not None else 0)
-        state = cls(settings=settings, metrics=metrics, model=model,
+        s = settings
+        gates = make_gates({"depth": s.depth_concurrency, "pose": s.compute_threads, "sparse_depth": s.compute_threads,
+                            "jobs": s.compute_threads},
+                           {"depth": s.depth_queue, "pose": s.pose_queue, "sparse_depth": s.sparse_depth_queue,
+                            "jobs": s.jobs_queue}, metrics)
+        state = cls(settings=settings, metrics=metrics, model=model, gates=gates,
                     poses=PoseLookup(settings.pose_cache, settings.data_root, settings.pose_memory))
         if settings.jobs_enabled:
             state.jobs = JobStore(settings.jobs_path)
@@ -55,7 +62,7 @@ class ServiceState:
         return state
 
     async def start(self) -> None:
-        self._limiter = anyio.CapacityLimiter(self.settings.compute_threads)
+        self._limiter = anyio.CapacityLimiter(self._threads())
         if self.runner is not None:
             self.runner.start()
 
@@ -69,23 +76,29 @@ class ServiceState:
         if self.model is not None:
             await to_thread.run_sync(self.model.close)
 
-    async def compute(self, request: Request | None, fn: Callable[..., T], *args: Any) -> T:
-        """Run ``fn(*args)`` in a worker thread, at most ``compute_threads`` at a time (off the event loop);
-        the time spent waiting for a thread is added to the request's ``queue_s``."""
+    def _threads(self) -> int:
+        return sum(g.concurrency for g in self.gates.values()) or self.settings.compute_threads
+
+    async def compute(self, request: Request | None, kind: Kind, fn: Callable[..., T], *args: Any) -> T:
+        """Run ``fn(*args)`` in a worker thread (off the event loop) once the ``kind``'s gate admits it
+        (:mod:`api.service.admission`: 503 with Retry-After when its queue is full or the request's
+        deadline passes in it); the time spent waiting is added to the request's ``queue_s``."""
         if self._limiter is None:  # an app driven without its lifespan
-            self._limiter = anyio.CapacityLimiter(self.settings.compute_threads)
-        submitted = time.perf_counter()
-        began: list[float] = []
-
-        def run() -> T:
-            began.append(time.perf_counter())
-            return fn(*args)
-
-        try:
-            return await to_thread.run_sync(run, limiter=self._limiter)
-        finally:
-            if request is not None and began:
-                add_queue_time(request, began[0] - submitted)
+            self._limiter = anyio.CapacityLimiter(self._threads())
+        gate = self.gates.get(kind)
+        if gate is None:  # a state made without gates (tests of the parts)
+            return await to_thread.run_sync(lambda: fn(*args), limiter=self._limiter)
+        admitted = request is not None and getattr(request.state, ADMITTED, None) == kind
+        if admitted:
+            delattr(request.state, ADMITTED)   # the place moves from the door to the gate
+        async with gate.slot(deadline_of(request, self.settings.request_deadline_s), admitted) as waited:
+            if request is not None:
+                add_queue_time(request, waited)
+            t0 = time.perf_counter()
+            try:
+                return await to_thread.run_sync(lambda: fn(*args), limiter=self._limiter)
+            finally:
+                gate.observe(time.perf_counter() - t0)
 
     def redact(self, text: str | None) -> str | None:
         """``text`` with the data root's location replaced by ``<data root>`` (answers do not show server paths)."""
@@ -105,7 +118,12 @@ class ServiceState:
             checks["jobs"] = "running" if self.runner.alive else "stopped"
         if self.draining:
             checks["server"] = "shutting down"
-        ready = not self.draining and not checks["pose_cache"].startswith("error") and checks["jobs"] != "stopped"
+        depth = self.gates.get("depth")
+        depth_full = depth is not None and self.model is not None and depth.full
+        if depth is not None and self.model is not None:
+            checks["depth_queue"] = f"{depth.waiting}/{depth.queue} waiting" + (" (full)" if depth_full else "")
+        ready = (not self.draining and not checks["pose_cache"].startswith("error") and checks["jobs"] != "stopped"
+                 and not depth_full)
         return ready, checks
 
 

@@ -11,6 +11,7 @@ from fastapi import APIRouter, Depends, File, HTTPException, Query, Request, Upl
 from fastapi.responses import JSONResponse, Response
 
 from api.service import inputs, render, uploads
+from api.service.admission import request_timeout
 from api.service.fields import Beams, beams_or_all, geometry_fields
 from api.service.inputs import GeometryUploads
 from api.service.schemas import NO_MODEL_ERROR, UPLOAD_ERRORS, DepthStats, ModelOut, ModelsOut
@@ -76,7 +77,8 @@ def _predict(state: ServiceState, image_bytes: bytes, geo: GeometryUploads, beam
     return _Answer(render.depth_png(depth), "image/png", model_s, waited_s)
 
 
-@router.post("/depth", dependencies=[Depends(require_multipart)], response_class=Response,
+@router.post("/depth", dependencies=[Depends(require_multipart), Depends(request_timeout)],
+             response_class=Response,
              summary="depth map of a frame (PNG/JPEG), optionally with its LiDAR scan or sparse depth",
              responses={200: {"description": "KITTI depth PNG (uint16, metres x 256; default), float32 .npy "
                                              "(format=npy), statistics (format=json) or a colour preview "
@@ -99,9 +101,11 @@ async def depth(request: Request, state: State,
     if not classical and state.model is None:
         raise HTTPException(503, "this server has no depth model (start it with LIDARTOUCH_CHECKPOINT); "
                                  "model=classical needs none")
+    if not classical and state.model.needs_lidar and not geo.has_lidar:   # refused before any decoding
+        raise HTTPException(422, "this model needs LiDAR: send scan with calib, or sparse_depth")
     image_bytes = await uploads.read_file(image, "image", uploads.IMAGE)
-    answer = await state.compute(request, _predict, state, image_bytes, geo, beams_or_all(beams), format, preview,
-                                 classical)
+    answer = await state.compute(request, "sparse_depth" if classical else "depth", _predict, state, image_bytes, geo,
+                                 beams_or_all(beams), format, preview, classical)
     request.state.compute_s = answer.model_s
     add_queue_time(request, answer.waited_s)
     state.metrics.compute.labels("depth_classical" if classical else "depth_model").observe(answer.model_s)

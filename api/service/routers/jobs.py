@@ -4,11 +4,21 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Path, Query, Response
+from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, Response
 
+from api.service.admission import request_timeout
 from api.service.jobs import Job, job_params
 from api.service.pose_lookup import resolve_under_root
-from api.service.schemas import ErrorOut, JobProgress, PoseJobOut, PoseJobRequest, PoseJobsOut, utc
+from api.service.schemas import (
+    OVERLOADED,
+    RETRY_AFTER,
+    ErrorOut,
+    JobProgress,
+    PoseJobOut,
+    PoseJobRequest,
+    PoseJobsOut,
+    utc,
+)
 from api.service.state import ServiceState, State
 from geoservice.posebuild import plan_drive
 from geoservice.posecache import settings_difference
@@ -50,13 +60,15 @@ def _submit(state: ServiceState, req: PoseJobRequest) -> Job:
 
 
 @router.post("", status_code=202, response_model=PoseJobOut, summary="start a pose build of a drive",
+             dependencies=[Depends(request_timeout)],
              responses={404: {"model": ErrorOut, "description": "no such drive under the data root"},
                         409: {"model": ErrorOut, "description": "the pose cache holds other settings"},
                         422: {"model": ErrorOut, "description": "invalid request or a path outside the data root"},
-                        503: {"model": ErrorOut, "description": "pose jobs are off on this server"}})
-async def create_job(req: PoseJobRequest, response: Response, state: State) -> PoseJobOut:
+                        503: {"model": ErrorOut, "description": f"pose jobs are off on this server; or {OVERLOADED}",
+                              "headers": RETRY_AFTER}})
+async def create_job(request: Request, req: PoseJobRequest, response: Response, state: State) -> PoseJobOut:
     _enabled(state)
-    job = await state.compute(None, _submit, state, req)
+    job = await state.compute(request, "jobs", _submit, state, req)
     state.runner.wake()
     response.headers["Location"] = f"/v1/pose-jobs/{job.id}"
     return job_out(job, state)

@@ -10,10 +10,12 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, File, HTTPException, Query, Request, UploadFile
 
 from api.service import inputs, uploads
+from api.service.admission import request_timeout
 from api.service.fields import Beams, beams_or_all, geometry_fields
 from api.service.inputs import GeometryUploads
 from api.service.schemas import (
     DRIVE_PATTERN,
+    OVERLOAD_ERROR,
     UPLOAD_ERRORS,
     CachedPoseOut,
     CachedPosesOut,
@@ -49,11 +51,11 @@ def _pose(state: ServiceState, target: bytes, source: bytes, geo: GeometryUpload
     return pose, time.perf_counter() - t0
 
 
-@router.post("/pose", dependencies=[Depends(require_multipart)], response_model=PoseOut,
+@router.post("/pose", dependencies=[Depends(require_multipart), Depends(request_timeout)], response_model=PoseOut,
              summary="metric pose (target camera -> source camera) of an image pair, from the target's LiDAR",
              description="SIFT on both grey images, matches, 3D points from the target's N-beam LiDAR, RANSAC PnP: "
                          "the raw pose of a pair exactly as `lidartouch poses build` computes it (method pnp).",
-             responses=UPLOAD_ERRORS)
+             responses={**UPLOAD_ERRORS, **OVERLOAD_ERROR})
 async def pose(request: Request, state: State, image_target: ImageFile, image_source: ImageFile,
                geo: Annotated[GeometryUploads, Depends(geometry_fields)],
                beams: Beams = DEFAULT_BEAMS) -> PoseOut:
@@ -64,16 +66,16 @@ async def pose(request: Request, state: State, image_target: ImageFile, image_so
         raise HTTPException(422, "intrinsics are needed: send calib, or fx, fy, cx, cy")
     target = await uploads.read_file(image_target, "image_target", uploads.IMAGE)
     source = await uploads.read_file(image_source, "image_source", uploads.IMAGE)
-    p, seconds = await state.compute(request, _pose, state, target, source, geo, beams_or_all(beams))
+    p, seconds = await state.compute(request, "pose", _pose, state, target, source, geo, beams_or_all(beams))
     request.state.compute_s = seconds
     state.metrics.compute.labels("pose").observe(seconds)
     return PoseOut.of(p)
 
 
-@router.get("/poses", response_model=CachedPoseOut,
+@router.get("/poses", response_model=CachedPoseOut, dependencies=[Depends(request_timeout)],
             summary="the pose of a pair of a drive: from the pose cache, or computed now on a miss",
             responses={404: {"model": ErrorOut, "description": "unknown drive or frame"},
-                       422: {"model": ErrorOut, "description": "invalid parameters"}})
+                       422: {"model": ErrorOut, "description": "invalid parameters"}, **OVERLOAD_ERROR})
 async def get_pose(request: Request, state: State,
                    drive: Annotated[str, Query(min_length=1, max_length=512,
                                                json_schema_extra={"pattern": DRIVE_PATTERN},
@@ -85,7 +87,7 @@ async def get_pose(request: Request, state: State,
                    compute: Annotated[bool, Query(description="compute the raw PnP pose on a cache miss")] = True,
                    ) -> CachedPoseOut:
     t0 = time.perf_counter()
-    name, p, cached = await state.compute(request, state.poses.lookup, drive, target, source, method, compute)
+    name, p, cached = await state.compute(request, "pose", state.poses.lookup, drive, target, source, method, compute)
     if not cached:
         request.state.compute_s = time.perf_counter() - t0 - getattr(request.state, "queue_s", 0.0)
         state.metrics.compute.labels("pose").observe(request.state.compute_s)
@@ -100,11 +102,11 @@ def _served(state: ServiceState, p: RelativePose, drive: str, target: int, sourc
     return CachedPoseOut(**out, drive=drive, target=target, source=source, cached=cached)
 
 
-@router.post("/poses/batch", response_model=CachedPosesOut,
+@router.post("/poses/batch", response_model=CachedPosesOut, dependencies=[Depends(request_timeout)],
              summary="the cached poses of many pairs of a drive (null where the cache has none)",
              responses={404: {"model": ErrorOut, "description": "unknown drive"},
-                        422: {"model": ErrorOut, "description": "invalid body"}})
+                        422: {"model": ErrorOut, "description": "invalid body"}, **OVERLOAD_ERROR})
 async def get_poses(request: Request, state: State, body: PosePairsIn) -> CachedPosesOut:
-    name, poses = await state.compute(request, state.poses.lookup_many, body.drive, body.pairs, body.method)
+    name, poses = await state.compute(request, "pose", state.poses.lookup_many, body.drive, body.pairs, body.method)
     return CachedPosesOut(drive=name, poses=[None if p is None else _served(state, p, name, t, s, True)
                                              for (t, s), p in zip(body.pairs, poses, strict=True)])

@@ -10,8 +10,9 @@ from fastapi import APIRouter, Depends, File, Form, Query, Request, UploadFile
 from fastapi.responses import JSONResponse, Response
 
 from api.service import inputs, render, uploads
+from api.service.admission import request_timeout
 from api.service.fields import Beams, beams_or_all
-from api.service.schemas import UPLOAD_ERRORS, LidarCounts, SparseDepthOut
+from api.service.schemas import OVERLOAD_ERROR, UPLOAD_ERRORS, LidarCounts, SparseDepthOut
 from api.service.state import ServiceState, State
 from api.service.uploads import require_multipart
 from geoservice.errors import DataError
@@ -38,12 +39,13 @@ def _sparse(state: ServiceState, scan: bytes, calib: bytes, calib_velo: bytes | 
     return ld, size, time.perf_counter() - t0
 
 
-@router.post("/sparse-depth", dependencies=[Depends(require_multipart)], response_class=Response,
+@router.post("/sparse-depth", dependencies=[Depends(require_multipart), Depends(request_timeout)],
+             response_class=Response,
              summary="N-beam sparse depth of a scan in the rectified colour image",
              responses={200: {"description": "KITTI depth PNG with the counts in X-Lidartouch-* headers, or "
                                              "the counts as JSON (format=json; png=true adds the PNG in base64)",
                               "model": SparseDepthOut, "content": {"image/png": {}}},
-                        **UPLOAD_ERRORS})
+                        **UPLOAD_ERRORS, **OVERLOAD_ERROR})
 async def sparse_depth(request: Request, state: State,
                        scan: Annotated[UploadFile, File(description="KITTI velodyne .bin")],
                        calib: Annotated[UploadFile, File(description="KITTI raw calib_cam_to_cam.txt (with "
@@ -57,8 +59,8 @@ async def sparse_depth(request: Request, state: State,
     scan_b = await uploads.read_file(scan, "scan", uploads.SCAN)
     calib_b = await uploads.read_file(calib, "calib", uploads.TEXT)
     velo_b = await uploads.read_file(calib_velo, "calib_velo", uploads.TEXT)
-    ld, (w, h), seconds = await state.compute(request, _sparse, state, scan_b, calib_b, velo_b, beams_or_all(beams),
-                                              width, height)
+    ld, (w, h), seconds = await state.compute(request, "sparse_depth", _sparse, state, scan_b, calib_b, velo_b,
+                                              beams_or_all(beams), width, height)
     request.state.compute_s = seconds
     state.metrics.compute.labels("sparse_depth").observe(seconds)
     if format == "json":
