@@ -175,6 +175,12 @@ def burst(url: str, ep: Endpoint, n: int, headers: dict) -> int:
         go.wait()
         results.append(_send(c, ep))
 
+    late: list[tuple[int, float, bool, float]] = []
+
+    def arrive_late(c: httpx.Client) -> None:
+        time.sleep(0.3)
+        late.append(_send(c, ep))   # a client arriving while the burst fills the queue
+
     def probe() -> None:
         with httpx.Client(base_url=url, timeout=30, headers=headers) as c:
             while not done.is_set():
@@ -186,13 +192,18 @@ def burst(url: str, ep: Endpoint, n: int, headers: dict) -> int:
     threads = [threading.Thread(target=one, args=(c,)) for c in clients]
     for t in threads:
         t.start()
-    prober = threading.Thread(target=probe)
-    prober.start()
+    latecomer = httpx.Client(base_url=url, timeout=300, headers=headers)
+    latecomer.get("/healthz")
+    prober, later = threading.Thread(target=probe), threading.Thread(target=arrive_late, args=(latecomer,))
     go.wait()
+    prober.start()
+    later.start()
     t0 = time.perf_counter()
     for t in threads:
         t.join()
     wall = time.perf_counter() - t0
+    later.join()
+    latecomer.close()
     done.set()
     prober.join()
     after = _send(clients[0], ep)[0]
@@ -208,6 +219,9 @@ def burst(url: str, ep: Endpoint, n: int, headers: dict) -> int:
                   f"{max(health) * 1000:.1f}", len(health), after, f"{wall:.2f}"]],
                 ["endpoint", "clients", "accepted", "p50 ms", "p99 ms", "503 + Retry-After", "slowest 503 server ms",
                  "slowest 503 client ms", "other errors", "healthz max ms", "probes", "after the burst", "burst s"])
+    code, s, ra, server = late[0]
+    print(f"a client arriving 0.3 s into the burst: {code}{' + Retry-After' if ra else ''} in {s * 1000:.1f} ms "
+          f"(server {server:.2f} ms)")
     print("server ms: from the request's arrival to its answer (Server-Timing total); client ms also holds "
           "sending the 1.3 MB upload from one of the bench's threads")
     return 1 if other or after != 200 else 0
