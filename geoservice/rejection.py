@@ -123,11 +123,9 @@ def direction_deviations(poses: list[RelativePose], params: RejectionParams = Re
 def _direction_rule(out: list[RelativePose], params: RejectionParams) -> dict[int, float]:
     """Rejects in rounds: each round the poses beyond the limits that deviate most among the poses of
     their offset within ``direction_window`` targets, so that two outliers side by side do not make
-    their good neighbours look wrong. Returns the last round's deviations (of the poses kept)."""
-    first: dict[int, float] = {}
+    their good neighbours look wrong. Returns the deviations of the poses it kept."""
     for _ in range(10):
         dev = direction_deviations(out, params)
-        first = first or dev
         beyond = {}
         for i, angle in dev.items():
             moved = 2.0 * out[i].translation_norm * np.sin(np.radians(angle) / 2.0)
@@ -138,13 +136,13 @@ def _direction_rule(out: list[RelativePose], params: RejectionParams) -> dict[in
                         if out[j].source - out[j].target == out[i].source - out[i].target
                         and abs(out[j].target - out[i].target) <= params.direction_window)]
         if not worst:
-            break
+            return dev
         for i in worst:
             angle, moved = beyond[i]
             out[i] = replace(out[i], status=PoseStatus.REJECTED_BY_DIRECTION,
                              reason=f"direction {angle:.1f} deg ({moved:.2f} m) from its neighbours' (limits "
                                     f"{params.direction_deg:g} deg, {params.direction_m:g} m)")
-    return {**first, **direction_deviations(out, params)}
+    return direction_deviations(out, params)
 
 
 def loop_residual(T_ts: np.ndarray, T_st: np.ndarray) -> tuple[float, float]:

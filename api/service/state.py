@@ -77,7 +77,8 @@ class ServiceState:
             await to_thread.run_sync(self.model.close)
 
     def _threads(self) -> int:
-        return sum(g.concurrency for g in self.gates.values()) or self.settings.compute_threads
+        """Worker threads for compute: every kind's concurrency at once."""
+        return sum(g.concurrency for g in self.gates.values())
 
     async def compute(self, request: Request | None, kind: Kind, fn: Callable[..., T], *args: Any) -> T:
         """Run ``fn(*args)`` in a worker thread (off the event loop) once the ``kind``'s gate admits it
@@ -85,9 +86,7 @@ class ServiceState:
         deadline passes in it); the time spent waiting is added to the request's ``queue_s``."""
         if self._limiter is None:  # an app driven without its lifespan
             self._limiter = anyio.CapacityLimiter(self._threads())
-        gate = self.gates.get(kind)
-        if gate is None:  # a state made without gates (tests of the parts)
-            return await to_thread.run_sync(lambda: fn(*args), limiter=self._limiter)
+        gate = self.gates[kind]
         admitted = request is not None and getattr(request.state, ADMITTED, None) == kind
         if admitted:
             delattr(request.state, ADMITTED)   # the place moves from the door to the gate
