@@ -150,21 +150,12 @@ class Gate:
 
 def deadline_of(request: Request | None, default_s: float) -> float:
     """Seconds left to ``request`` before its deadline: ``default_s`` (or the client's
-    ``X-Request-Timeout`` when lower) from its arrival. A header that is not a positive number is
-    refused (422)."""
-    limit = default_s
-    arrived = None
-    if request is not None:
-        header = request.headers.get(TIMEOUT_HEADER)
-        if header is not None:
-            try:
-                asked = float(header)
-            except ValueError:
-                asked = float("nan")
-            if not (asked > 0 and math.isfinite(asked)):
-                raise HTTPException(422, f"{TIMEOUT_HEADER}: expected seconds > 0, not {header[:40]!r}")
-            limit = min(limit, asked)
-        arrived = getattr(request.state, "arrived", None)
+    ``X-Request-Timeout`` when lower, as :func:`request_timeout` checked it) from its arrival."""
+    if request is None:
+        return default_s
+    asked = getattr(request.state, "request_timeout", None)
+    limit = default_s if asked is None else min(default_s, asked)
+    arrived = getattr(request.state, "arrived", None)
     return limit - (0.0 if arrived is None else time.perf_counter() - arrived)
 
 
@@ -175,8 +166,10 @@ TimeoutHeader = Annotated[float, Header(
                                "LIDARTOUCH_REQUEST_DEADLINE_S when lower or absent); past it: 503")]
 
 
-def request_timeout(x_request_timeout: TimeoutHeader = None) -> None:
-    """Route dependency: declares and checks the ``X-Request-Timeout`` header (:func:`deadline_of` reads it)."""
+def request_timeout(request: Request, x_request_timeout: TimeoutHeader = None) -> None:
+    """Route dependency: declares and checks the ``X-Request-Timeout`` header (a 422 when it is not seconds
+    in (0, 3600]) and keeps it for :func:`deadline_of`."""
+    request.state.request_timeout = x_request_timeout
 
 
 # The requests that compute, by method and path: their kind of work.
