@@ -6,6 +6,8 @@ learning; the free baseline every learned model is judged beside (issue 24).
 - ``rings``: per image column, inverse depth linear in the row between consecutive rings (exact for a
   flat road, where 1/z is affine in the pixel), each ring first filled along its own row between its
   points, constant above the top ring and below the lowest.
+- ``ground``: ``rings``, but below the lowest ring the line of inverse depth through the two lowest
+  rings goes on (the ground plane, exact for a flat road) where it grows downwards; held elsewhere.
 """
 
 from __future__ import annotations
@@ -17,8 +19,8 @@ import numpy as np
 
 from geoservice.types import SparseDepth
 
-Method = Literal["nearest", "rings"]
-METHODS: tuple[Method, ...] = ("nearest", "rings")
+Method = Literal["nearest", "rings", "ground"]
+METHODS: tuple[Method, ...] = ("nearest", "rings", "ground")
 
 
 def nearest_fill(depth: np.ndarray) -> np.ndarray:
@@ -36,12 +38,15 @@ def nearest_fill(depth: np.ndarray) -> np.ndarray:
     return lut[labels]
 
 
-def ring_interpolation(uv: np.ndarray, z: np.ndarray, rings: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+def ring_interpolation(uv: np.ndarray, z: np.ndarray, rings: np.ndarray, size: tuple[int, int],
+                       ground: bool = False) -> np.ndarray:
     """Dense depth from the points of a few rings.
 
     uv: (M, 2) float64 sub-pixel image coordinates (pixel centres at integers); z: (M,) metres, camera
-    depth; rings: (M,) ring id of each point; size: (W, H). Returns (H, W) float32 metres, dense when
-    there is any point (each ring held at its ends), all zeros when there is none.
+    depth; rings: (M,) ring id of each point; size: (W, H); ground: below the lowest ring, extrapolate
+    the inverse depth of the two lowest rings where it grows downwards (else hold the lowest). Returns
+    (H, W) float32 metres, dense when there is any point (each ring held at its ends), all zeros when
+    there is none.
     """
     w, h = size
     uv, z, rings = np.asarray(uv, dtype=np.float64), np.asarray(z, dtype=np.float64), np.asarray(rings)
@@ -64,7 +69,14 @@ def ring_interpolation(uv: np.ndarray, z: np.ndarray, rings: np.ndarray, size: t
     rows, invs = np.take_along_axis(rows, order, 0), np.take_along_axis(invs, order, 0)
     y = np.arange(h, dtype=np.float64)
     for c in range(w):
-        out[:, c] = 1.0 / np.interp(y, rows[:, c], invs[:, c])
+        inv = np.interp(y, rows[:, c], invs[:, c])
+        if ground and len(rows) > 1:
+            dv = rows[-1, c] - rows[-2, c]
+            slope = (invs[-1, c] - invs[-2, c]) / dv if dv > 1e-6 else 0.0
+            if slope > 0:
+                below = y > rows[-1, c]
+                inv[below] = invs[-1, c] + slope * (y[below] - rows[-1, c])
+        out[:, c] = 1.0 / inv
     return out
 
 
@@ -73,9 +85,9 @@ def complete(sd: SparseDepth, method: Method) -> np.ndarray:
     ring id of each point (``sd.rings``, set by :func:`geoservice.sparsify.scan_sparse_depth`)."""
     if method == "nearest":
         return nearest_fill(sd.depth)
-    if method == "rings":
+    if method in ("rings", "ground"):
         if sd.rings is None:
             raise ValueError("ring interpolation needs the ring of each point: sparse depth from a scan")
         h, w = sd.depth.shape
-        return ring_interpolation(sd.uv, sd.z, sd.rings, (w, h))
+        return ring_interpolation(sd.uv, sd.z, sd.rings, (w, h), ground=method == "ground")
     raise ValueError(f"unknown completion {method!r}: one of {', '.join(METHODS)}")

@@ -66,6 +66,27 @@ def test_rings_are_exact_on_a_flat_road_between_the_rings_and_held_outside() -> 
     assert (np.abs(linear_depth - _road_depth(c, rows)) / _road_depth(c, rows)).max() > 0.01
 
 
+def test_the_ground_plane_below_the_lowest_ring_is_exact_on_a_flat_road_and_held_over_an_obstacle() -> None:
+    uv, z, ring = _road_rings()
+    held = ring_interpolation(uv, z, ring, (W, H))
+    ground = ring_interpolation(uv, z, ring, (W, H), ground=True)
+    vv, uu = np.mgrid[0:H, 0:W].astype(np.float64)
+    u_lo = max(uv[ring == r, 0].min() for r in range(4))
+    u_hi = min(uv[ring == r, 0].max() for r in range(4))
+    below = (vv > uv[ring == 3, 1].max() + 1) & (uu > u_lo) & (uu < u_hi)
+    assert below.sum() > 1000
+    truth = _road_depth(uu[below], vv[below])
+    assert (np.abs(ground[below] - truth) / truth).max() < 1e-5
+    assert (np.abs(held[below] - truth) / truth).max() > 0.1          # holding the lowest ring is far off
+    assert np.array_equal(ground[~below & (vv < uv[ring == 3, 1].min())], held[~below & (vv < uv[ring == 3, 1].min())])
+    # A wall on the lowest ring (its depth no nearer than the ring above): inverse depth does not grow
+    # downwards there, so the lowest ring is held, as without the ground plane.
+    wall = z.copy()
+    wall[ring == 3] = z[ring == 2].max() * 1.1
+    assert np.array_equal(ring_interpolation(uv, wall, ring, (W, H), ground=True),
+                          ring_interpolation(uv, wall, ring, (W, H)))
+
+
 def test_rings_without_points_are_empty() -> None:
     assert not ring_interpolation(np.zeros((0, 2)), np.zeros(0), np.zeros(0), (8, 4)).any()
 
@@ -165,7 +186,8 @@ def test_evaluate_prints_the_classical_completions_beside_the_model(real_excerpt
     assert main([*args, "--json"]) == 0
     classical = json.loads(capsys.readouterr().out)["classical"]
     rings = ClassicalPredictor("rings", spec.beams)
-    assert set(classical) == {rings.label, ClassicalPredictor("nearest", spec.beams).label}
+    assert set(classical) == {rings.label, ClassicalPredictor("nearest", spec.beams).label,
+                              ClassicalPredictor("ground", spec.beams).label}
     want = evaluate_drive(rings, drive, sorted(drive.scan_frames), "velodyne").metric
     assert classical[rings.label]["abs_rel"] == pytest.approx(want.abs_rel, rel=1e-12)
     assert classical[rings.label]["count"] == len(drive.scan_frames) == 3
@@ -199,7 +221,7 @@ def test_the_service_answers_model_classical_without_a_checkpoint(real_drive) ->
         no_model = client.post("/v1/depth", files={"image": image, **lidar})
     assert [m["name"] for m in models] == ["classical"] and models[0]["needs_lidar"]
     assert r.status_code == 200, r.text
-    want = complete(frame_sparse_depth(real_drive, frame, SparsifyParams(beams=4))[0], "rings")
+    want = complete(frame_sparse_depth(real_drive, frame, SparsifyParams(beams=4))[0], "ground")
     assert np.abs(decode_depth_png(r.content) - want).max() <= 0.5 / 256 + 1e-6
     assert stats.status_code == 200 and stats.json()["model"]["name"] == "classical"
     # Near its own LiDAR pixels, not exact: the rings pass at sub-pixel rows (measured 0.75 %).

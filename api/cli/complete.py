@@ -13,11 +13,13 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.description = ("Keep N beams of every scan (as sparsify does), project them, and complete them to dense depth "
                      "with no learning: 'rings' interpolates inverse depth linearly between consecutive rings in each "
                      "image column (exact for a flat road; each ring first filled along its row; constant above "
-                     "the top ring and below the lowest), 'nearest' gives every pixel the depth of its nearest "
-                     "LiDAR pixel. Writes DIR/<frame:010d>.png (uint16, metres x 256) and DIR/summary.json; frames "
-                     "already done are skipped when run again; a broken scan fails its frame only.")
+                     "the top ring and below the lowest), 'ground' the same with the ground plane (the inverse "
+                     "depth of the two lowest rings) extrapolated below the lowest ring, the best measured, "
+                     "'nearest' gives every pixel the depth of its nearest LiDAR pixel. Writes "
+                     "DIR/<frame:010d>.png (uint16, metres x 256) and DIR/summary.json; frames already done are "
+                     "skipped when run again; a broken scan fails its frame only.")
     add_job_arguments(p)
-    p.add_argument("--method", choices=METHODS, default="rings", help="completion method (default rings)")
+    p.add_argument("--method", choices=METHODS, default="ground", help="completion method (default ground)")
     p.set_defaults(func=run)
 
 

@@ -97,7 +97,7 @@ def _evaluate(args, predictors: list) -> list[Evaluation]:
 def run(args: argparse.Namespace) -> int:
     predictor = DepthPredictor.load(args.checkpoint, args.device, args.precision, args.compile)
     beams = predictor.spec.beams if predictor.needs_lidar else 4
-    classical = [] if args.no_classical else [ClassicalPredictor(m, beams) for m in ("rings", "nearest")]
+    classical = [] if args.no_classical else [ClassicalPredictor(m, beams) for m in ("ground", "rings", "nearest")]
     result, *baselines = _evaluate(args, [predictor, *classical])
     by_label = {c.label: r for c, r in zip(classical, baselines, strict=True)}
     if not result.frames:

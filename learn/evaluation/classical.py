@@ -10,7 +10,8 @@ import numpy as np
 from geoservice.completion import Method, complete
 from geoservice.types import SparseDepth
 
-LABELS = {"rings": "ring interpolation of the {beams} beams", "nearest": "nearest-neighbour fill of the {beams} beams"}
+LABELS = {"rings": "ring interpolation of the {beams} beams", "nearest": "nearest-neighbour fill of the {beams} beams",
+          "ground": "ring interpolation of the {beams} beams, ground plane below"}
 
 
 @dataclass(frozen=True)

@@ -24,8 +24,9 @@ router = APIRouter(prefix="/v1", tags=["depth"])
 
 CLASSICAL = "classical"
 # What model=classical answers with: the best-measured completion of docs/geometry.md.
-CLASSICAL_INFO = {"method": "rings", "description": "ring interpolation of the scan's kept beams (inverse depth "
-                  "linear between the rings per column), no learning: the baseline of a learned model"}
+CLASSICAL_INFO = {"method": "ground", "description": "ring interpolation of the scan's kept beams (inverse depth "
+                  "linear between the rings per column, the ground plane below the lowest), no learning: the "
+                  "baseline of a learned model"}
 ModelName = Annotated[Literal["default", "classical"],
                       Query(description="'default': the server's network (LIDARTOUCH_CHECKPOINT); 'classical': the "
                                         "classical completion of the uploaded scan (no network; needs scan + calib)")]
