@@ -31,7 +31,7 @@ from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
 from geoservice.posecache import PoseCache
 from geoservice.poseeval import pair_errors, reference_poses, summarize
 from geoservice.rejection import reject_by_translation_median, reject_outliers
-from geoservice.se3 import invert
+from geoservice.se3 import relative, translation_error
 from geoservice.smoothing import smooth
 from geoservice.synth.outliers import direction_outliers
 from geoservice.synth.writer import drive_path as drive_folder
@@ -71,8 +71,7 @@ def new_pipeline(pnp, plan, priors=None):
 
 
 def errors(result, pairs, ref) -> dict[tuple[int, int], float]:
-    return {(t, s): float(np.linalg.norm(result.pairs[(t, s)][0][:3, 3] - (invert(ref[s]) @ ref[t])[:3, 3]))
-            for t, s in pairs}
+    return {(t, s): translation_error(result.pairs[(t, s)][0], relative(ref[t], ref[s])) for t, s in pairs}
 
 
 def moved(a, b, pairs) -> float:

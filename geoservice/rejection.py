@@ -40,7 +40,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from geoservice.se3 import invert, rotation_angle
+from geoservice.se3 import relative, rotation_angle, rotation_error_deg, translation_error
 from geoservice.types import PoseStatus, RelativePose
 
 
@@ -184,9 +184,8 @@ def _oxts_rule(out: list[RelativePose], params: RejectionParams, reference: dict
         p = out[i]
         if p.target not in reference or p.source not in reference:
             continue
-        T_ref = invert(reference[p.source]) @ reference[p.target]
-        m = float(np.linalg.norm(p.T[:3, 3] - T_ref[:3, 3]))
-        deg = float(np.degrees(rotation_angle(T_ref[:3, :3].T @ p.T[:3, :3])))
+        T_ref = relative(reference[p.target], reference[p.source])
+        m, deg = translation_error(p.T, T_ref), rotation_error_deg(p.T, T_ref)
         limit = max(params.oxts_rel * float(np.linalg.norm(T_ref[:3, 3])), params.oxts_m)
         if m > limit or deg > params.oxts_deg:
             why = f"{m:.3f} m, {deg:.2f} deg from OXTS (limits {limit:.3f} m, {params.oxts_deg:g} deg)"
