@@ -19,8 +19,8 @@ import numpy as np
 
 from geoservice.types import SparseDepth
 
-Method = Literal["nearest", "rings", "ground"]
-METHODS: tuple[Method, ...] = ("nearest", "rings", "ground")
+Method = Literal["ground", "rings", "nearest"]
+METHODS: tuple[Method, ...] = ("ground", "rings", "nearest")   # best measured first
 
 
 def nearest_fill(depth: np.ndarray) -> np.ndarray:

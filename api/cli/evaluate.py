@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from api.cli.common import CommandError, add_inference_options, print_json, print_table, progress_bar
+from geoservice.completion import METHODS
 from geoservice.drive import open_drive
 from geoservice.errors import DataError
 from learn.data.splits import samples_from_split
@@ -31,8 +32,8 @@ def configure(p: argparse.ArgumentParser) -> None:
                      "crop, 1e-3 < gt < 80 m, averaged over frames with ground truth (the others are counted and "
                      "listed). Prints the Eigen metrics without rescaling (metric models) and with per-image median "
                      "rescaling, the median scale ratio, and CDR(tau) where instance masks exist; then, on the same "
-                     "frames, the classical completions of the same N-beam input (ring interpolation, nearest fill: "
-                     "no learning), the baseline the model must beat.")
+                     "frames, the classical completions of the same N-beam input (ring interpolation with and without "
+                     "the ground plane, nearest fill: no learning), the baseline the model must beat.")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--drive", help="evaluate every frame of this drive that has an image and a scan")
     src.add_argument("--kitti-root", help="KITTI raw root holding date/drive folders (with --split)")
@@ -97,7 +98,7 @@ def _evaluate(args, predictors: list) -> list[Evaluation]:
 def run(args: argparse.Namespace) -> int:
     predictor = DepthPredictor.load(args.checkpoint, args.device, args.precision, args.compile)
     beams = predictor.spec.beams if predictor.needs_lidar else 4
-    classical = [] if args.no_classical else [ClassicalPredictor(m, beams) for m in ("ground", "rings", "nearest")]
+    classical = [] if args.no_classical else [ClassicalPredictor(m, beams) for m in METHODS]
     result, *baselines = _evaluate(args, [predictor, *classical])
     by_label = {c.label: r for c, r in zip(classical, baselines, strict=True)}
     if not result.frames:
