@@ -62,9 +62,7 @@ def _predict(state: ServiceState, image_bytes: bytes, geo: GeometryUploads, beam
         depth = complete(lidar.sparse, CLASSICAL_INFO["method"])
         model_s, waited_s, info, max_depth = time.perf_counter() - t0, 0.0, {"name": CLASSICAL, **CLASSICAL_INFO}, None
     else:
-        model = state.model
-        if model.needs_lidar and lidar.sparse is None:
-            raise HTTPException(422, "this model needs LiDAR: send scan with calib, or sparse_depth")
+        model = state.model   # a LiDAR model without LiDAR was refused before decoding (depth())
         depth, model_s, waited_s = model.predict(rgb, lidar.sparse)
         info, max_depth = model.info, model.info.get("max_depth")
     if preview:
