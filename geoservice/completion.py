@@ -17,6 +17,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from geoservice.projection import zbuffer
 from geoservice.types import SparseDepth
 
 Method = Literal["ground", "rings", "nearest"]
@@ -81,13 +82,25 @@ def ring_interpolation(uv: np.ndarray, z: np.ndarray, rings: np.ndarray, size: t
 
 
 def complete(sd: SparseDepth, method: Method) -> np.ndarray:
-    """The completion ``method`` of the sparse depth ``sd``: (H, W) float32 metres. ``rings`` needs the
-    ring id of each point (``sd.rings``, set by :func:`geoservice.sparsify.scan_sparse_depth`)."""
+    """The completion ``method`` of the sparse depth ``sd``: (H, W) float32 metres. ``rings`` and
+    ``ground`` need the ring id of each point (``sd.rings``, set by
+    :func:`geoservice.sparsify.scan_sparse_depth`)."""
     if method == "nearest":
         return nearest_fill(sd.depth)
-    if method in ("rings", "ground"):
-        if sd.rings is None:
-            raise ValueError("ring interpolation needs the ring of each point: sparse depth from a scan")
-        h, w = sd.depth.shape
-        return ring_interpolation(sd.uv, sd.z, sd.rings, (w, h), ground=method == "ground")
-    raise ValueError(f"unknown completion {method!r}: one of {', '.join(METHODS)}")
+    h, w = sd.depth.shape
+    return complete_points(sd.uv, sd.z, sd.rings, (w, h), method)
+
+
+def complete_points(uv: np.ndarray, z: np.ndarray, rings: np.ndarray | None, size: tuple[int, int],
+                    method: Method) -> np.ndarray:
+    """The completion ``method`` of returns given as points: (M, 2) float64 sub-pixel coordinates in an
+    image of ``size`` = (W, H), (M,) metres, (M,) ring ids (None: ``nearest`` only). Returns (H, W)
+    float32 metres. What a training sample uses at the network's resolution, where the returns are
+    points moved to the resized image."""
+    if method not in METHODS:
+        raise ValueError(f"unknown completion {method!r}: one of {', '.join(METHODS)}")
+    if method == "nearest":
+        return nearest_fill(zbuffer(np.asarray(uv, np.float64), np.asarray(z, np.float32), size).depth)
+    if rings is None:
+        raise ValueError("ring interpolation needs the ring of each point: sparse depth from a scan")
+    return ring_interpolation(uv, z, rings, size, ground=method == "ground")

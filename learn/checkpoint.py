@@ -31,7 +31,9 @@ class ModelSpec:
 
     arch, num_layers: the network; min_depth, max_depth: its depth range, metres; height, width: the
     resolution it was trained at, px; beams: the LiDAR beams it was trained with; depth_scale: the
-    factor its depth is multiplied by at inference (10 for the PnP scale trick, else 1).
+    factor its depth is multiplied by at inference (10 for the PnP scale trick, else 1); prior,
+    prior_bound: the classical completion it is fed and how far it may correct it
+    (:mod:`learn.networks.prior`; "none": no prior).
     """
 
     arch: str
@@ -42,17 +44,25 @@ class ModelSpec:
     width: int
     beams: int
     depth_scale: float = 1.0
+    prior: str = "none"
+    prior_bound: float = 0.0
 
     @property
     def needs_lidar(self) -> bool:
         return self.arch in LIDAR_ARCHS
+
+    @property
+    def needs_prior(self) -> bool:
+        """Whether the network takes the classical completion of its LiDAR as a second channel."""
+        return self.prior != "none"
 
     @classmethod
     def of(cls, cfg: TrainConfig) -> ModelSpec:
         # The PnP scale trick trains on translations / 10, so the network's depth is / 10 too.
         return cls(arch=cfg.model.arch, num_layers=cfg.model.num_layers, min_depth=cfg.model.min_depth,
                    max_depth=cfg.model.max_depth, height=cfg.data.height, width=cfg.data.width, beams=cfg.data.beams,
-                   depth_scale=1.0 / cfg.pose.translation_scale)
+                   depth_scale=1.0 / cfg.pose.translation_scale, prior=cfg.model.prior,
+                   prior_bound=cfg.model.prior_bound if cfg.model.prior != "none" else 0.0)
 
     def as_dict(self) -> dict[str, Any]:
         return {**asdict(self), "needs_lidar": self.needs_lidar}
@@ -61,11 +71,13 @@ class ModelSpec:
     def from_dict(cls, d: dict[str, Any]) -> ModelSpec:
         return cls(arch=str(d["arch"]), num_layers=int(d["num_layers"]), min_depth=float(d["min_depth"]),
                    max_depth=float(d["max_depth"]), height=int(d["height"]), width=int(d["width"]),
-                   beams=int(d["beams"]), depth_scale=float(d.get("depth_scale", 1.0)))
+                   beams=int(d["beams"]), depth_scale=float(d.get("depth_scale", 1.0)),
+                   prior=str(d.get("prior", "none")), prior_bound=float(d.get("prior_bound", 0.0)))
 
     def build(self) -> nn.Module:
         """A freshly initialised network of this spec."""
-        return build_depth_net(self.arch, self.num_layers, self.min_depth, self.max_depth)
+        return build_depth_net(self.arch, self.num_layers, self.min_depth, self.max_depth, self.prior,
+                               self.prior_bound)
 
 
 @dataclass

@@ -21,6 +21,7 @@ Arch = Literal["monodepth2", "monodepth2l", "s2d", "nlspn", "acmnet", "san"]
 LidarMode = Literal["naive", "masked", "hinted"]
 LidarSpace = Literal["depth", "inverse_depth"]
 Precision = Literal["auto", "fp32", "bf16", "fp16"]
+Prior = Literal["none", "ground", "rings", "nearest"]
 
 
 class _Section(BaseModel):
@@ -36,6 +37,14 @@ class DataConfig(_Section):
     jitter: bool = True
     batch_size: int = Field(4, gt=0, description="global batch (split over DDP processes)")
     num_workers: int = Field(0, ge=0)
+    holdout_ring_prob: float = Field(0.0, ge=0, le=1, description="chance that a training sample holds one ring "
+                                                                  "out of the LiDAR input (and the prior) and is "
+                                                                  "supervised by it there")
+    train_drives: list[str] = Field(default_factory=list, description="training drive folders, relative to "
+                                                                      "lidartouch train --data-root")
+    val_drives: list[str] = Field(default_factory=list, description="validation drive folders, relative to "
+                                                                    "--data-root: every frame, evaluated at each "
+                                                                    "checkpoint; best.pt by their AbsRel")
     cache_images: bool = Field(False, description="keep the resized images in memory (small drives)")
     cache_dir: str | None = Field(None, description="folder where each frame, decoded at the training size, and "
                                                     "its N-beam LiDAR returns are kept for every worker and epoch "
@@ -62,6 +71,11 @@ class ModelConfig(_Section):
     num_layers: Literal[18, 34] = 18
     min_depth: float = Field(0.1, gt=0)
     max_depth: float = Field(100.0, gt=0)
+    prior: Prior = Field("none", description="classical completion of the LiDAR input given to the network as a "
+                                             "second LiDAR channel (learn.networks.prior; monodepth2l, s2d)")
+    prior_bound: float = Field(0.5, ge=0, description="with a prior, the network corrects it by at most this in "
+                                                      "log depth (0.5: x/ 1.65); 0 = not bounded, the network "
+                                                      "predicts the depth itself")
 
 
 class PoseConfig(_Section):

@@ -72,7 +72,8 @@ class ExportReport:
 def example_inputs(spec: ModelSpec, batch: int = 2, seed: int = 0) -> tuple[Tensor, Tensor | None]:
     """Frames to trace and check an export with: (B, 3, H, W) random images in [0, 1] and, for a LiDAR
     network, (B, 1, H, W) sparse depth shaped like a few-beam scan (returns on ``spec.beams`` rows of
-    the lower half, one pixel in three, 2-60 m)."""
+    the lower half, one pixel in three, 2-60 m), with a dense 2-60 m prior channel for a network that
+    takes one."""
     g = torch.Generator().manual_seed(seed)
     h, w = spec.height, spec.width
     image = torch.rand(batch, 3, h, w, generator=g)
@@ -81,6 +82,9 @@ def example_inputs(spec: ModelSpec, batch: int = 2, seed: int = 0) -> tuple[Tens
     sparse = torch.zeros(batch, 1, h, w)
     rows = torch.linspace(h // 2, h - 1, max(spec.beams, 1)).long()
     sparse[:, :, rows, ::3] = 2 + 58 * torch.rand(batch, 1, len(rows), len(range(0, w, 3)), generator=g)
+    if spec.needs_prior:
+        # The classical completion channel: dense, 2-60 m.
+        sparse = torch.cat([sparse, 2 + 58 * torch.rand(batch, 1, h, w, generator=g)], dim=1)
     return image, sparse
 
 

@@ -18,7 +18,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from geoservice.completion import complete_points
 from geoservice.errors import DataError
+from geoservice.projection import resize_pixels
 from geoservice.types import SparseDepth
 from learn.checkpoint import Checkpoint, ModelSpec, load_checkpoint
 from learn.config import Precision
@@ -128,8 +130,9 @@ class DepthPredictor:
     def inputs(self, image: np.ndarray, sparse: SparseDepth | np.ndarray | None = None
                ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The network's inputs for an (H, W, 3) uint8 RGB image: (1, 3, h, w) float in [0, 1] and
-        (1, 1, h, w) sparse depth in metres (None for a camera-only network) at the training resolution,
-        made as the training samples are (:class:`learn.data.dataset.DepthDataset`).
+        (1, 1, h, w) sparse depth in metres (None for a camera-only network; (1, 2, h, w) with its
+        classical completion for a network with a prior) at the training resolution, made as the
+        training samples are (:class:`learn.data.dataset.DepthDataset`).
 
         ``sparse``: the LiDAR of the image, required by LiDAR models: a :class:`SparseDepth` projected
         into it (its returns keep their sub-pixel positions, exactly as in training), or an (H, W) depth
@@ -151,12 +154,22 @@ class DepthPredictor:
         elif sparse.depth.shape != (h0, w0):
             raise ValueError(f"the LiDAR was projected into a {sparse.depth.shape[1]}x{sparse.depth.shape[0]} "
                              f"image, the image is {w0}x{h0}")
-        return x, torch.from_numpy(resize_sparse_depth(sparse, (w0, h0), size))[None, None].float()
+        lidar = torch.from_numpy(resize_sparse_depth(sparse, (w0, h0), size))[None, None].float()
+        if not self.spec.needs_prior:
+            return x, lidar
+        if sparse.rings is None and self.spec.prior != "nearest":
+            raise ValueError(f"this checkpoint completes its LiDAR by {self.spec.prior} interpolation, which needs "
+                             "the ring of each return: give the scan, not a depth map")
+        prior = complete_points(resize_pixels(sparse.uv, (w0, h0), size), sparse.z, sparse.rings, size,
+                                self.spec.prior)
+        return x, torch.cat([lidar, torch.from_numpy(prior)[None, None]], dim=1)
 
     def warm_up(self) -> None:
         """One forward on a blank input of the training size (a compiled network compiles now)."""
         h, w = self.spec.height, self.spec.width
-        self.predict(np.zeros((h, w, 3), np.uint8), np.zeros((h, w), np.float32) if self.needs_lidar else None)
+        no_returns = SparseDepth(depth=np.zeros((h, w), np.float32), uv=np.zeros((0, 2)), z=np.zeros(0, np.float32),
+                                 index=np.zeros(0, np.int64), rings=np.zeros(0, np.int64))
+        self.predict(np.zeros((h, w, 3), np.uint8), no_returns if self.needs_lidar else None)
 
     def predict(self, image: np.ndarray, sparse: SparseDepth | np.ndarray | None = None) -> np.ndarray:
         """(H, W) float32 metres for an (H, W, 3) uint8 RGB image and its LiDAR (see :meth:`inputs`)."""

@@ -200,7 +200,9 @@ class Objective:
 
     def _context(self, batch: Batch, poses: PoseInputs) -> tuple[Tensor, Tensor | None]:
         """The LiDAR supervision and the auto-mask's identity error, the same at every scale."""
-        cfg, sparse = self.cfg, batch.sparse_depth
+        cfg = self.cfg
+        # A ring held out of the network's input still supervises it.
+        sparse = batch.sparse_depth if batch.lidar_target is None else batch.lidar_target
         supervision = (dilate_sparse(sparse, cfg.lidar_dilation, cfg.lidar_dilation_iterations)
                        if cfg.lidar_dilation > 0 else sparse)
         identity = None

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from geoservice import jsonio
@@ -42,6 +43,11 @@ class RunLogger:
             return
         img = colourise_depth(depth.detach().float().cpu().numpy(), max_depth)
         self._tb.add_image(tag, img, step, dataformats="HWC")
+
+    def image(self, step: int, tag: str, rgb: np.ndarray) -> None:
+        """An (H, W, 3) uint8 RGB image in TensorBoard under ``tag``."""
+        if self.enabled and self._tb is not None:
+            self._tb.add_image(tag, rgb, step, dataformats="HWC")
 
     def close(self) -> None:
         if self._tb is not None:

@@ -23,10 +23,12 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
+from geoservice.completion import complete
 from geoservice.drive import Drive
 from geoservice.errors import DataError
-from geoservice.fileio import atomic_link, atomic_write_text
-from geoservice.sparsify import SparsifyParams
+from geoservice.fileio import atomic_link, atomic_write_text, write_png
+from geoservice.preview import depth_preview
+from geoservice.sparsify import SparsifyParams, frame_sparse_depth
 from learn.checkpoint import Checkpoint, ModelSpec, TrainState, load_checkpoint, save_checkpoint
 from learn.config import TrainConfig
 from learn.data.augment import JitterParams
@@ -48,7 +50,21 @@ def dataset_config(cfg: TrainConfig, train: bool = True) -> DatasetConfig:
                          flip_prob=cfg.data.flip_prob if train else 0.0,
                          jitter=JitterParams() if cfg.data.jitter and train else None,
                          gt_source="auto", seed=cfg.run.seed, train_gt=cfg.loss.supervised_gt and train,
-                         cache_images=cfg.data.cache_images, cache_dir=cfg.data.cache_dir)
+                         cache_images=cfg.data.cache_images, cache_dir=cfg.data.cache_dir,
+                         prior=None if cfg.model.prior == "none" else cfg.model.prior,
+                         holdout_ring_prob=cfg.data.holdout_ring_prob if train else 0.0)
+
+
+def network_lidar(batch: Batch, spec: ModelSpec) -> torch.Tensor | None:
+    """What the network of ``spec`` is fed beside the image: None (camera only), the (B, 1, H, W)
+    sparse depth, or that and its classical completion, (B, 2, H, W) (:mod:`learn.networks.prior`)."""
+    if not spec.needs_lidar:
+        return None
+    if not spec.needs_prior:
+        return batch.sparse_depth
+    if batch.prior is None:
+        raise ValueError(f"this network takes the {spec.prior} completion of its LiDAR, and the batch has none")
+    return torch.cat([batch.sparse_depth, batch.prior], dim=1)
 
 
 def lr_factor(cfg: TrainConfig, step: int, total_steps: int, steps_per_epoch: int,
@@ -253,7 +269,7 @@ class Training:
         with torch.no_grad():
             for k in range(min(n, len(self.dataset) // bs)):
                 batch = collate([self.dataset[i] for i in range(k * bs, (k + 1) * bs)]).to(self.device)
-                self.model(batch.image, batch.sparse_depth if self.spec.needs_lidar else None)
+                self.model(batch.image, network_lidar(batch, self.spec))
         for m, mom in zip(norms, saved, strict=True):
             m.momentum = mom
         self.model.train(was_training)
@@ -289,7 +305,7 @@ class Training:
         self.train_model.train()
         if self.train_pose is not None:
             self.train_pose.train()
-        lidar = batch.sparse_depth if self.spec.needs_lidar else None
+        lidar = network_lidar(batch, self.spec)
         with autocast(self.device, self.autocast_dtype):
             disps = self.train_model(batch.image_aug, lidar)
             poses = self._poses(batch)
@@ -376,11 +392,30 @@ class Training:
             return float(np.mean(window)) if window else math.inf
         predictor = DepthPredictor(self.model, self.spec, self.device, self.step)
         ev = evaluate_frames(predictor, self.validation)
+        self._previews(predictor, logger)
         self.model.train()
         m = ev.metric
         logger.scalars(self.step, {**{f"val/{k}": getattr(m, k) for k in METRIC_NAMES},
                                    "val/scale": m.scale_ratio_median, "val/frames": float(m.count)})
         return m.abs_rel if m.count else math.inf
+
+
+    def _previews(self, predictor: DepthPredictor, logger: RunLogger) -> None:
+        """The stacked preview (image, LiDAR input, classical completion, prediction, their difference)
+        of the first and the middle validation frame: in TensorBoard (val/preview/...) and as
+        RUN/previews/<drive>_<frame>.png, replaced at every checkpoint."""
+        if not self.env.is_main:
+            return
+        method = self.spec.prior if self.spec.needs_prior else "ground"
+        picks = sorted({0, len(self.validation) // 2})
+        for drive, frame in (self.validation[i] for i in picks):
+            image = drive.image(frame)
+            sparse = frame_sparse_depth(drive, frame, SparsifyParams(beams=self.spec.beams))[0]
+            depth = predictor.predict(image, sparse if self.spec.needs_lidar else None)
+            rgb = depth_preview(image, depth, sparse.depth, self.spec.max_depth, complete(sparse, method))
+            name = f"{drive.name.replace('/', '_')}_{frame:06d}"
+            logger.image(self.step, f"val/preview/{name}", rgb)
+            write_png(self.out / "previews" / f"{name}.png", rgb)
 
 
 def build_dataset(cfg: TrainConfig, drives: Sequence[str | Path | Drive], pose_source=None, train: bool = True,

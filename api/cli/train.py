@@ -9,12 +9,18 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from api.cli.common import CommandError, print_table, progress_bar
+from api.cli.evaluate import print_classical, print_depth_evaluation
+from geoservice import jsonio
+from geoservice.completion import METHODS
 from geoservice.drive import Drive, open_drive
 from geoservice.fileio import atomic_write_text
 from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
 from geoservice.posecache import PoseCache
 from learn.config import ConfigError, TrainConfig, load_config
 from learn.data.splits import samples_from_split
+from learn.evaluate import evaluate_each
+from learn.evaluation.classical import ClassicalPredictor
+from learn.inference import DepthPredictor
 from learn.trainer import Training, build_dataset, with_resolution
 
 
@@ -30,6 +36,8 @@ def configure(p: argparse.ArgumentParser) -> None:
                                                        "with its image, scan and source frames is a target")
     src.add_argument("--kitti-root", help="KITTI raw root holding date/drive folders: the targets are exactly the "
                                           "frames of --split (e.g. ../shared/data/splits/eigen_train_files.txt)")
+    src.add_argument("--data-root", help="folder that the config's data.train_drives and data.val_drives are "
+                                         "relative to (configs/cpu_recipe.yaml: ../shared/data)")
     p.add_argument("--split", help="split file of the training targets, with --kitti-root; a listed frame whose "
                                    "image, scan or source frames are missing is skipped and reported")
     p.add_argument("--val-split", help="split file of validation frames under --kitti-root, evaluated at every "
@@ -109,7 +117,34 @@ class Targets:
         return out
 
 
+def drive_targets(root: Path, cfg: TrainConfig, gt_root: str | None) -> Targets:
+    """The config's training drives (every valid frame) and validation drives (every frame with an
+    image and a scan), under ``root``."""
+    if not cfg.data.train_drives:
+        raise CommandError("--data-root needs data.train_drives in the config (folders relative to it)")
+    overlap = sorted(set(cfg.data.train_drives) & set(cfg.data.val_drives))
+    if overlap:
+        raise CommandError(f"data.val_drives must not be trained on: {', '.join(overlap)}")
+
+    def opened(name: str) -> Drive:
+        path = root / name
+        if not path.is_dir():
+            raise CommandError(f"drive {name} of the config is not under --data-root {root}")
+        return open_drive(path, gt_root)
+
+    drives = [opened(d) for d in cfg.data.train_drives]
+    validation = []
+    for name in cfg.data.val_drives:
+        drive = opened(name)
+        validation += [(drive, f) for f in sorted(set(drive.image_frames) & set(drive.scan_frames))]
+    return Targets(drives, None, validation)
+
+
 def targets_of(args, cfg: TrainConfig) -> Targets:
+    if args.data_root:
+        if args.split or args.val_split:
+            raise CommandError("--split and --val-split go with --kitti-root, not --data-root")
+        return drive_targets(Path(args.data_root), cfg, args.gt_root)
     if args.drive:
         if args.split or args.val_split:
             raise CommandError("--split and --val-split go with --kitti-root, not --drive")
@@ -163,4 +198,22 @@ def run(args: argparse.Namespace) -> int:
                      ["last loss", f"{result.loss:.4f}"], ["samples / s", f"{result.samples_per_second:.2f}"],
                      ["time", f"{result.seconds:.1f} s"], ["last checkpoint", result.last],
                      ["best checkpoint", f"{result.best or '-'} (by {training.best_by})"]], ["train", ""])
+        if targets.validation and result.best is not None:
+            validation_table(result.best, targets.validation, out, args.quiet)
     return 0
+
+
+def validation_table(best: Path, validation: list[tuple[Drive, int]], out: Path, quiet: bool) -> None:
+    """Print the best checkpoint's Eigen metrics on the validation frames beside the classical
+    completions of the same LiDAR input (no learning), and write them to RUN/validation.json."""
+    predictor = DepthPredictor.load(best)
+    classical = [ClassicalPredictor(m, predictor.spec.beams) for m in METHODS]
+    with progress_bar(len(validation), "validate best", quiet) as advance:
+        result, *baselines = evaluate_each([predictor, *classical], validation, "auto", advance)
+    by_label = {c.label: r for c, r in zip(classical, baselines, strict=True)}
+    print(f"validation, {best.name} at step {predictor.step}, {result.frames} frames:")
+    print_depth_evaluation(result)
+    print_classical(by_label)
+    atomic_write_text(out / "validation.json", jsonio.dumps(
+        {"checkpoint": str(best), "step": predictor.step, **result.as_dict(),
+         "classical": {k: r.metric.as_dict() for k, r in by_label.items()}}, indent=2) + "\n")

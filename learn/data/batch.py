@@ -31,6 +31,10 @@ class Batch:
                                             ``pose_valid``); None without a pose source
     gt_train         (B, 1, H, W) float32   ground truth at the network resolution, metres, 0 = none
                                             (supervised training only), else None
+    prior            (B, 1, H, W) float32   classical completion of ``sparse_depth``, metres (a network
+                                            with a prior channel only), else None
+    lidar_target     (B, 1, H, W) float32   the LiDAR supervision where it differs from the input (a ring
+                                            held out of ``sparse_depth``), metres, 0 = none, else None
     gt_depth         (B, 1, Hf, Wf)         full-resolution ground truth, metres, 0 = none (evaluation
                                             only, else None); a list of (1, Hf, Wf) when the drives of a
                                             batch have different image sizes
@@ -50,6 +54,8 @@ class Batch:
     flipped: Tensor
     T: Tensor | None = None
     gt_train: Tensor | None = None
+    prior: Tensor | None = None
+    lidar_target: Tensor | None = None
     gt_depth: Tensor | list[Tensor] | None = None
 
     def to(self, device: torch.device | str) -> Batch:

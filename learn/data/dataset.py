@@ -23,10 +23,11 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from geoservice.completion import METHODS, complete_points
 from geoservice.drive import Drive, open_drive
 from geoservice.errors import DataError
 from geoservice.posecache import PoseCache
-from geoservice.projection import scale_intrinsics
+from geoservice.projection import resize_pixels, scale_intrinsics, zbuffer
 from geoservice.se3 import relative
 from geoservice.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.types import POSE_METHODS, PoseMethod
@@ -40,7 +41,7 @@ from learn.data.augment import (
 )
 from learn.data.batch import Batch
 from learn.data.frame_cache import FrameCache
-from learn.data.resize import resize_image, resize_returns
+from learn.data.resize import resize_image
 from learn.evaluation.ground_truth import GT_SOURCES, ground_truth_depth
 
 
@@ -50,7 +51,10 @@ class DatasetConfig:
     poses of the cache to read ("pnp", "filtered", "smoothed"). ``gt_source``: ground truth in
     evaluation ("auto", "improved", "velodyne"; None for none). ``cache_images``: keep the resized
     images in this process's memory; ``cache_dir``: keep them and the LiDAR returns on disk, for every
-    worker and epoch (:class:`learn.data.frame_cache.FrameCache`)."""
+    worker and epoch (:class:`learn.data.frame_cache.FrameCache`). ``prior``: the classical completion
+    (:data:`geoservice.completion.METHODS`) of the LiDAR input given with each sample (None: none);
+    ``holdout_ring_prob``: in training, the chance that one ring of the input is held out of it (and
+    of the prior) and only supervises, so a network learns how depth goes on between and beyond rings."""
 
     height: int = 192
     width: int = 640
@@ -64,6 +68,8 @@ class DatasetConfig:
     train_gt: bool = False
     cache_images: bool = False
     cache_dir: str | None = None
+    prior: str | None = None
+    holdout_ring_prob: float = 0.0
 
     def __post_init__(self) -> None:
         if self.height < 1 or self.width < 1:
@@ -74,14 +80,35 @@ class DatasetConfig:
             raise ValueError(f"pose_method must be one of {POSE_METHODS}")
         if self.gt_source is not None and self.gt_source not in GT_SOURCES:
             raise ValueError(f"gt_source must be one of {GT_SOURCES} or None")
+        if self.prior is not None and self.prior not in METHODS:
+            raise ValueError(f"prior must be one of {METHODS} or None")
+        if not 0.0 <= self.holdout_ring_prob <= 1.0:
+            raise ValueError("holdout_ring_prob must lie in [0, 1]")
 
 
 @dataclass(frozen=True)
 class Augmentation:
-    """The random choices of one sample."""
+    """The random choices of one sample. ``holdout``: None, or a number in [0, 1) that picks the ring
+    held out of the LiDAR input among those that may be (:func:`holdout_mask`)."""
 
     flip: bool
     jitter: Jitter | None
+    holdout: float | None = None
+
+
+# A ring may be held out when it has at least this part of the points of the fullest ring in the image.
+HOLDOUT_MIN_SHARE = 0.25
+
+
+def holdout_mask(rings: np.ndarray, pick: float) -> np.ndarray | None:
+    """(M,) bool: the returns kept in the input when one ring is held out, or None when fewer than
+    three rings lie in the image (too few to interpolate between once one is gone). ``pick`` in [0, 1)
+    chooses among the rings with at least :data:`HOLDOUT_MIN_SHARE` of the points of the fullest."""
+    ids, counts = np.unique(rings, return_counts=True)
+    if len(ids) < 3:
+        return None
+    eligible = ids[counts >= HOLDOUT_MIN_SHARE * counts.max()]
+    return rings != eligible[min(int(pick * len(eligible)), len(eligible) - 1)]
 
 
 def valid_targets(drive: Drive, offsets: Sequence[int]) -> list[int]:
@@ -89,6 +116,11 @@ def valid_targets(drive: Drive, offsets: Sequence[int]) -> list[int]:
     images = set(drive.image_frames)
     scans = set(drive.scan_frames)
     return [t for t in sorted(images & scans) if all(t + o in images for o in offsets)]
+
+
+def _map_tensor(depth: np.ndarray) -> torch.Tensor:
+    """(1, H, W) float32 tensor of an (H, W) map (a copy: flipped maps are views)."""
+    return torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32))[None]
 
 
 def _to_tensor(images: list[np.ndarray]) -> torch.Tensor:
@@ -177,7 +209,11 @@ class DepthDataset(Dataset):
         g = torch.Generator().manual_seed(int(seed) & 0x7FFF_FFFF_FFFF_FFFF)
         flip = bool(torch.rand(1, generator=g).item() < self.config.flip_prob)
         jitter = None if self.config.jitter is None else sample_jitter(self.config.jitter, g)
-        return Augmentation(flip, jitter)
+        holdout = None
+        if self.config.holdout_ring_prob > 0:
+            held, pick = torch.rand(2, generator=g).tolist()
+            holdout = pick if held < self.config.holdout_ring_prob else None
+        return Augmentation(flip, jitter, holdout)
 
     # --- per-drive data ----------------------------------------------------------------------------
     def _pose_cache(self) -> PoseCache | None:
@@ -245,24 +281,28 @@ class DepthDataset(Dataset):
             raise DataError(drive.image_path(t), f"image is {w0}x{h0} but the calibration says {calib.image_size}")
         K = scale_intrinsics(calib.K, (w0, h0), size)
         images = _to_tensor([im for im, _ in resized])
-        depth = resize_returns(*self._returns(di, t), (w0, h0), size)
+        depth, target, prior = self._lidar(di, t, (w0, h0), aug)
         T, pose_ok = self.poses(di, t)
         imu, imu_ok = self.imu_translations(di, t)
 
         if aug.flip:
             images = images.flip(-1)
-            depth = depth[:, ::-1]
+            depth, target, prior = (None if m is None else m[:, ::-1] for m in (depth, target, prior))
             K = flip_intrinsics(K, cfg.width)
             T = mirror_pose(T)
         images_aug = images if aug.jitter is None else apply_jitter(images, aug.jitter)
 
         sample = Batch(
             image=images[0], image_aug=images_aug[0], sources=images[1:], sources_aug=images_aug[1:],
-            sparse_depth=torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32))[None],
+            sparse_depth=_map_tensor(depth),
             K=torch.from_numpy(K.astype(np.float32)), pose_valid=torch.from_numpy(pose_ok),
             imu_translation=torch.from_numpy(imu.astype(np.float32)), imu_valid=torch.from_numpy(imu_ok),
             frame=torch.tensor(t, dtype=torch.int64), drive=torch.tensor(di, dtype=torch.int64),
             flipped=torch.tensor(aug.flip))
+        if prior is not None:
+            sample.prior = _map_tensor(prior)
+        if target is not None:
+            sample.lidar_target = _map_tensor(target)
         if self.pose_cache_path is not None or self.pose_source is not None:
             sample.T = torch.from_numpy(T.astype(np.float32))
         if self.train and cfg.train_gt:
@@ -291,12 +331,32 @@ class DepthDataset(Dataset):
             self._images[key] = out
         return out
 
-    def _returns(self, di: int, frame: int) -> tuple[np.ndarray, np.ndarray]:
-        """(M, 2) sub-pixel coordinates in the full-size image and (M,) metres of the frame's N-beam LiDAR."""
+    def _returns(self, di: int, frame: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(M, 2) sub-pixel coordinates in the full-size image, (M,) metres and (M,) ring ids of the
+        frame's N-beam LiDAR."""
         if self._frames is not None:
             return self._frames.lidar(self.drives[di], frame, self._motion_poses(di))
         sd, _ = frame_sparse_depth(self.drives[di], frame, self.config.sparsify, self._motion_poses(di))
-        return sd.uv, sd.z
+        return sd.uv, sd.z, sd.rings
+
+    def _lidar(self, di: int, frame: int, size: tuple[int, int], aug: Augmentation
+               ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """At the training resolution, (H, W) float32 metres, 0 = none: the LiDAR input, the LiDAR
+        supervision in a run that holds rings out (else None: the input supervises), and the
+        classical completion of the input when the config asks for one (else None)."""
+        cfg = self.config
+        new_size = (cfg.width, cfg.height)
+        uv, z, rings = self._returns(di, frame)
+        uv = resize_pixels(uv, size, new_size)
+        depth = zbuffer(uv, z, new_size).depth
+        # Every sample of a run that holds rings out has a supervision map, so that batches stack.
+        target = depth if self.train and cfg.holdout_ring_prob > 0 else None
+        keep = None if aug.holdout is None else holdout_mask(rings, aug.holdout)
+        if keep is not None:
+            depth = zbuffer(uv[keep], z[keep], new_size).depth
+            uv, z, rings = uv[keep], z[keep], rings[keep]
+        prior = None if cfg.prior is None else complete_points(uv, z, rings, new_size, cfg.prior)
+        return depth, target, prior
 
     def _ground_truth(self, drive: Drive, frame: int, shape: tuple[int, int]) -> np.ndarray:
         """(H, W) float32 metres; zeros where the requested source has nothing for this frame, so

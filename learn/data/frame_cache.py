@@ -8,7 +8,8 @@ that cannot be read back is made again.
 
 Layout under the cache root, per drive (``date/drive`` or ``sequences/NN``):
 ``image_<W>x<H>/<frame>.npy`` ((H, W, 3) uint8 RGB) and ``lidar_<key>/<frame>.npz`` (the kept
-returns' sub-pixel ``uv`` (M, 2) float64 in the full-size image and ``z`` (M,) float32 metres),
+returns' sub-pixel ``uv`` (M, 2) float64 in the full-size image, ``z`` (M,) float32 metres and ``rings``
+(M,) their ring ids),
 where ``key`` names the sparsification parameters.
 """
 
@@ -80,15 +81,16 @@ class FrameCache:
         return out
 
     def lidar(self, drive: Drive, frame: int, imu_poses: dict[int, np.ndarray] | None = None
-              ) -> tuple[np.ndarray, np.ndarray]:
-        """(M, 2) float64 sub-pixel coordinates in the full-size image and (M,) float32 metres of the
-        frame's kept N-beam returns (as :func:`geoservice.sparsify.frame_sparse_depth` gives them)."""
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(M, 2) float64 sub-pixel coordinates in the full-size image, (M,) float32 metres and (M,)
+        ring ids of the frame's kept N-beam returns (as :func:`geoservice.sparsify.frame_sparse_depth`
+        gives them). An entry of an older cache, without the rings, is made again."""
         path = self.lidar_path(drive, frame)
         try:
             with np.load(path, allow_pickle=False) as f:
-                return f["uv"], f["z"]
+                return f["uv"], f["z"], f["rings"]
         except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile):
             pass
         sd, _ = frame_sparse_depth(drive, frame, self.sparsify, imu_poses)
-        atomic_write_bytes(path, _npz_bytes(uv=sd.uv, z=sd.z), durable=False)
-        return sd.uv, sd.z
+        atomic_write_bytes(path, _npz_bytes(uv=sd.uv, z=sd.z, rings=sd.rings), durable=False)
+        return sd.uv, sd.z, sd.rings

@@ -69,11 +69,13 @@ def check_image(image: Tensor) -> None:
                          f"got {h} x {w}")
 
 
-def check_sparse(image: Tensor, sparse_depth: Tensor | None, name: str) -> Tensor:
-    """``sparse_depth``, checked to be (B, 1, H, W) beside the (B, 3, H, W) image; ValueError naming the network."""
+def check_sparse(image: Tensor, sparse_depth: Tensor | None, name: str, channels: int = 1) -> Tensor:
+    """``sparse_depth``, checked to be (B, channels, H, W) beside the (B, 3, H, W) image (2 channels:
+    the returns and their classical completion, :mod:`learn.networks.prior`); ValueError naming the
+    network."""
     if sparse_depth is None:
-        raise ValueError(f"{name} needs sparse_depth (B, 1, H, W) in metres, 0 = no return")
-    expected = (image.shape[0], 1, *image.shape[-2:])
+        raise ValueError(f"{name} needs sparse_depth (B, {channels}, H, W) in metres, 0 = no return")
+    expected = (image.shape[0], channels, *image.shape[-2:])
     if tuple(sparse_depth.shape) != expected:
         raise ValueError(f"sparse_depth must be {expected}, got {tuple(sparse_depth.shape)}")
     return sparse_depth

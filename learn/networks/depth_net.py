@@ -26,6 +26,7 @@ from learn.networks.base import (
 )
 from learn.networks.depth_decoder import DepthDecoder
 from learn.networks.nlspn import NLSPN
+from learn.networks.prior import PriorCorrection
 from learn.networks.resnet import ResNetEncoder
 from learn.networks.s2d import S2D
 from learn.networks.san import SAN
@@ -54,14 +55,17 @@ class Monodepth2L(DepthNet):
     """Monodepth2-L: an image ResNet and a LiDAR ResNet-18, features concatenated at every scale.
 
     The LiDAR branch is a ResNet-18 whatever ``num_layers`` (which sets the image branch); it sees inverse
-    depth (1 channel), has no first batch norm and no max-pool (its layer1 downsamples instead, so the
-    feature maps of both branches have the same shapes).
+    depth (1 channel, or ``lidar_channels`` = 2 with the prior of :mod:`learn.networks.prior`), has no
+    first batch norm and no max-pool (its layer1 downsamples instead, so the feature maps of both
+    branches have the same shapes).
     """
 
-    def __init__(self, num_layers: int = 18, min_depth: float = 0.1, max_depth: float = 100.0) -> None:
+    def __init__(self, num_layers: int = 18, min_depth: float = 0.1, max_depth: float = 100.0,
+                 lidar_channels: int = 1) -> None:
         super().__init__(min_depth, max_depth)
+        self.lidar_channels = lidar_channels
         self.encoder = ResNetEncoder(num_layers, in_channels=3)
-        self.lidar_encoder = ResNetEncoder(18, in_channels=1, first_bn=False, maxpool=False)
+        self.lidar_encoder = ResNetEncoder(18, in_channels=lidar_channels, first_bn=False, maxpool=False)
         fused = [a + b for a, b in zip(self.encoder.num_ch_enc, self.lidar_encoder.num_ch_enc, strict=True)]
         self.decoder = DepthDecoder(fused)
         self.start_at_the_middle_depth()
@@ -71,7 +75,7 @@ class Monodepth2L(DepthNet):
 
     def forward(self, image: Tensor, sparse_depth: Tensor | None = None) -> list[Tensor]:
         check_image(image)
-        sparse_depth = check_sparse(image, sparse_depth, "Monodepth2L")
+        sparse_depth = check_sparse(image, sparse_depth, "Monodepth2L", self.lidar_channels)
         image_features = self.encoder(normalise_image(image))
         lidar_features = self.lidar_encoder(sparse_to_inverse_depth(sparse_depth))
         fused = [torch.cat([a, b], dim=1) for a, b in zip(image_features, lidar_features, strict=True)]
@@ -86,10 +90,20 @@ DISPLAY_NAMES = {"monodepth2": "Monodepth2", "monodepth2l": "Monodepth2-L", "s2d
                  "acmnet": "ACMNet", "san": "SAN"}
 # The networks trained on (and fed) the sparse depth; the SAN also predicts without it.
 LIDAR_ARCHS = ("monodepth2l", "s2d", "nlspn", "acmnet", "san")
+# The networks that take the classical completion as a second LiDAR channel (model.prior).
+PRIOR_ARCHS = ("monodepth2l", "s2d")
 
 
-def build_depth_net(arch: str, num_layers: int = 18, min_depth: float = 0.1, max_depth: float = 100.0) -> nn.Module:
-    """The depth network named ``arch`` (one of :data:`NETWORKS`), freshly initialised."""
+def build_depth_net(arch: str, num_layers: int = 18, min_depth: float = 0.1, max_depth: float = 100.0,
+                    prior: str = "none", prior_bound: float = 0.0) -> nn.Module:
+    """The depth network named ``arch`` (one of :data:`NETWORKS`), freshly initialised. ``prior``
+    other than "none": the network of :mod:`learn.networks.prior`, fed the classical completion of its
+    LiDAR as a second channel, correcting it by at most ``prior_bound`` in log depth (0: not bounded,
+    the network predicts the depth itself)."""
     if arch not in NETWORKS:
         raise ValueError(f"unknown depth network {arch!r}; allowed: {', '.join(ARCHS)}")
-    return NETWORKS[arch](num_layers, min_depth, max_depth)
+    if prior == "none":
+        return NETWORKS[arch](num_layers, min_depth, max_depth)
+    if arch not in PRIOR_ARCHS:
+        raise ValueError(f"model.prior is built for {', '.join(PRIOR_ARCHS)}, not {arch}")
+    return PriorCorrection(NETWORKS[arch](num_layers, min_depth, max_depth, lidar_channels=2), prior_bound)

@@ -5,7 +5,8 @@ The sparse depth (as inverse depth, 1/m) and the image are convolved separately 
 (layer1 at full resolution, layer4 at 1/8), then one more stride-2 conv (1/16, 512 channels) and a
 transposed-conv decoder with a skip from every encoder stage back to full resolution.
 
-``forward(image (B, 3, H, W) normalised, inverse_depth (B, 1, H, W)) -> (B, 128, H, W)`` features:
+``forward(image (B, 3, H, W) normalised, inverse_depth (B, C, H, W)) -> (B, 128, H, W)`` features
+(C = ``lidar_channels``: 1, or 2 with the prior of :mod:`learn.networks.prior`):
 the last decoder stage concatenated with the first fusion layer (what S2D's head reads). H and W
 must be multiples of 16.
 """
@@ -33,10 +34,10 @@ def up_bn_relu(in_channels: int, out_channels: int) -> nn.Sequential:
 class FusionBackbone(nn.Module):
     """Ma et al.'s encoder-decoder (see the module docstring); ``num_layers`` 18 or 34 sets the body."""
 
-    def __init__(self, num_layers: int = 34) -> None:
+    def __init__(self, num_layers: int = 34, lidar_channels: int = 1) -> None:
         super().__init__()
         self.rgb_conv = conv_bn_relu(3, RGB_CHANNELS)
-        self.sparse_conv = conv_bn_relu(1, SPARSE_CHANNELS)
+        self.sparse_conv = conv_bn_relu(lidar_channels, SPARSE_CHANNELS)
         blocks = BLOCKS_PER_LAYER[num_layers]
         ins = (RGB_CHANNELS + SPARSE_CHANNELS, *LAYER_CHANNELS[:-1])
         self.layers = nn.ModuleList(make_layer(i, o, n, 1 if k == 0 else 2)

@@ -25,9 +25,11 @@ from learn.networks.fusion_backbone import FEATURE_CHANNELS, FusionBackbone
 class S2D(DepthNet):
     """``forward(image (B, 3, H, W) in [0, 1], sparse_depth (B, 1, H, W) metres) -> [disp (B, 1, H, W)]``."""
 
-    def __init__(self, num_layers: int = 34, min_depth: float = 0.1, max_depth: float = 100.0) -> None:
+    def __init__(self, num_layers: int = 34, min_depth: float = 0.1, max_depth: float = 100.0,
+                 lidar_channels: int = 1) -> None:
         super().__init__(min_depth, max_depth)
-        self.backbone = FusionBackbone(num_layers)
+        self.lidar_channels = lidar_channels
+        self.backbone = FusionBackbone(num_layers, lidar_channels)
         self.head = Conv3x3(FEATURE_CHANNELS, 1)
         self.start_at_the_middle_depth()
 
@@ -36,6 +38,6 @@ class S2D(DepthNet):
 
     def forward(self, image: Tensor, sparse_depth: Tensor | None = None) -> list[Tensor]:
         check_image(image)
-        sparse_depth = check_sparse(image, sparse_depth, "S2D")
+        sparse_depth = check_sparse(image, sparse_depth, "S2D", self.lidar_channels)
         features = self.backbone(normalise_image(image), sparse_to_inverse_depth(sparse_depth))
         return [disparity_head(self.head, features)]
