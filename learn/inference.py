@@ -18,13 +18,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from geoservice.completion import complete_points
 from geoservice.errors import DataError
-from geoservice.projection import resize_pixels
 from geoservice.types import SparseDepth
 from learn.checkpoint import Checkpoint, ModelSpec, load_checkpoint
 from learn.config import Precision
-from learn.data.resize import resize_image, resize_sparse_depth, sparse_map_to_points
+from learn.data.resize import prior_map, resize_image, resize_sparse_depth, sparse_map_to_points
 from learn.networks.base import DepthNet, cast_weights_for_autocast, disp_to_depth
 from learn.networks.depth_decoder import DepthDecoder
 from learn.onnx_network import OnnxNetwork, is_onnx_path
@@ -160,8 +158,7 @@ class DepthPredictor:
         if sparse.rings is None and self.spec.prior != "nearest":
             raise ValueError(f"this checkpoint completes its LiDAR by {self.spec.prior} interpolation, which needs "
                              "the ring of each return: give the scan, not a depth map")
-        prior = complete_points(resize_pixels(sparse.uv, (w0, h0), size), sparse.z, sparse.rings, size,
-                                self.spec.prior)
+        prior = prior_map(sparse.uv, sparse.z, sparse.rings, (w0, h0), size, self.spec.prior)
         return x, torch.cat([lidar, torch.from_numpy(prior)[None, None]], dim=1)
 
     def warm_up(self) -> None:

@@ -3,22 +3,28 @@ held out of the input, and what a prior checkpoint predicts (issue 24)."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
 
 from geoservice.completion import complete, complete_points
 from geoservice.drive import open_drive
+from geoservice.projection import resize_pixels
 from geoservice.sparsify import SparsifyParams, frame_sparse_depth
 from learn.checkpoint import Checkpoint, ModelSpec
 from learn.config import LossConfig
 from learn.data import DatasetConfig, DepthDataset, collate
 from learn.data.dataset import holdout_mask
+from learn.data.resize import prior_map
 from learn.evaluation.metrics import MetricsAccumulator
 from learn.inference import DepthPredictor
 from learn.networks.depth_net import PRIOR_ARCHS, build_depth_net
 from learn.networks.prior import prior_at
 from learn.objective import Objective, PoseInputs
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _inputs(seed: int = 0, h: int = 64, w: int = 192) -> tuple[torch.Tensor, torch.Tensor]:
@@ -31,14 +37,15 @@ def _inputs(seed: int = 0, h: int = 64, w: int = 192) -> tuple[torch.Tensor, tor
 
 
 @pytest.mark.parametrize("arch", PRIOR_ARCHS)
-def test_a_bounded_prior_network_starts_at_its_prior_and_never_leaves_its_bound(arch: str) -> None:
+def test_a_bounded_prior_network_starts_near_its_prior_and_never_leaves_its_bound(arch: str) -> None:
     net = build_depth_net(arch, 18, 0.1, 100.0, "ground", 0.5).eval()
     image, lidar = _inputs()
     with torch.no_grad():
         disps = net(image, lidar)
         for d in disps:
+            # Within a few per cent of the prior at every pixel of every output (its heads start small).
             expected = prior_at(lidar[:, 1:], d.shape[-2:])
-            assert torch.allclose(net.depth(d), expected, rtol=1e-4)
+            assert float((net.depth(d) / expected).log().abs().max()) < 0.05
         # Heads that push as hard as they can: the depth stays within e^+-0.5 of the prior.
         for head in net.disparity_heads():
             conv = [m for m in head.modules() if isinstance(m, torch.nn.Conv2d)][-1]
@@ -59,7 +66,7 @@ def test_an_unbounded_prior_network_predicts_the_depth_itself() -> None:
 
 
 def test_a_prior_is_refused_where_the_network_takes_none_and_its_input_is_checked() -> None:
-    with pytest.raises(ValueError, match="model.prior"):
+    with pytest.raises(ValueError, match=r"model\.prior"):
         build_depth_net("acmnet", 18, 0.1, 100.0, "ground", 0.5)
     net = build_depth_net("monodepth2l", 18, 0.1, 100.0, "ground", 0.5)
     image, lidar = _inputs()
@@ -97,17 +104,19 @@ def test_a_sample_holds_a_ring_out_of_its_input_and_its_prior_but_is_supervised_
     assert np.array_equal(target[sparse > 0], sparse[sparse > 0])   # the input is the target less one ring
     # The prior is the completion of the input alone, not of the held-out ring.
     uv, z, rings = ds._returns(0, int(sample.frame))
-    w0, h0 = drive.calibration.image_size
-    from geoservice.projection import resize_pixels
-
-    uv = resize_pixels(uv, (w0, h0), (320, 96))
+    size = drive.calibration.image_size
     keep = holdout_mask(rings, ds.augmentation(0).holdout)
-    assert np.allclose(prior, complete_points(uv[keep], z[keep], rings[keep], (320, 96), "ground"))
-    assert not np.allclose(prior, complete_points(uv, z, rings, (320, 96), "ground"))
+    assert np.allclose(prior, prior_map(uv[keep], z[keep], rings[keep], size, (320, 96), "ground"))
+    assert not np.allclose(prior, prior_map(uv, z, rings, size, (320, 96), "ground"))
+    # The prior holds the input's returns where they are, and completes them elsewhere.
+    assert np.array_equal(prior[sparse > 0], sparse[sparse > 0])
+    uv_small = resize_pixels(uv[keep], size, (320, 96))
+    dense = complete_points(uv_small, z[keep], rings[keep], (320, 96), "ground")
+    assert np.array_equal(prior[sparse == 0], dense[sparse == 0])
     # Without holding out, there is no separate target and the prior completes the whole input.
     plain = DepthDataset([drive], DatasetConfig(height=96, width=320, flip_prob=0.0, jitter=None, prior="ground"))[0]
     assert plain.lidar_target is None
-    assert np.allclose(plain.prior[0].numpy(), complete_points(uv, z, rings, (320, 96), "ground"))
+    assert np.allclose(plain.prior[0].numpy(), prior_map(uv, z, rings, size, (320, 96), "ground"))
     batch = collate([ds[0], ds[1]])
     assert batch.prior.shape == batch.lidar_target.shape == (2, 1, 96, 320)
 
@@ -164,7 +173,7 @@ def test_train_from_a_data_root_validates_on_its_own_drive_beside_the_classical_
     val = synthetic_drive(frames=4, seed=5, width=192, height=64, lead_vehicles=1, drive_id=2)
     root = train.parents[2]
     assert val.parents[2] == root
-    recipe = yaml.safe_load(open("configs/cpu_recipe.yaml"))
+    recipe = yaml.safe_load((REPO / "configs" / "cpu_recipe.yaml").read_text())
     recipe["data"].update(height=64, width=192, batch_size=2, train_drives=[str(train.relative_to(root))],
                           val_drives=[str(val.relative_to(root))])
     recipe["run"] = {"checkpoint_every": 2, "log_every": 1, "bn_recalibration_batches": 0}
@@ -179,7 +188,7 @@ def test_train_from_a_data_root_validates_on_its_own_drive_beside_the_classical_
     assert report["frames"] == 4 and report["step"] == 2
     assert set(report["classical"]) == {"ring interpolation of the 4 beams, ground plane below",
                                         "ring interpolation of the 4 beams", "nearest-neighbour fill of the 4 beams"}
-    # Two training steps barely move a network that starts at its prior: it scores as the prior does.
+    # Two training steps barely move a network that starts near its prior: it scores as the prior does.
     ground = report["classical"]["ring interpolation of the 4 beams, ground plane below"]["abs_rel"]
     assert report["metric"]["abs_rel"] == pytest.approx(ground, rel=0.1)
     previews = sorted((out / "previews").glob("*.png"))

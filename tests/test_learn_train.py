@@ -42,11 +42,14 @@ def test_every_shipped_config_builds_its_network_and_objective(path: Path) -> No
     spec = ModelSpec.of(cfg)
     torch.manual_seed(0)
     net = spec.build()   # in training mode: the batch norms of an untrained network have no statistics yet
-    assert type(net) is NETWORKS[cfg.model.arch]
+    inner = net.inner if spec.needs_prior else net
+    assert type(inner) is NETWORKS[cfg.model.arch]
     assert (net.min_depth, net.max_depth) == (cfg.model.min_depth, cfg.model.max_depth)
     image = torch.rand(1, 3, 64, 64)
     sparse = torch.zeros(1, 1, 64, 64)
     sparse[..., 40::8, ::3] = 20.0
+    if spec.needs_prior:
+        sparse = torch.cat([sparse, torch.full_like(sparse, 20.0)], dim=1)
     with torch.no_grad():
         disps = net(image, sparse if spec.needs_lidar else None)
     assert disps[0].shape == (1, 1, 64, 64) and all(((d > 0) & (d < 1)).all() for d in disps)

@@ -23,11 +23,11 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from geoservice.completion import METHODS, complete_points
+from geoservice.completion import METHODS
 from geoservice.drive import Drive, open_drive
 from geoservice.errors import DataError
 from geoservice.posecache import PoseCache
-from geoservice.projection import resize_pixels, scale_intrinsics, zbuffer
+from geoservice.projection import scale_intrinsics
 from geoservice.se3 import relative
 from geoservice.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.types import POSE_METHODS, PoseMethod
@@ -41,7 +41,7 @@ from learn.data.augment import (
 )
 from learn.data.batch import Batch
 from learn.data.frame_cache import FrameCache
-from learn.data.resize import resize_image
+from learn.data.resize import prior_map, resize_image, resize_returns
 from learn.evaluation.ground_truth import GT_SOURCES, ground_truth_depth
 
 
@@ -347,15 +347,14 @@ class DepthDataset(Dataset):
         cfg = self.config
         new_size = (cfg.width, cfg.height)
         uv, z, rings = self._returns(di, frame)
-        uv = resize_pixels(uv, size, new_size)
-        depth = zbuffer(uv, z, new_size).depth
+        depth = resize_returns(uv, z, size, new_size)
         # Every sample of a run that holds rings out has a supervision map, so that batches stack.
         target = depth if self.train and cfg.holdout_ring_prob > 0 else None
         keep = None if aug.holdout is None else holdout_mask(rings, aug.holdout)
         if keep is not None:
-            depth = zbuffer(uv[keep], z[keep], new_size).depth
             uv, z, rings = uv[keep], z[keep], rings[keep]
-        prior = None if cfg.prior is None else complete_points(uv, z, rings, new_size, cfg.prior)
+            depth = resize_returns(uv, z, size, new_size)
+        prior = None if cfg.prior is None else prior_map(uv, z, rings, size, new_size, cfg.prior)
         return depth, target, prior
 
     def _ground_truth(self, drive: Drive, frame: int, shape: tuple[int, int]) -> np.ndarray:

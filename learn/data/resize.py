@@ -10,6 +10,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from geoservice.completion import complete_points
 from geoservice.projection import resize_pixels, zbuffer
 from geoservice.types import SparseDepth
 
@@ -38,6 +39,18 @@ def resize_returns(uv: np.ndarray, z: np.ndarray, size: tuple[int, int], new_siz
     """As :func:`resize_sparse_depth`, from the returns alone: (M, 2) float64 sub-pixel coordinates in
     an image of ``size`` and (M,) metres."""
     return zbuffer(resize_pixels(uv, size, new_size), z, new_size).depth
+
+
+def prior_map(uv: np.ndarray, z: np.ndarray, rings: np.ndarray | None, size: tuple[int, int], new_size: tuple[int, int],
+              method: str) -> np.ndarray:
+    """(H', W') float32 metres: the classical completion ``method`` (:mod:`geoservice.completion`) of the
+    returns of an image of ``size`` moved to ``new_size``, holding each return's own depth at the pixel
+    the returns give the network (so the prior is exact where the LiDAR is, and the LiDAR loss there
+    asks no correction of it)."""
+    uv = resize_pixels(uv, size, new_size)
+    dense = complete_points(uv, z, rings, new_size, method)
+    returns = zbuffer(uv, z, new_size).depth
+    return np.where(returns > 0, returns, dense).astype(np.float32)
 
 
 def sparse_map_to_points(depth: np.ndarray) -> SparseDepth:

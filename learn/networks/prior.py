@@ -7,7 +7,7 @@ b > 0 its sigmoid output d in [0, 1] is a correction of the prior in log depth:
     depth = prior * exp(b * (2 d - 1)),    |log(depth / prior)| <= b,
 
 so the network can never do worse than the prior by more than a factor e^b anywhere, and starts
-exactly at the prior (its output heads are zeroed: d = 0.5). With b = 0 the prior is only an input
+at the prior (its output heads start with no bias and small weights: d ~ 0.5). With b = 0 the prior is only an input
 and the network predicts the depth itself, as every other network does (the ablation "prior without
 correction bound"). Either way ``forward`` returns disparities of the network's depth range, the
 contract of :mod:`learn.networks.base`, so losses, inference and export see no difference.
@@ -20,6 +20,13 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from learn.networks.base import DepthNet, check_image, check_sparse
+
+# The output convolutions of the heads start at this fraction of their initial weights, and no bias: the
+# correction starts within ~2 % of the prior. Zeroed weights (an exact start) pass no gradient to the
+# rest of the network, and the heads' own gradients, the correlation of random features with the
+# residual, average out: after 239 steps on the real drives their weights were still ~6e-5 and the
+# validation AbsRel had not moved in its sixth digit.
+HEAD_WEIGHT_SCALE = 0.1
 
 
 def prior_at(prior: Tensor, size: tuple[int, int]) -> Tensor:
@@ -46,7 +53,7 @@ class PriorCorrection(DepthNet):
             for head in inner.disparity_heads():
                 output = [m for m in head.modules() if isinstance(m, nn.Conv2d)][-1]
                 with torch.no_grad():
-                    output.weight.zero_()
+                    output.weight.mul_(HEAD_WEIGHT_SCALE)
                     output.bias.zero_()
 
     def disparity_heads(self) -> list[nn.Module]:
