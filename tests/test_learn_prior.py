@@ -103,7 +103,9 @@ def test_a_sample_holds_a_ring_out_of_its_input_and_its_prior_but_is_supervised_
     assert (target > 0).sum() > (sparse > 0).sum() > 0
     assert np.array_equal(target[sparse > 0], sparse[sparse > 0])   # the input is the target less one ring
     # The prior is the completion of the input alone, not of the held-out ring.
-    uv, z, rings = ds._returns(0, int(sample.frame))
+    assert not cfg.sparsify.motion_compensation
+    sd, _ = frame_sparse_depth(drive, int(sample.frame), cfg.sparsify)
+    uv, z, rings = sd.uv, sd.z, sd.rings
     size = drive.calibration.image_size
     keep = holdout_mask(rings, ds.augmentation(0).holdout)
     assert np.allclose(prior, prior_map(uv[keep], z[keep], rings[keep], size, (320, 96), "ground"))
