@@ -33,15 +33,16 @@ def best_of(fn, repeat: int = 3) -> float:
     return best
 
 
-def build_pose_cache(drive, path: Path, workers: int = 2) -> Path:
-    """The pose cache of ``drive`` at ``path`` as the training configs use it: 4 beams, sources at -1
-    and +1."""
+def build_pose_cache(drives, path: Path, workers: int = 2) -> Path:
+    """The pose cache of ``drives`` (one opened drive or a list of them) at ``path`` as the training
+    configs use it: 4 beams, sources at -1 and +1."""
     from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
     from geoservice.posecache import PoseCache
 
+    drives = drives if isinstance(drives, (list, tuple)) else [drives]
     params = PoseBuildParams(beams=4, offsets=(-1, 1))
     with PoseCache(path, params.to_dict()) as cache:
-        build_poses([plan_drive(drive, params)], cache, params, workers=workers)
+        build_poses([plan_drive(d, params) for d in drives], cache, params, workers=workers)
     return path
 
 

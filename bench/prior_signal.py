@@ -20,25 +20,16 @@ import tempfile
 from pathlib import Path
 
 import torch
-from common import data_root
+from common import build_pose_cache, data_root
 
 from api.cli.common import print_table
 from geoservice.drive import open_drive
-from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
-from geoservice.posecache import PoseCache
 from learn.data import DatasetConfig, DepthDataset, collate
 from learn.objective import NO_SOURCE, PoseInputs, warped_errors
 
 TRAIN_DRIVES = ["kitti_raw/2011_09_26/2011_09_26_drive_0009_sync"] + [f"kitti_odometry/sequences/0{s}"
                                                                       for s in range(5, 10)]
 OFF = 0.1   # relative error of the completion above which a pixel counts
-
-
-def pose_cache(drives, path: Path) -> Path:
-    params = PoseBuildParams(beams=4, offsets=(-1, 1))
-    with PoseCache(path, params.to_dict()) as cache:
-        build_poses([plan_drive(d, params) for d in drives], cache, params, workers=2)
-    return path
 
 
 def signal(ds: DepthDataset, every: int, alpha: float) -> tuple[int, float, float, float]:
@@ -69,7 +60,7 @@ def main() -> None:
     root = data_root()
     drives = [open_drive(root / d) for d in TRAIN_DRIVES]
     with tempfile.TemporaryDirectory() as tmp:
-        cache = Path(args.pose_cache) if args.pose_cache else pose_cache(drives, Path(tmp) / "poses.sqlite")
+        cache = Path(args.pose_cache) if args.pose_cache else build_pose_cache(drives, Path(tmp) / "poses.sqlite")
         rows = []
         for size in args.sizes.split(","):
             h, w = (int(v) for v in size.split("x"))
