@@ -31,19 +31,21 @@ from learn.networks.depth_net import ARCHS, DISPLAY_NAMES, build_depth_net
 from learn.precision import autocast, autocast_dtype, precision_name
 
 SIZES = ((96, 320), (192, 640), (384, 1280))
-# The body each network has in the paper (S2D and NLSPN: ResNet-34) and its original parameter count,
-# millions (REFERENCE section 5; Monodepth2's from its ResNet-18 encoder and decoder).
-LAYERS = {"s2d": 34, "nlspn": 34}
+# Each network is built with the body it has in the paper (S2D and NLSPN: ResNet-34, the registry's
+# default). The original parameter counts, millions (REFERENCE section 5; Monodepth2's from its
+# ResNet-18 encoder and decoder).
 ORIGINAL_M = {"monodepth2": 14.3, "monodepth2l": None, "s2d": 26.1, "nlspn": 26.2, "acmnet": 4.94, "san": None}
 
 
-def inputs(batch: int, h: int, w: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+def inputs(batch: int, h: int, w: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Random images, a 4-beam-like sparse depth and KITTI-like intrinsics at (h, w)."""
     g = torch.Generator().manual_seed(0)
     image = torch.rand(batch, 3, h, w, generator=g)
     sparse = torch.zeros(batch, 1, h, w)
     rows = torch.linspace(h * 0.45, h * 0.8, 4).long()
     sparse[:, :, rows, ::3] = 3.0 + 60.0 * torch.rand(batch, 1, 4, len(range(0, w, 3)), generator=g)
-    return image.to(device), sparse.to(device)
+    K = torch.tensor([[0.58 * w, 0.0, 0.5 * w], [0.0, 1.92 * h, 0.5 * h], [0.0, 0.0, 1.0]]).expand(batch, 3, 3)
+    return image.to(device), sparse.to(device), K.to(device)
 
 
 def median_ms(fn, repeat: int, device: torch.device) -> float:
@@ -70,35 +72,35 @@ def measure(arch: str, device_name: str, repeat: int, sizes) -> dict:
     """Every figure of one network on one device (run in a child process)."""
     device = torch.device(device_name)
     torch.manual_seed(0)
-    net = build_depth_net(arch, LAYERS.get(arch, 18)).to(device)
+    net = build_depth_net(arch).to(device)
     fast = autocast_dtype("auto", device)
     row = {"arch": arch, "params_m": sum(p.numel() for p in net.parameters()) / 1e6,
            "fast": precision_name(fast), "forward": {}, "train": {}}
     base_mb = peak_mb(device)
 
-    def forward(model, x, s, dtype):
+    def forward(model, x, s, K, dtype):
         with torch.inference_mode(), autocast(device, dtype):
-            model(x, s)
+            model(x, s, K)
 
     net.eval()
     for h, w in sizes:
-        x, s = inputs(1, h, w, device)
-        fp32 = median_ms(partial(forward, net, x, s, None), repeat, device)
+        x, s, K = inputs(1, h, w, device)
+        fp32 = median_ms(partial(forward, net, x, s, K, None), repeat, device)
         net = net.to(memory_format=torch.channels_last)
-        fastest = median_ms(partial(forward, net, x, s, fast), repeat, device)
+        fastest = median_ms(partial(forward, net, x, s, K, fast), repeat, device)
         net = net.to(memory_format=torch.contiguous_format)
         row["forward"][f"{h}x{w}"] = (fp32, fastest)
     row["peak_mb"] = peak_mb(device)
     row["base_mb"] = base_mb
     net.train()
-    x, s = inputs(4, 96, 320, device)
+    x, s, K = inputs(4, 96, 320, device)
     for label, dtype, fmt in (("fp32", None, torch.contiguous_format), ("fast", fast, torch.channels_last)):
         model = net.to(memory_format=fmt)
         opt = torch.optim.Adam(model.parameters(), lr=1e-5)
 
         def step(model=model, opt=opt, dtype=dtype):
             with autocast(device, dtype):
-                disps = model(x, s)
+                disps = model(x, s, K)
             loss = sum(d.float().mean() for d in disps)
             opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -62,7 +62,7 @@ def main() -> None:
         for f in sorted(set(drive.image_frames) & set(drive.scan_frames)):
             gt, _ = find_ground_truth(drive, f, "auto")
             sd, _ = frame_sparse_depth(drive, f, SparsifyParams(beams=predictor.spec.beams))
-            learned = np.clip(predictor.predict(drive.image(f), sd), MIN_DEPTH, MAX_DEPTH)
+            learned = np.clip(predictor.predict(drive.image(f), sd, drive.calibration.K), MIN_DEPTH, MAX_DEPTH)
             classical = np.clip(complete(sd, args.method), MIN_DEPTH, MAX_DEPTH)
             valid = evaluation_mask(gt)
             h, w = gt.shape

@@ -74,6 +74,7 @@ def run(args: argparse.Namespace, tmp: Path) -> None:
     drive = open_drive(real_drive_path())
     image = drive.image(10)
     sparse = frame_sparse_depth(drive, 10, SparsifyParams(beams=4))[0]
+    K = drive.calibration.K
     print(f"frame {drive.name} 10 ({image.shape[1]}x{image.shape[0]}) with 4-beam LiDAR; CPU, {threads} threads; "
           f"median of {args.repeat}")
     print("x fp32: the eager fp32 network alone over the path's whole predict (> 1: the whole predict is faster)")
@@ -88,16 +89,15 @@ def run(args: argparse.Namespace, tmp: Path) -> None:
                 if (compiled and args.no_compile) or (backend == "onnx" and args.no_onnx):
                     continue
                 p = predictor(arch, h, w, precision, compiled, backend, tmp)
-                x, lidar = p.inputs(image, sparse)
-                lidar = lidar if p.needs_lidar else None
+                inputs = [t for t in p.inputs(image, sparse, K) if t is not None]
 
-                def network(p=p, x=x, lidar=lidar):
+                def network(p=p, inputs=inputs):
                     with torch.inference_mode(), autocast(p.device, p.dtype):
-                        p.network(x, lidar)
+                        p.network(*inputs)
 
-                whole = median_ms(lambda p=p: p.predict(image, sparse), args.repeat)
+                whole = median_ms(lambda p=p: p.predict(image, sparse, K), args.repeat)
                 net = median_ms(network, args.repeat)
-                depth = p.predict(image, sparse)
+                depth = p.predict(image, sparse, K)
                 if ref is None:
                     ref, fp32_network_ms = depth, net
                 rel = 100 * np.abs(depth - ref) / ref

@@ -20,7 +20,7 @@ from torch import nn
 from geoservice.errors import DataError
 from geoservice.fileio import atomic_write_bytes
 from learn.config import TrainConfig
-from learn.networks.depth_net import LIDAR_ARCHS, build_depth_net
+from learn.networks.depth_net import build_depth_net, network_class, resolve_layers
 
 FORMAT = "lidartouch-checkpoint/1"
 
@@ -29,15 +29,16 @@ FORMAT = "lidartouch-checkpoint/1"
 class ModelSpec:
     """What inference needs to rebuild and feed a depth network.
 
-    arch, num_layers: the network; min_depth, max_depth: its depth range, metres; height, width: the
-    resolution it was trained at, px; beams: the LiDAR beams it was trained with; depth_scale: the
-    factor its depth is multiplied by at inference (10 for the PnP scale trick, else 1); prior,
+    arch, num_layers: the network and the ResNet depth of its body (None: it has none); min_depth,
+    max_depth: its depth range, metres; height, width: the resolution it was trained at, px; beams: the
+    LiDAR beams it was trained with; depth_scale: the factor its depth is multiplied by at inference
+    (10 for the PnP scale trick, else 1); prior,
     prior_bound: the classical completion it is fed and how far it may correct it
     (:mod:`learn.networks.prior`; "none": no prior).
     """
 
     arch: str
-    num_layers: int
+    num_layers: int | None
     min_depth: float
     max_depth: float
     height: int
@@ -49,7 +50,12 @@ class ModelSpec:
 
     @property
     def needs_lidar(self) -> bool:
-        return self.arch in LIDAR_ARCHS
+        return network_class(self.arch).takes_lidar
+
+    @property
+    def needs_intrinsics(self) -> bool:
+        """Whether the network reads the camera intrinsics (it back-projects its LiDAR: ACMNet)."""
+        return network_class(self.arch).takes_intrinsics
 
     @property
     def needs_prior(self) -> bool:
@@ -59,17 +65,21 @@ class ModelSpec:
     @classmethod
     def of(cls, cfg: TrainConfig) -> ModelSpec:
         # The PnP scale trick trains on translations / 10, so the network's depth is / 10 too.
-        return cls(arch=cfg.model.arch, num_layers=cfg.model.num_layers, min_depth=cfg.model.min_depth,
-                   max_depth=cfg.model.max_depth, height=cfg.data.height, width=cfg.data.width, beams=cfg.data.beams,
+        return cls(arch=cfg.model.arch, num_layers=resolve_layers(cfg.model.arch, cfg.model.num_layers),
+                   min_depth=cfg.model.min_depth, max_depth=cfg.model.max_depth, height=cfg.data.height,
+                   width=cfg.data.width, beams=cfg.data.beams,
                    depth_scale=1.0 / cfg.pose.translation_scale, prior=cfg.model.prior,
                    prior_bound=cfg.model.prior_bound if cfg.model.prior != "none" else 0.0)
 
     def as_dict(self) -> dict[str, Any]:
-        return {**asdict(self), "needs_lidar": self.needs_lidar}
+        return {**asdict(self), "needs_lidar": self.needs_lidar, "needs_intrinsics": self.needs_intrinsics}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ModelSpec:
-        return cls(arch=str(d["arch"]), num_layers=int(d["num_layers"]), min_depth=float(d["min_depth"]),
+        arch = str(d["arch"])
+        # Files of a network without a ResNet body (ACMNet) once carried a num_layers it never read.
+        layers = d.get("num_layers") if network_class(arch).layer_choices else None
+        return cls(arch=arch, num_layers=None if layers is None else int(layers), min_depth=float(d["min_depth"]),
                    max_depth=float(d["max_depth"]), height=int(d["height"]), width=int(d["width"]),
                    beams=int(d["beams"]), depth_scale=float(d.get("depth_scale", 1.0)),
                    prior=str(d.get("prior", "none")), prior_bound=float(d.get("prior_bound", 0.0)))

@@ -15,9 +15,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from geoservice.types import PoseMethod
 
-# The vocabulary of the configs, spelled once: the depth networks of learn.networks, the LiDAR loss
-# modes and spaces of learn.losses.lidar, the precisions of learn.precision.
-Arch = Literal["monodepth2", "monodepth2l", "s2d", "nlspn", "acmnet", "san"]
+# The vocabulary of the configs, spelled once: the LiDAR loss modes and spaces of learn.losses.lidar,
+# the precisions of learn.precision. The depth networks are those of the registry in
+# learn.networks.depth_net, checked there.
 LidarMode = Literal["naive", "masked", "hinted"]
 LidarSpace = Literal["depth", "inverse_depth"]
 Precision = Literal["auto", "fp32", "bf16", "fp16"]
@@ -67,8 +67,9 @@ class DataConfig(_Section):
 
 
 class ModelConfig(_Section):
-    arch: Arch = "monodepth2l"
-    num_layers: Literal[18, 34] = 18
+    arch: str = Field("monodepth2l", description="depth network: monodepth2, monodepth2l, s2d, nlspn, acmnet, san")
+    num_layers: int | None = Field(None, description="ResNet depth of the network's body, 18 or 34 (default: the "
+                                                     "paper's, 34 for s2d and nlspn, else 18; acmnet has none)")
     min_depth: float = Field(0.1, gt=0)
     max_depth: float = Field(100.0, gt=0)
     prior: Prior = Field("none", description="classical completion of the LiDAR input given to the network as a "
@@ -76,6 +77,16 @@ class ModelConfig(_Section):
     prior_bound: float = Field(0.5, ge=0, description="with a prior, the network corrects it by at most this in "
                                                       "log depth (0.5: x/ 1.65); 0 = not bounded, the network "
                                                       "predicts the depth itself")
+
+    @model_validator(mode="after")
+    def _network_takes_it(self) -> ModelConfig:
+        # Imported here: the registry imports torch and the networks, which a config file does not need.
+        from learn.networks.depth_net import PRIOR_ARCHS, resolve_layers
+
+        resolve_layers(self.arch, self.num_layers)
+        if self.prior != "none" and self.arch not in PRIOR_ARCHS:
+            raise ValueError(f"model.prior is built for {', '.join(PRIOR_ARCHS)}, not {self.arch}")
+        return self
 
 
 class PoseConfig(_Section):

@@ -61,7 +61,7 @@ def predict_frame(predictor: DepthPredictor, drive: Drive, frame: int) -> np.nda
     sparse = None
     if predictor.needs_lidar:
         sparse, _ = frame_sparse_depth(drive, frame, SparsifyParams(beams=predictor.spec.beams))
-    return predictor.predict(drive.image(frame), sparse)
+    return predictor.predict(drive.image(frame), sparse, drive.calibration.K)
 
 
 class _Scores:
@@ -106,7 +106,7 @@ def evaluate_each(predictors: Sequence[DepthPredictor], items: Sequence[tuple[Dr
                     if beams not in sparse:
                         sparse[beams] = frame_sparse_depth(drive, f, SparsifyParams(beams=beams))[0]
                     lidar = sparse[beams]
-                score.add(drive, f, kind, predictor.predict(image, lidar), gt)
+                score.add(drive, f, kind, predictor.predict(image, lidar, drive.calibration.K), gt)
         if progress:
             progress(1)
     return [score.result(no_gt) for score in scores]

@@ -29,12 +29,11 @@ from learn.networks.base import DepthNet
 from learn.onnx_network import (
     FORMAT,
     FORMAT_KEY,
-    IMAGE_INPUT,
     OUTPUT,
-    SPARSE_INPUT,
     SPEC_KEY,
     STEP_KEY,
     OnnxNetwork,
+    input_names,
 )
 
 OPSET = 18
@@ -45,14 +44,14 @@ MAX_BATCH = 1024
 
 
 class FirstDisparity(nn.Module):
-    """A depth network reduced to its prediction: ``(image[, sparse_depth]) -> disparity`` (B, 1, H, W)."""
+    """A depth network reduced to its prediction: ``(image[, sparse_depth[, K]]) -> disparity`` (B, 1, H, W)."""
 
     def __init__(self, network: nn.Module) -> None:
         super().__init__()
         self.network = network
 
-    def forward(self, image: Tensor, sparse_depth: Tensor | None = None) -> Tensor:
-        return self.network(image, sparse_depth)[0]
+    def forward(self, image: Tensor, sparse_depth: Tensor | None = None, K: Tensor | None = None) -> Tensor:
+        return self.network(image, sparse_depth, K)[0]
 
 
 @dataclass(frozen=True)
@@ -69,23 +68,27 @@ class ExportReport:
     depth_rel_max: float
 
 
-def example_inputs(spec: ModelSpec, batch: int = 2, seed: int = 0) -> tuple[Tensor, Tensor | None]:
+def example_inputs(spec: ModelSpec, batch: int = 2, seed: int = 0) -> tuple[Tensor, ...]:
     """Frames to trace and check an export with: (B, 3, H, W) random images in [0, 1] and, for a LiDAR
     network, (B, 1, H, W) sparse depth shaped like a few-beam scan (returns on ``spec.beams`` rows of
     the lower half, one pixel in three, 2-60 m), with a dense 2-60 m prior channel for a network that
-    takes one."""
+    takes one, and (B, 3, 3) intrinsics of a KITTI-like camera at (H, W) for one that reads them."""
     g = torch.Generator().manual_seed(seed)
     h, w = spec.height, spec.width
     image = torch.rand(batch, 3, h, w, generator=g)
     if not spec.needs_lidar:
-        return image, None
+        return (image,)
     sparse = torch.zeros(batch, 1, h, w)
     rows = torch.linspace(h // 2, h - 1, max(spec.beams, 1)).long()
     sparse[:, :, rows, ::3] = 2 + 58 * torch.rand(batch, 1, len(rows), len(range(0, w, 3)), generator=g)
     if spec.needs_prior:
         # The classical completion channel: dense, 2-60 m.
         sparse = torch.cat([sparse, 2 + 58 * torch.rand(batch, 1, h, w, generator=g)], dim=1)
-    return image, sparse
+    if not spec.needs_intrinsics:
+        return image, sparse
+    # KITTI's colour camera at this size: fx ~ 0.58 W, fy ~ 1.92 H, principal point near the centre.
+    K = torch.tensor([[0.58 * w, 0.0, 0.5 * w], [0.0, 1.92 * h, 0.5 * h], [0.0, 0.0, 1.0]])
+    return image, sparse, K.expand(batch, 3, 3).clone()
 
 
 def export_onnx(ckpt: Checkpoint, out: str | Path, opset: int = OPSET, tolerance: float = TOLERANCE) -> ExportReport:
@@ -104,9 +107,8 @@ def export_onnx(ckpt: Checkpoint, out: str | Path, opset: int = OPSET, tolerance
     network = spec.build()
     network.load_state_dict(ckpt.model)
     model = FirstDisparity(network).eval()
-    image, sparse = example_inputs(spec)
-    args = (image,) if sparse is None else (image, sparse)
-    names = [IMAGE_INPUT] if sparse is None else [IMAGE_INPUT, SPARSE_INPUT]
+    args = example_inputs(spec)
+    names = input_names(spec)
     batch = torch.export.Dim("batch", min=1, max=MAX_BATCH)
     # The exporter logs every optional torchvision operator it does not find; none is used here.
     onnx_log = logging.getLogger("torch.onnx")

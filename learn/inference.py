@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 
 from geoservice.errors import DataError
+from geoservice.projection import scale_intrinsics
 from geoservice.types import SparseDepth
 from learn.checkpoint import Checkpoint, ModelSpec, load_checkpoint
 from learn.config import Precision
@@ -125,12 +126,16 @@ class DepthPredictor:
         return {**self.spec.as_dict(), "step": self.step, "checkpoint": self.source, "backend": self.backend,
                 "precision": self.precision}
 
-    def inputs(self, image: np.ndarray, sparse: SparseDepth | np.ndarray | None = None
-               ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """The network's inputs for an (H, W, 3) uint8 RGB image: (1, 3, h, w) float in [0, 1] and
+    def inputs(self, image: np.ndarray, sparse: SparseDepth | np.ndarray | None = None, K: np.ndarray | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """The network's inputs for an (H, W, 3) uint8 RGB image: (1, 3, h, w) float in [0, 1],
         (1, 1, h, w) sparse depth in metres (None for a camera-only network; (1, 2, h, w) with its
-        classical completion for a network with a prior) at the training resolution, made as the
-        training samples are (:class:`learn.data.dataset.DepthDataset`).
+        classical completion for a network with a prior) and (1, 3, 3) intrinsics (None unless the
+        network reads them) at the training resolution, made as the training samples are
+        (:class:`learn.data.dataset.DepthDataset`).
+
+        ``K``: (3, 3) px, the camera's intrinsics at the image's own size; required by a network that
+        back-projects its LiDAR (ACMNet), not used by the others.
 
         ``sparse``: the LiDAR of the image, required by LiDAR models: a :class:`SparseDepth` projected
         into it (its returns keep their sub-pixel positions, exactly as in training), or an (H, W) depth
@@ -141,8 +146,9 @@ class DepthPredictor:
         h0, w0 = image.shape[:2]
         size = (self.spec.width, self.spec.height)
         x = torch.from_numpy(resize_image(image, size)).permute(2, 0, 1)[None].float().div_(255.0)
+        k = self._intrinsics(K, (w0, h0))
         if not self.needs_lidar:
-            return x, None
+            return x, None, k
         if sparse is None:
             raise ValueError(f"this {self.spec.arch} checkpoint needs the LiDAR (a scan or a sparse depth map)")
         if isinstance(sparse, np.ndarray):
@@ -154,27 +160,41 @@ class DepthPredictor:
                              f"image, the image is {w0}x{h0}")
         lidar = torch.from_numpy(resize_sparse_depth(sparse, (w0, h0), size))[None, None].float()
         if not self.spec.needs_prior:
-            return x, lidar
+            return x, lidar, k
         if sparse.rings is None and self.spec.prior != "nearest":
             raise ValueError(f"this checkpoint completes its LiDAR by {self.spec.prior} interpolation, which needs "
                              "the ring of each return: give the scan, not a depth map")
         prior = prior_map(sparse.uv, sparse.z, sparse.rings, (w0, h0), size, self.spec.prior)
-        return x, torch.cat([lidar, torch.from_numpy(prior)[None, None]], dim=1)
+        return x, torch.cat([lidar, torch.from_numpy(prior)[None, None]], dim=1), k
+
+    def _intrinsics(self, K: np.ndarray | None, size: tuple[int, int]) -> torch.Tensor | None:
+        """(1, 3, 3) the (3, 3) ``K`` of an image of ``size`` (W, H) at the training size, for a network
+        that reads it (else None); ValueError when it needs one and has none."""
+        if not self.spec.needs_intrinsics:
+            return None
+        if K is None or np.shape(K) != (3, 3):
+            raise ValueError(f"this {self.spec.arch} checkpoint back-projects its LiDAR: give the camera intrinsics "
+                             "(the calibration, or fx, fy, cx, cy)")
+        scaled = scale_intrinsics(np.asarray(K, np.float64), size, (self.spec.width, self.spec.height))
+        return torch.from_numpy(scaled.astype(np.float32))[None]
 
     def warm_up(self) -> None:
         """One forward on a blank input of the training size (a compiled network compiles now)."""
         h, w = self.spec.height, self.spec.width
         no_returns = SparseDepth(depth=np.zeros((h, w), np.float32), uv=np.zeros((0, 2)), z=np.zeros(0, np.float32),
                                  index=np.zeros(0, np.int64), rings=np.zeros(0, np.int64))
-        self.predict(np.zeros((h, w, 3), np.uint8), no_returns if self.needs_lidar else None)
+        K = np.array([[w, 0, w / 2], [0, w, h / 2], [0, 0, 1]], np.float64)   # any camera: no returns to place
+        self.predict(np.zeros((h, w, 3), np.uint8), no_returns if self.needs_lidar else None, K)
 
-    def predict(self, image: np.ndarray, sparse: SparseDepth | np.ndarray | None = None) -> np.ndarray:
-        """(H, W) float32 metres for an (H, W, 3) uint8 RGB image and its LiDAR (see :meth:`inputs`)."""
+    def predict(self, image: np.ndarray, sparse: SparseDepth | np.ndarray | None = None,
+                K: np.ndarray | None = None) -> np.ndarray:
+        """(H, W) float32 metres for an (H, W, 3) uint8 RGB image, its LiDAR and its camera's (3, 3)
+        intrinsics (see :meth:`inputs`)."""
         h0, w0 = image.shape[:2]
-        x, lidar = self.inputs(image, sparse)
+        x, lidar, k = self.inputs(image, sparse, K)
         with self._lock, torch.inference_mode():
             with autocast(self.device, self.dtype):
-                disp = self.network(x.to(self.device), None if lidar is None else lidar.to(self.device))[0]
+                disp = self.network(*(t.to(self.device) for t in (x, lidar, k) if t is not None))[0]
             disp = F.interpolate(disp.float(), size=(h0, w0), mode="bilinear", align_corners=False)
             depth = disp_to_depth(disp, self.spec.min_depth, self.spec.max_depth) * self.spec.depth_scale
         return depth[0, 0].float().cpu().numpy()

@@ -1,8 +1,9 @@
 """An exported depth network (``lidartouch export``) run by ONNX Runtime, with the PyTorch networks' call.
 
 The ONNX file holds the network of one checkpoint in fp32: inputs ``image`` (B, 3, H, W) float32 in
-[0, 1] and, for a LiDAR network, ``sparse_depth`` (B, 1, H, W) float32 metres (0 = no return), at the
-checkpoint's training size with any batch; output ``disparity`` (B, 1, H, W), the network's first
+[0, 1] and, for a LiDAR network, ``sparse_depth`` (B, 1, H, W) float32 metres (0 = no return) (2
+channels with a prior) and, for a network that back-projects it, ``intrinsics`` (B, 3, 3) float32 px,
+at the checkpoint's training size with any batch; output ``disparity`` (B, 1, H, W), the network's first
 (prediction) disparity. The checkpoint's :class:`~learn.checkpoint.ModelSpec` and step are metadata
 of the file, so the file alone is enough to predict with it (:class:`learn.inference.DepthPredictor`).
 """
@@ -26,6 +27,7 @@ SPEC_KEY = "lidartouch.spec"
 STEP_KEY = "lidartouch.step"
 IMAGE_INPUT = "image"
 SPARSE_INPUT = "sparse_depth"
+INTRINSICS_INPUT = "intrinsics"
 OUTPUT = "disparity"
 
 
@@ -50,6 +52,11 @@ def providers_for(device: str) -> list:
     raise ValueError(f"an ONNX model runs on cpu or cuda, not {device!r}")
 
 
+def input_names(spec: ModelSpec) -> list[str]:
+    """The inputs of the exported network of ``spec``, in order."""
+    return [IMAGE_INPUT] + [SPARSE_INPUT] * spec.needs_lidar + [INTRINSICS_INPUT] * spec.needs_intrinsics
+
+
 class OnnxNetwork:
     """``network(image, sparse_depth) -> [disparity]`` on CPU tensors, as a PyTorch depth network is
     called for inference (:mod:`learn.networks.base`), computed by an ONNX Runtime session."""
@@ -59,7 +66,7 @@ class OnnxNetwork:
         self.spec = spec
         self.step = step
         self.inputs = [i.name for i in session.get_inputs()]
-        expected = [IMAGE_INPUT, SPARSE_INPUT] if spec.needs_lidar else [IMAGE_INPUT]
+        expected = input_names(spec)
         if self.inputs != expected:
             raise DataError(path, f"an exported {spec.arch} must take {expected}, this one takes {self.inputs}")
 
@@ -92,11 +99,12 @@ class OnnxNetwork:
             raise DataError(path, f"damaged {SPEC_KEY} metadata ({exc.__class__.__name__})") from None
         return cls(session, spec, step, path)
 
-    def __call__(self, image: Tensor, sparse_depth: Tensor | None = None) -> list[Tensor]:
-        feeds = {IMAGE_INPUT: np.ascontiguousarray(image.detach().cpu().numpy(), dtype=np.float32)}
-        if self.spec.needs_lidar:
-            if sparse_depth is None:
-                raise ValueError(f"this {self.spec.arch} model needs sparse_depth (B, 1, H, W) in metres")
-            feeds[SPARSE_INPUT] = np.ascontiguousarray(sparse_depth.detach().cpu().numpy(), dtype=np.float32)
+    def __call__(self, image: Tensor, sparse_depth: Tensor | None = None, K: Tensor | None = None) -> list[Tensor]:
+        given = {IMAGE_INPUT: image, SPARSE_INPUT: sparse_depth, INTRINSICS_INPUT: K}
+        feeds = {}
+        for name in self.inputs:
+            if given[name] is None:
+                raise ValueError(f"this {self.spec.arch} model needs {name}")
+            feeds[name] = np.ascontiguousarray(given[name].detach().cpu().numpy(), dtype=np.float32)
         (disparity,) = self.session.run([OUTPUT], feeds)
         return [torch.from_numpy(disparity)]

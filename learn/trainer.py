@@ -38,6 +38,7 @@ from learn.distributed import DistEnv, max_over_processes, mean_over_processes, 
 from learn.evaluate import evaluate_frames
 from learn.evaluation.metrics import METRIC_NAMES
 from learn.inference import DepthPredictor
+from learn.networks.depth_net import network_class
 from learn.networks.pose_net import PoseNet
 from learn.objective import Objective, PoseInputs
 from learn.precision import autocast, autocast_dtype
@@ -45,6 +46,7 @@ from learn.runlog import RunLogger
 
 
 def dataset_config(cfg: TrainConfig, train: bool = True) -> DatasetConfig:
+    network = network_class(cfg.model.arch)
     return DatasetConfig(height=cfg.data.height, width=cfg.data.width, source_offsets=tuple(cfg.data.source_offsets),
                          sparsify=SparsifyParams(beams=cfg.data.beams), pose_method=cfg.pose.method,
                          flip_prob=cfg.data.flip_prob if train else 0.0,
@@ -52,7 +54,8 @@ def dataset_config(cfg: TrainConfig, train: bool = True) -> DatasetConfig:
                          gt_source="auto", seed=cfg.run.seed, train_gt=cfg.loss.supervised_gt and train,
                          cache_images=cfg.data.cache_images, cache_dir=cfg.data.cache_dir,
                          prior=None if cfg.model.prior == "none" else cfg.model.prior,
-                         holdout_ring_prob=cfg.data.holdout_ring_prob if train else 0.0)
+                         holdout_ring_prob=cfg.data.holdout_ring_prob if train else 0.0,
+                         graph_strides=network.graph_strides, graph_k=network.graph_k)
 
 
 def network_lidar(batch: Batch, spec: ModelSpec) -> torch.Tensor | None:
@@ -65,6 +68,16 @@ def network_lidar(batch: Batch, spec: ModelSpec) -> torch.Tensor | None:
     if batch.prior is None:
         raise ValueError(f"this network takes the {spec.prior} completion of its LiDAR, and the batch has none")
     return torch.cat([batch.sparse_depth, batch.prior], dim=1)
+
+
+def run_network(model: torch.nn.Module, image: torch.Tensor, batch: Batch, spec: ModelSpec) -> list[torch.Tensor]:
+    """The disparities of ``model`` (the network of ``spec``, or its DDP wrapper) for ``image`` and what
+    ``batch`` gives it beside: the LiDAR (:func:`network_lidar`), K, and the point graphs where the
+    data pipeline built them."""
+    lidar = network_lidar(batch, spec)
+    if batch.graphs is not None:
+        return model(image, lidar, batch.K, graphs=batch.graphs)
+    return model(image, lidar, batch.K)
 
 
 def lr_factor(cfg: TrainConfig, step: int, total_steps: int, steps_per_epoch: int,
@@ -269,7 +282,7 @@ class Training:
         with torch.no_grad():
             for k in range(min(n, len(self.dataset) // bs)):
                 batch = collate([self.dataset[i] for i in range(k * bs, (k + 1) * bs)]).to(self.device)
-                self.model(batch.image, network_lidar(batch, self.spec))
+                run_network(self.model, batch.image, batch, self.spec)
         for m, mom in zip(norms, saved, strict=True):
             m.momentum = mom
         self.model.train(was_training)
@@ -305,9 +318,8 @@ class Training:
         self.train_model.train()
         if self.train_pose is not None:
             self.train_pose.train()
-        lidar = network_lidar(batch, self.spec)
         with autocast(self.device, self.autocast_dtype):
-            disps = self.train_model(batch.image_aug, lidar)
+            disps = run_network(self.train_model, batch.image_aug, batch, self.spec)
             poses = self._poses(batch)
         disps = [d.float() for d in disps]
         if poses.T is not None:
@@ -411,7 +423,7 @@ class Training:
         for drive, frame in (self.validation[i] for i in picks):
             image = drive.image(frame)
             sparse = frame_sparse_depth(drive, frame, SparsifyParams(beams=self.spec.beams))[0]
-            depth = predictor.predict(image, sparse if self.spec.needs_lidar else None)
+            depth = predictor.predict(image, sparse if self.spec.needs_lidar else None, drive.calibration.K)
             rgb = depth_preview(image, depth, sparse.depth, self.spec.max_depth, complete(sparse, method))
             name = f"{drive.name.replace('/', '_')}_{frame:06d}"
             logger.image(self.step, f"val/preview/{name}", rgb)

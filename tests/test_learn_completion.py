@@ -30,9 +30,20 @@ def _inputs(b: int, h: int, w: int, seed: int = 0) -> tuple[torch.Tensor, torch.
     return image, sparse
 
 
+def _K(b: int, h: int, w: int) -> torch.Tensor:
+    """KITTI-like intrinsics at (h, w), for the networks that back-project their LiDAR."""
+    return torch.tensor([[0.58 * w, 0.0, 0.5 * w], [0.0, 1.92 * h, 0.5 * h], [0.0, 0.0, 1.0]]).expand(b, 3, 3)
+
+
+def _layers(arch: str) -> int | None:
+    """The smallest body of each network (ACMNet has no ResNet body)."""
+    return None if arch == "acmnet" else 18
+
+
 def test_every_arch_is_registered() -> None:
     assert set(ARCHS) == set(NETWORKS) == {"monodepth2", "monodepth2l", "s2d", "nlspn", "acmnet", "san"}
     assert set(LIDAR_ARCHS) == set(ARCHS) - {"monodepth2"}
+    assert all(NETWORKS[a].name == a for a in ARCHS)
 
 
 @pytest.mark.parametrize("arch", sorted(NETWORKS))
@@ -41,9 +52,9 @@ def test_forward_backward_reaches_every_parameter(arch: str) -> None:
     # included); no operator of the networks depends on the size beyond its multiple of 32.
     size = (64, 192)
     torch.manual_seed(0)
-    net = build_depth_net(arch, 34 if arch in ("s2d", "nlspn") else 18)
+    net = build_depth_net(arch)     # the paper's body: ResNet-34 for S2D and NLSPN
     image, sparse = _inputs(2, *size)
-    disps = net(image, sparse)
+    disps = net(image, sparse, _K(2, *size))
     assert disps[0].shape == (2, 1, *size)
     for d in disps:
         assert d.shape[:2] == (2, 1) and size[0] % d.shape[-2] == 0
@@ -63,12 +74,12 @@ def test_every_network_starts_unsaturated_in_the_middle_of_its_depth_range(arch:
     # gradient (ACMNet with He-initialised heads: 42-71 % of its disparities more than 4.6 logits from
     # their start, i.e. outside (0.01, 0.99) from a start at 0.5, and short trainings did not learn).
     torch.manual_seed(0)
-    net = build_depth_net(arch, 18).train()
+    net = build_depth_net(arch, _layers(arch)).train()
     assert net.start_depth() == pytest.approx(math.sqrt(net.min_depth * net.max_depth))
     start = torch.logit(net.disp(torch.tensor(net.start_depth())))
     image, sparse = _inputs(2, 64, 192)
     with torch.no_grad():
-        disps = net(image, sparse if arch in LIDAR_ARCHS else None)
+        disps = net(image, sparse if arch in LIDAR_ARCHS else None, _K(2, 64, 192))
     for i, d in enumerate(disps):
         near = ((torch.logit(d) - start).abs() < 4.6).float().mean().item()
         assert near > 0.99, f"{arch} output {i}: only {near:.1%} of the logits within 4.6 of the start"
@@ -79,12 +90,13 @@ def test_every_network_starts_unsaturated_in_the_middle_of_its_depth_range(arch:
 @pytest.mark.parametrize("arch", ["s2d", "nlspn", "acmnet"])
 def test_completion_nets_need_and_use_the_lidar(arch: str) -> None:
     torch.manual_seed(0)
-    net = build_depth_net(arch, 18).eval()
+    net = build_depth_net(arch, _layers(arch)).eval()
     image, sparse = _inputs(1, 64, 128)
+    K = _K(1, 64, 128)
     with pytest.raises(ValueError, match="sparse_depth"):
-        net(image, None)
+        net(image, None, K)
     with torch.no_grad():
-        a, b = (net.depth(net(image, lidar)[0]) for lidar in (sparse, sparse * 0.5))
+        a, b = (net.depth(net(image, lidar, K)[0]) for lidar in (sparse, sparse * 0.5))
     # float32 noise is ~1e-7 relative; a network that ignored its LiDAR would give exactly the same depth
     assert ((a - b).abs() / a).max() > 1e-4
 
@@ -199,7 +211,7 @@ def test_acmnet_trains_on_its_three_outputs_with_the_original_weights() -> None:
     poses = PoseInputs(T, torch.ones(2, 2, dtype=torch.bool))
     g = torch.Generator().manual_seed(2)
     disps = [torch.rand(2, 1, 16, 24, generator=g) * 0.5 + 0.05 for _ in range(3)]
-    depth_of = net(18).depth
+    depth_of = net().depth
     cfg = LossConfig()
     weighted = Objective(cfg)(disps, depth_of, batch, poses, net.output_weights).loss
     each = [Objective(cfg)([d], depth_of, batch, poses).loss for d in disps]

@@ -250,7 +250,7 @@ class Bf16ConvolutionsInFp32(TorchDispatchMode):
 def _autocast_then_cast_weights(arch: str) -> tuple[nn.Module, list[torch.Tensor], list[torch.Tensor]]:
     """A network's outputs under bf16 autocast, then again with its weights cast once beforehand."""
     torch.manual_seed(0)
-    net = build_depth_net(arch).eval()
+    net = build_depth_net(arch, None if arch == "acmnet" else 18).eval()
     for m in net.modules():
         if isinstance(m, DepthDecoder):
             m.fp32_under_autocast = False
@@ -259,9 +259,10 @@ def _autocast_then_cast_weights(arch: str) -> tuple[nn.Module, list[torch.Tensor
     sparse = torch.zeros(1, 1, 64, 64)
     sparse[..., 32::8, ::3] = torch.rand_like(sparse[..., 32::8, ::3]) * 40 + 2
     with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16):
-        want = net(image, sparse)
+        K = torch.tensor([[[37.0, 0.0, 32.0], [0.0, 123.0, 32.0], [0.0, 0.0, 1.0]]])
+        want = net(image, sparse, K)
         cast_weights_for_autocast(net, torch.bfloat16)
-        got = net(image, sparse)
+        got = net(image, sparse, K)
     return net, want, got
 
 

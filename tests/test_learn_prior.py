@@ -14,7 +14,7 @@ from geoservice.drive import open_drive
 from geoservice.projection import resize_pixels
 from geoservice.sparsify import SparsifyParams, frame_sparse_depth
 from learn.checkpoint import Checkpoint, ModelSpec
-from learn.config import LossConfig
+from learn.config import ConfigError, LossConfig, load_config
 from learn.data import DatasetConfig, DepthDataset, collate
 from learn.data.dataset import holdout_mask
 from learn.data.resize import prior_map
@@ -67,7 +67,9 @@ def test_an_unbounded_prior_network_predicts_the_depth_itself() -> None:
 
 def test_a_prior_is_refused_where_the_network_takes_none_and_its_input_is_checked() -> None:
     with pytest.raises(ValueError, match=r"model\.prior"):
-        build_depth_net("acmnet", 18, 0.1, 100.0, "ground", 0.5)
+        build_depth_net("acmnet", None, 0.1, 100.0, "ground", 0.5)
+    with pytest.raises(ConfigError, match=r"model\.prior is built for monodepth2l, s2d, not nlspn"):
+        load_config(None, ["model.arch=nlspn", "model.prior=ground"])
     net = build_depth_net("monodepth2l", 18, 0.1, 100.0, "ground", 0.5)
     image, lidar = _inputs()
     with pytest.raises(ValueError, match=r"\(2, 2, 64, 192\)"):

@@ -39,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     predictor = DepthPredictor.load(args.checkpoint, args.device, args.precision, args.compile)
     image = read_image(args.image)
     h, w = image.shape[:2]
-    sparse = None
+    sparse = K = None
     if args.scan:
         if not args.calib:
             raise CommandError("--scan needs --calib")
@@ -49,10 +49,11 @@ def run(args: argparse.Namespace) -> int:
                                f"{calib.image_size[1]}")
         scan = load_scan(args.scan)
         sparse = scan_sparse_depth(scan, calib, (w, h), predictor.spec.beams)[0]
+        K = calib.K
     elif predictor.needs_lidar:
         raise CommandError(f"this {predictor.spec.arch} checkpoint needs the LiDAR: give --scan and --calib")
     try:
-        depth = predictor.predict(image, sparse)
+        depth = predictor.predict(image, sparse, K)
     except ValueError as exc:
         raise CommandError(str(exc)) from None
     write_depth_png(args.out, depth)

@@ -63,18 +63,23 @@ class DepthModel:
         return bool(self.predictor.needs_lidar)
 
     @property
+    def needs_intrinsics(self) -> bool:
+        return bool(self.predictor.spec.needs_intrinsics)
+
+    @property
     def info(self) -> dict:
         info = {k: v for k, v in dict(self.predictor.info).items() if k != "checkpoint"}
         info["checkpoint"] = self.checkpoint.name  # the file name only: server paths stay private
         return info
 
-    def predict(self, image: np.ndarray, sparse: SparseDepth | np.ndarray | None) -> tuple[np.ndarray, float, float]:
-        """(H, W) float32 depth in metres at the image's size (``sparse``: the image's LiDAR, see
-        :meth:`learn.inference.DepthPredictor.predict`), the seconds the network took, and the
-        seconds spent waiting for it (another request had it)."""
+    def predict(self, image: np.ndarray, sparse: SparseDepth | np.ndarray | None, K: np.ndarray | None = None
+                ) -> tuple[np.ndarray, float, float]:
+        """(H, W) float32 depth in metres at the image's size (``sparse``: the image's LiDAR, ``K`` its
+        camera's intrinsics, see :meth:`learn.inference.DepthPredictor.predict`), the seconds the network
+        took, and the seconds spent waiting for it (another request had it)."""
         asked = time.perf_counter()
         try:
-            depth, t0, seconds = self._thread.submit(self._timed_predict, image, sparse).result()
+            depth, t0, seconds = self._thread.submit(self._timed_predict, image, sparse, K).result()
         except ValueError as exc:  # the predictor's word on an input it cannot use
             raise DataError("image", str(exc)) from None
         depth = np.asarray(depth, dtype=np.float32)
@@ -82,8 +87,8 @@ class DepthModel:
             raise RuntimeError(f"the predictor returned a {depth.shape} map for a {image.shape[:2]} image")
         return depth, seconds, t0 - asked
 
-    def _timed_predict(self, image: np.ndarray, sparse: SparseDepth | np.ndarray | None
+    def _timed_predict(self, image: np.ndarray, sparse: SparseDepth | np.ndarray | None, K: np.ndarray | None
                        ) -> tuple[np.ndarray, float, float]:
         t0 = time.perf_counter()
-        depth = self.predictor.predict(image, sparse)
+        depth = self.predictor.predict(image, sparse, K)
         return depth, t0, time.perf_counter() - t0

@@ -7,6 +7,8 @@ from dataclasses import dataclass, fields, replace
 import torch
 from torch import Tensor
 
+from learn.networks.graph import PointGraph, batch_graphs
+
 
 @dataclass
 class Batch:
@@ -38,6 +40,8 @@ class Batch:
     gt_depth         (B, 1, Hf, Wf)         full-resolution ground truth, metres, 0 = none (evaluation
                                             only, else None); a list of (1, Hf, Wf) when the drives of a
                                             batch have different image sizes
+    graphs           [PointGraph] per stride  the point graphs of ``sparse_depth`` and ``K`` for a network
+                                            that reads them (ACMNet: :mod:`learn.data.point_graphs`), else None
     """
 
     image: Tensor
@@ -57,29 +61,32 @@ class Batch:
     prior: Tensor | None = None
     lidar_target: Tensor | None = None
     gt_depth: Tensor | list[Tensor] | None = None
+    graphs: list[PointGraph] | None = None
 
     def to(self, device: torch.device | str) -> Batch:
         """The batch with every tensor on ``device``."""
         def move(v):
             if isinstance(v, list):
-                return [t.to(device, non_blocking=True) for t in v]
+                return [t.to(device, non_blocking=True) for t in v]   # Tensors or PointGraphs
             return None if v is None else v.to(device, non_blocking=True)
 
         return replace(self, **{f.name: move(getattr(self, f.name)) for f in fields(self)})
 
 
-def _stack(name: str, values: list[Tensor | None]) -> Tensor | list[Tensor] | None:
+def _stack(name: str, values: list) -> Tensor | list | None:
     present = [v is not None for v in values]
     if not any(present):
         return None
     if not all(present):
         raise ValueError(f"samples of one batch differ: some have {name}, some do not")
+    if name == "graphs":
+        return batch_graphs(values)
     return torch.stack(values) if all(v.shape == values[0].shape for v in values) else list(values)
 
 
 def collate(samples: list[Batch]) -> Batch:
     """Stack samples into a batch; a field whose tensors differ in shape (full-resolution ``gt_depth``
-    of drives with different image sizes) becomes a list."""
+    of drives with different image sizes) becomes a list; the samples' point graphs become the batch's."""
     if not samples:
         raise ValueError("cannot collate an empty list of samples")
     return Batch(**{f.name: _stack(f.name, [getattr(s, f.name) for s in samples]) for f in fields(Batch)})

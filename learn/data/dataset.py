@@ -41,6 +41,7 @@ from learn.data.augment import (
 )
 from learn.data.batch import Batch
 from learn.data.frame_cache import FrameCache
+from learn.data.point_graphs import sample_graphs
 from learn.data.resize import prior_map, resize_image, resize_returns
 from learn.evaluation.ground_truth import GT_SOURCES, ground_truth_depth
 
@@ -54,7 +55,9 @@ class DatasetConfig:
     worker and epoch (:class:`learn.data.frame_cache.FrameCache`). ``prior``: the classical completion
     (:data:`geoservice.completion.METHODS`) of the LiDAR input given with each sample (None: none);
     ``holdout_ring_prob``: in training, the chance that one ring of the input is held out of it (and
-    of the prior) and only supervises, so a network learns how depth goes on between and beyond rings."""
+    of the prior) and only supervises, so a network learns how depth goes on between and beyond rings.
+    ``graph_strides``, ``graph_k``: the point graphs (k nearest neighbours) of the LiDAR input at these
+    strides with each sample, for a network that reads them (ACMNet; none when empty)."""
 
     height: int = 192
     width: int = 640
@@ -70,6 +73,8 @@ class DatasetConfig:
     cache_dir: str | None = None
     prior: str | None = None
     holdout_ring_prob: float = 0.0
+    graph_strides: tuple[int, ...] = ()
+    graph_k: int = 6
 
     def __post_init__(self) -> None:
         if self.height < 1 or self.width < 1:
@@ -303,6 +308,8 @@ class DepthDataset(Dataset):
             sample.prior = _map_tensor(prior)
         if target is not None:
             sample.lidar_target = _map_tensor(target)
+        if cfg.graph_strides:
+            sample.graphs = sample_graphs(np.ascontiguousarray(depth), K, cfg.graph_strides, cfg.graph_k)
         if self.pose_cache_path is not None or self.pose_source is not None:
             sample.T = torch.from_numpy(T.astype(np.float32))
         if self.train and cfg.train_gt:

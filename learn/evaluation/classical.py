@@ -32,6 +32,6 @@ class ClassicalPredictor:
     def label(self) -> str:
         return LABELS[self.method].format(beams=self.spec.beams)
 
-    def predict(self, image: np.ndarray, sparse: SparseDepth) -> np.ndarray:
-        """(H, W) float32 metres from the sparse depth of the frame; the image is not used."""
+    def predict(self, image: np.ndarray, sparse: SparseDepth, K: np.ndarray | None = None) -> np.ndarray:
+        """(H, W) float32 metres from the sparse depth of the frame; the image and K are not used."""
         return complete(sparse, self.method)

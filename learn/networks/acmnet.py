@@ -10,10 +10,11 @@ maps and add it through a residual conv. The decoders meet in symmetric gated fu
 level. Three outputs, all full resolution: the fused prediction (first), the depth branch and the
 image branch; training supervises all three with the original's weights 1, 0.5, 0.5.
 
-The back-projection uses KITTI's intrinsics normalised by the image size (fx = 0.58 W, fy = 1.92 H,
-principal point at the centre) rather than a per-frame K: the graph needs only the neighbourhoods,
-which these give for every KITTI camera, and the network keeps the (image, sparse depth) contract of
-the others, so training, inference, the service and an exported model feed it identically.
+The back-projection uses each sample's own intrinsics K (at the input size, flips included), so the
+neighbourhoods are those of the scene in metres whatever the camera. The graphs depend on the sparse
+depth and K only: training builds them in the data pipeline (:mod:`learn.data.point_graphs`, a k-d
+tree per sample) and passes them in; given none, the network builds the same graphs itself
+(:mod:`learn.networks.graph`, torch only, as inference and an exported model do).
 """
 
 from __future__ import annotations
@@ -24,8 +25,6 @@ from torch import Tensor, nn
 
 from learn.networks.base import (
     DepthNet,
-    check_image,
-    check_sparse,
     conv_bn_relu,
     disparity_head,
     normalise_image,
@@ -40,8 +39,6 @@ STEM_CHANNELS = 32
 K_NEIGHBOURS = 6
 STRIDES = (2, 4, 8)
 BLOCKS_PER_SCALE = 2
-# KITTI's colour-camera intrinsics as fractions of the image width and height.
-NORMALISED_K = ((0.58, 0.0, 0.5), (0.0, 1.92, 0.5), (0.0, 0.0, 1.0))
 # Logit of a missing neighbour: finite (no NaN in a softmax over no neighbour at all), far below any real one.
 NO_NEIGHBOUR = -1e4
 
@@ -113,17 +110,23 @@ def encoder_stage(in_channels: int, channels: int) -> nn.Sequential:
 
 
 class ACMNet(DepthNet):
-    """``forward(image (B, 3, H, W) in [0, 1], sparse_depth (B, 1, H, W) metres)
-    -> [fused, depth branch, image branch]``, each a (B, 1, H, W) disparity."""
+    """``forward(image (B, 3, H, W) in [0, 1], sparse_depth (B, 1, H, W) metres, K (B, 3, 3) px[, graphs])
+    -> [fused, depth branch, image branch]``, each a (B, 1, H, W) disparity. ``graphs``: the
+    :class:`PointGraph` of each of :data:`STRIDES` for these inputs (built by the data pipeline), or None
+    to build them here."""
 
+    name = "acmnet"
+    display_name = "ACMNet"
+    takes_intrinsics = True
+    layer_choices = ()
+    default_layers = None
     output_weights = (1.0, 0.5, 0.5)
+    graph_strides = STRIDES
+    graph_k = K_NEIGHBOURS
 
-    def __init__(self, num_layers: int = 18, min_depth: float = 0.1, max_depth: float = 100.0,
-                 channels: int = CHANNELS, k: int = K_NEIGHBOURS) -> None:
+    def __init__(self, min_depth: float = 0.1, max_depth: float = 100.0, channels: int = CHANNELS) -> None:
         super().__init__(min_depth, max_depth)
-        del num_layers  # ACMNet has no ResNet body; the argument keeps the common signature
         c = channels
-        self.k = k
         self.stems = nn.ModuleList([conv_bn_relu(1, STEM_CHANNELS), conv_bn_relu(3, STEM_CHANNELS)])
         ins = (STEM_CHANNELS, c, c)
         self.encoders = nn.ModuleList(nn.ModuleList(encoder_stage(i, c) for i in ins) for _ in range(2))
@@ -143,24 +146,19 @@ class ACMNet(DepthNet):
         # a sigmoid that passes no gradient there, and short trainings did not get near the LiDAR.
         for body in (self.stems, self.encoders, self.propagation, self.decoders, self.fused_head[0]):
             init_resnet_weights(body)
-        self.register_buffer("normalised_K", torch.tensor(NORMALISED_K), persistent=False)
         self.start_at_the_middle_depth()
-
-    def intrinsics(self, batch: int, height: int, width: int) -> Tensor:
-        """(B, 3, 3) the normalised KITTI intrinsics at (height, width)."""
-        scale = torch.tensor([width, height, 1.0], device=self.normalised_K.device).view(3, 1)
-        return (self.normalised_K * scale).expand(batch, 3, 3)
 
     def disparity_heads(self) -> list[nn.Module]:
         return [self.fused_head, *self.branch_heads]
 
-    def forward(self, image: Tensor, sparse_depth: Tensor | None = None) -> list[Tensor]:
-        check_image(image)
-        sparse_depth = check_sparse(image, sparse_depth, "ACMNet")
-        b, _, h, w = image.shape
-        with torch.no_grad():
-            K = self.intrinsics(b, h, w)
-            graphs = [point_graph(sparse_depth.float(), K, s, self.k) for s in STRIDES]
+    def forward(self, image: Tensor, sparse_depth: Tensor | None = None, K: Tensor | None = None,
+                graphs: list[PointGraph] | None = None) -> list[Tensor]:
+        self.check_inputs(image, sparse_depth, K)
+        if graphs is None:
+            with torch.no_grad():
+                graphs = [point_graph(sparse_depth.float(), K.float(), s, self.graph_k) for s in STRIDES]
+        elif len(graphs) != len(STRIDES) or any(g.neighbours.shape[1] != self.graph_k for g in graphs):
+            raise ValueError(f"ACMNet reads one point graph of {self.graph_k} neighbours per stride {STRIDES}")
         x = [self.stems[0](sparse_to_inverse_depth(sparse_depth)), self.stems[1](normalise_image(image))]
         skips = [list(x)]
         for level, graph in enumerate(graphs):

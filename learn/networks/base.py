@@ -1,15 +1,20 @@
-"""What every depth network shares: the input contract, the image normalisation, the depth range.
+"""What every depth network shares: the input contract, the image normalisation, the depth range, and
+what a network says about itself (its name, what it takes), from which the registry of
+:mod:`learn.networks.depth_net` is made.
 
-Contract of a depth network: ``forward(image, sparse_depth) -> [disp_0, ...]``, image (B, 3, H, W) float
-in [0, 1], sparse_depth (B, 1, H, W) metres with 0 = no return (None for a camera-only network); each
-disp (B, 1, h, w) a sigmoid disparity in [0, 1] at the input size or a power-of-two fraction of it, the
-first one the prediction; ``depth(disp)`` maps a disparity to metres in [min_depth, max_depth]. H and W
-must be multiples of 32, at least 64.
+Contract of a depth network: ``forward(image, sparse_depth, K) -> [disp_0, ...]``, image (B, 3, H, W)
+float in [0, 1], sparse_depth (B, 1, H, W) metres with 0 = no return (None for a camera-only network),
+K (B, 3, 3) the intrinsics at (H, W), px (read by the networks that back-project their LiDAR,
+``takes_intrinsics``; the others may be given it and do not use it); each disp (B, 1, h, w) a sigmoid
+disparity in [0, 1] at the input size or a power-of-two fraction of it, the first one the prediction;
+``depth(disp)`` maps a disparity to metres in [min_depth, max_depth]. H and W must be multiples of 32,
+at least 64. The checks of these inputs are :meth:`DepthNet.check_inputs`, run by every ``forward``.
 """
 
 from __future__ import annotations
 
 import math
+from typing import ClassVar
 
 import torch
 from torch import Tensor, nn
@@ -81,13 +86,48 @@ def check_sparse(image: Tensor, sparse_depth: Tensor | None, name: str, channels
     return sparse_depth
 
 
-class DepthNet(nn.Module):
-    """Depth range handling shared by the depth networks.
+def check_intrinsics(image: Tensor, K: Tensor | None, name: str) -> Tensor:
+    """``K``, checked to be (B, 3, 3) beside the (B, 3, H, W) image; ValueError naming the network."""
+    if K is None:
+        raise ValueError(f"{name} back-projects its LiDAR with the camera intrinsics: give K (B, 3, 3), px, at "
+                         "the network's input size")
+    if tuple(K.shape) != (image.shape[0], 3, 3):
+        raise ValueError(f"K must be ({image.shape[0]}, 3, 3), got {tuple(K.shape)}")
+    return K
 
-    ``output_weights``: the weight of each output in the loss (None: all outputs weigh the same).
+
+class DepthNet(nn.Module):
+    """Depth range handling and the input checks shared by the depth networks, and what each network
+    says about itself (class attributes; :mod:`learn.networks.depth_net` registers them by ``name``):
+
+    name             its config name (``model.arch``)
+    display_name     how the paper names it
+    takes_lidar      whether it is fed the sparse depth (``lidar_optional``: it also predicts without)
+    takes_intrinsics whether it reads K (it back-projects its LiDAR)
+    layer_choices    the ResNet depths its body may have (``model.num_layers``), ``default_layers`` the
+                     paper's; empty for a network without a ResNet body, which then refuses the option
+    takes_prior      whether it can be fed the classical completion (:mod:`learn.networks.prior`)
+    graph_strides    the strides of the point graphs it reads, ``graph_k`` their neighbours (the data
+                     pipeline builds them: :mod:`learn.data.point_graphs`); empty for none
+    output_weights   the weight of each output in the loss (None: all outputs weigh the same)
+
+    Subclasses implement :meth:`disparities` (the inputs already checked); a network with a Monodepth2
+    decoder (``self.decoder``) has its disparity heads found there.
     """
 
+    name: ClassVar[str] = ""
+    display_name: ClassVar[str] = ""
+    takes_lidar: ClassVar[bool] = True
+    lidar_optional: ClassVar[bool] = False
+    takes_intrinsics: ClassVar[bool] = False
+    layer_choices: ClassVar[tuple[int, ...]] = (18, 34)
+    default_layers: ClassVar[int | None] = 18
+    takes_prior: ClassVar[bool] = False
+    graph_strides: ClassVar[tuple[int, ...]] = ()
+    graph_k: ClassVar[int] = 0
     output_weights: tuple[float, ...] | None = None
+    # The channels of the sparse-depth input: 1, or 2 with the prior of learn.networks.prior.
+    lidar_channels: int = 1
 
     def __init__(self, min_depth: float, max_depth: float) -> None:
         super().__init__()
@@ -104,9 +144,26 @@ class DepthNet(nn.Module):
         """The disparity in [0, 1] of a depth in metres (clamped to the range)."""
         return depth_to_disp(depth, self.min_depth, self.max_depth)
 
-    def disparity_heads(self) -> list[nn.Module]:
-        """The modules this network runs through :func:`disparity_head` (they compute in fp32)."""
+    def check_inputs(self, image: Tensor, sparse_depth: Tensor | None, K: Tensor | None) -> None:
+        """ValueError, naming the network, unless the inputs are those of the contract above."""
+        check_image(image)
+        if self.takes_lidar and not (self.lidar_optional and sparse_depth is None):
+            check_sparse(image, sparse_depth, self.display_name, self.lidar_channels)
+        if self.takes_intrinsics:
+            check_intrinsics(image, K, self.display_name)
+
+    def forward(self, image: Tensor, sparse_depth: Tensor | None = None, K: Tensor | None = None) -> list[Tensor]:
+        self.check_inputs(image, sparse_depth, K)
+        return self.disparities(image, sparse_depth, K)
+
+    def disparities(self, image: Tensor, sparse_depth: Tensor | None, K: Tensor | None) -> list[Tensor]:
+        """The outputs of :meth:`forward`, its inputs checked."""
         raise NotImplementedError
+
+    def disparity_heads(self) -> list[nn.Module]:
+        """The modules this network runs through :func:`disparity_head` (they compute in fp32): those of
+        its Monodepth2 decoder, unless it says otherwise."""
+        return list(self.decoder.dispconv)
 
     def start_depth(self) -> float:
         """The depth, metres, a freshly initialised network predicts about: the middle of its range in

@@ -5,25 +5,17 @@ Monodepth2 and Monodepth2-L: ``forward(image, sparse_depth) -> [disp_0 .. disp_3
 (B, 1, H / 2^s, W / 2^s) (the contract of :mod:`learn.networks.base`); Monodepth2 ignores the
 sparse depth, which may be None. The depth-completion networks of the paper live in their own
 modules: :mod:`~learn.networks.s2d`, :mod:`~learn.networks.nlspn`, :mod:`~learn.networks.acmnet`,
-:mod:`~learn.networks.san`.
+:mod:`~learn.networks.san`. What each network is (its name, what it takes) is said by the network
+itself (:class:`~learn.networks.base.DepthNet`); the registry and its views are made from that.
 """
 
 from __future__ import annotations
 
-from typing import get_args
-
 import torch
 from torch import Tensor, nn
 
-from learn.config import Arch
 from learn.networks.acmnet import ACMNet
-from learn.networks.base import (
-    DepthNet,
-    check_image,
-    check_sparse,
-    normalise_image,
-    sparse_to_inverse_depth,
-)
+from learn.networks.base import DepthNet, normalise_image, sparse_to_inverse_depth
 from learn.networks.depth_decoder import DepthDecoder
 from learn.networks.nlspn import NLSPN
 from learn.networks.prior import PriorCorrection
@@ -31,11 +23,13 @@ from learn.networks.resnet import ResNetEncoder
 from learn.networks.s2d import S2D
 from learn.networks.san import SAN
 
-ARCHS: tuple[str, ...] = get_args(Arch)
-
 
 class Monodepth2(DepthNet):
     """ResNet encoder + Monodepth2 decoder on the image alone."""
+
+    name = "monodepth2"
+    display_name = "Monodepth2"
+    takes_lidar = False
 
     def __init__(self, num_layers: int = 18, min_depth: float = 0.1, max_depth: float = 100.0) -> None:
         super().__init__(min_depth, max_depth)
@@ -43,11 +37,7 @@ class Monodepth2(DepthNet):
         self.decoder = DepthDecoder(self.encoder.num_ch_enc)
         self.start_at_the_middle_depth()
 
-    def disparity_heads(self) -> list[nn.Module]:
-        return list(self.decoder.dispconv)
-
-    def forward(self, image: Tensor, sparse_depth: Tensor | None = None) -> list[Tensor]:
-        check_image(image)
+    def disparities(self, image: Tensor, sparse_depth: Tensor | None, K: Tensor | None) -> list[Tensor]:
         return self.decoder(self.encoder(normalise_image(image)))
 
 
@@ -60,6 +50,10 @@ class Monodepth2L(DepthNet):
     branches have the same shapes).
     """
 
+    name = "monodepth2l"
+    display_name = "Monodepth2-L"
+    takes_prior = True
+
     def __init__(self, num_layers: int = 18, min_depth: float = 0.1, max_depth: float = 100.0,
                  lidar_channels: int = 1) -> None:
         super().__init__(min_depth, max_depth)
@@ -70,40 +64,59 @@ class Monodepth2L(DepthNet):
         self.decoder = DepthDecoder(fused)
         self.start_at_the_middle_depth()
 
-    def disparity_heads(self) -> list[nn.Module]:
-        return list(self.decoder.dispconv)
-
-    def forward(self, image: Tensor, sparse_depth: Tensor | None = None) -> list[Tensor]:
-        check_image(image)
-        sparse_depth = check_sparse(image, sparse_depth, "Monodepth2L", self.lidar_channels)
+    def disparities(self, image: Tensor, sparse_depth: Tensor | None, K: Tensor | None) -> list[Tensor]:
         image_features = self.encoder(normalise_image(image))
         lidar_features = self.lidar_encoder(sparse_to_inverse_depth(sparse_depth))
         fused = [torch.cat([a, b], dim=1) for a, b in zip(image_features, lidar_features, strict=True)]
         return self.decoder(fused)
 
 
-# Every depth network, by its config name (``model.arch``).
-NETWORKS: dict[str, type[DepthNet]] = {"monodepth2": Monodepth2, "monodepth2l": Monodepth2L, "s2d": S2D,
-                                       "nlspn": NLSPN, "acmnet": ACMNet, "san": SAN}
-# How the paper names them.
-DISPLAY_NAMES = {"monodepth2": "Monodepth2", "monodepth2l": "Monodepth2-L", "s2d": "S2D", "nlspn": "NLSPN",
-                 "acmnet": "ACMNet", "san": "SAN"}
+# Every depth network, by its config name (``model.arch``), and views of what they say of themselves.
+NETWORKS: dict[str, type[DepthNet]] = {n.name: n for n in (Monodepth2, Monodepth2L, S2D, NLSPN, ACMNet, SAN)}
+ARCHS: tuple[str, ...] = tuple(NETWORKS)
+DISPLAY_NAMES: dict[str, str] = {name: n.display_name for name, n in NETWORKS.items()}
 # The networks trained on (and fed) the sparse depth; the SAN also predicts without it.
-LIDAR_ARCHS = ("monodepth2l", "s2d", "nlspn", "acmnet", "san")
+LIDAR_ARCHS: tuple[str, ...] = tuple(name for name, n in NETWORKS.items() if n.takes_lidar)
 # The networks that take the classical completion as a second LiDAR channel (model.prior).
-PRIOR_ARCHS = ("monodepth2l", "s2d")
+PRIOR_ARCHS: tuple[str, ...] = tuple(name for name, n in NETWORKS.items() if n.takes_prior)
 
 
-def build_depth_net(arch: str, num_layers: int = 18, min_depth: float = 0.1, max_depth: float = 100.0,
-                    prior: str = "none", prior_bound: float = 0.0) -> nn.Module:
-    """The depth network named ``arch`` (one of :data:`NETWORKS`), freshly initialised. ``prior``
-    other than "none": the network of :mod:`learn.networks.prior`, fed the classical completion of its
-    LiDAR as a second channel, correcting it by at most ``prior_bound`` in log depth (0: not bounded,
-    the network predicts the depth itself)."""
+def network_class(arch: str) -> type[DepthNet]:
+    """The network registered as ``arch``; ValueError listing the names otherwise."""
     if arch not in NETWORKS:
         raise ValueError(f"unknown depth network {arch!r}; allowed: {', '.join(ARCHS)}")
+    return NETWORKS[arch]
+
+
+def resolve_layers(arch: str, num_layers: int | None) -> int | None:
+    """The ResNet depth ``arch`` is built with: ``num_layers``, or the paper's when None; ValueError for
+    a depth the network cannot have, or any for a network without a ResNet body (ACMNet)."""
+    net = network_class(arch)
+    if not net.layer_choices:
+        if num_layers is not None:
+            raise ValueError(f"{net.display_name} has no ResNet body: model.num_layers does not apply")
+        return None
+    layers = net.default_layers if num_layers is None else num_layers
+    if layers not in net.layer_choices:
+        raise ValueError(f"{net.display_name} is built with a ResNet-{' or ResNet-'.join(map(str, net.layer_choices))}"
+                         f", not {layers} layers")
+    return layers
+
+
+def build_depth_net(arch: str, num_layers: int | None = None, min_depth: float = 0.1, max_depth: float = 100.0,
+                    prior: str = "none", prior_bound: float = 0.0) -> nn.Module:
+    """The depth network named ``arch`` (one of :data:`NETWORKS`), freshly initialised, its body a
+    ResNet of ``num_layers`` (None: the paper's; :func:`resolve_layers`). ``prior`` other than "none":
+    the network of :mod:`learn.networks.prior`, fed the classical completion of its LiDAR as a second
+    channel, correcting it by at most ``prior_bound`` in log depth (0: not bounded, the network predicts
+    the depth itself)."""
+    net = network_class(arch)
+    layers = resolve_layers(arch, num_layers)
+    args = {"min_depth": min_depth, "max_depth": max_depth}
+    if layers is not None:
+        args["num_layers"] = layers
     if prior == "none":
-        return NETWORKS[arch](num_layers, min_depth, max_depth)
-    if arch not in PRIOR_ARCHS:
+        return net(**args)
+    if not net.takes_prior:
         raise ValueError(f"model.prior is built for {', '.join(PRIOR_ARCHS)}, not {arch}")
-    return PriorCorrection(NETWORKS[arch](num_layers, min_depth, max_depth, lidar_channels=2), prior_bound)
+    return PriorCorrection(net(**args, lidar_channels=2), prior_bound)

@@ -59,13 +59,19 @@ class PointGraph:
     """The sparse points of one scale and their k-NN graph.
 
     cells: (M,) int64 flat index of each point's cell in a (B, h, w) map; xyz: (M, 3) camera
-    coordinates, metres; neighbours: (M, k) int64 into the points; valid: (M, k) bool.
+    coordinates, metres; neighbours: (M, k) int64 into the points; valid: (M, k) bool;
+    map_cells: h x w, the cells of one sample's map.
     """
 
     cells: Tensor
     xyz: Tensor
     neighbours: Tensor
     valid: Tensor
+    map_cells: int
+
+    def to(self, device: torch.device | str) -> PointGraph:
+        return PointGraph(*(t.to(device, non_blocking=True) for t in (self.cells, self.xyz, self.neighbours,
+                                                                      self.valid)), self.map_cells)
 
     @property
     def offsets(self) -> Tensor:
@@ -101,4 +107,24 @@ def point_graph(sparse_depth: Tensor, K: Tensor, stride: int, k: int) -> PointGr
     """:func:`pooled_points` at ``stride`` and their k-NN graph (:func:`knn`)."""
     cells, batch, xyz = pooled_points(sparse_depth, K, stride)
     neighbours, valid = knn(xyz, batch, k)
-    return PointGraph(cells, xyz, neighbours, valid)
+    h, w = sparse_depth.shape[-2:]
+    return PointGraph(cells, xyz, neighbours, valid, (h // stride) * (w // stride))
+
+
+def batch_graphs(samples: list[list[PointGraph]]) -> list[PointGraph]:
+    """One graph per stride for a batch, from each sample's graphs (indices local to the sample): each
+    sample's cells offset by the maps before it, its neighbours by the points before it. The order is
+    the batch's, sample by sample, as :func:`point_graph`'s."""
+    out = []
+    for s in range(len(samples[0])):
+        graphs = [sample[s] for sample in samples]
+        cells_per = graphs[0].map_cells
+        firsts = [0]
+        for g in graphs[:-1]:
+            firsts.append(firsts[-1] + g.cells.shape[0])
+        out.append(PointGraph(
+            cells=torch.cat([g.cells + b * cells_per for b, g in enumerate(graphs)]),
+            xyz=torch.cat([g.xyz for g in graphs]),
+            neighbours=torch.cat([g.neighbours + first for g, first in zip(graphs, firsts, strict=True)]),
+            valid=torch.cat([g.valid for g in graphs]), map_cells=cells_per))
+    return out

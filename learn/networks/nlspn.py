@@ -23,8 +23,6 @@ from torch import Tensor, nn
 
 from learn.networks.base import (
     DepthNet,
-    check_image,
-    check_sparse,
     conv_bn_relu,
     disparity_head,
     normalise_image,
@@ -100,6 +98,10 @@ def head(out_channels: int) -> nn.Sequential:
 class NLSPN(DepthNet):
     """``forward(image (B, 3, H, W) in [0, 1], sparse_depth (B, 1, H, W) metres) -> [disp (B, 1, H, W)]``."""
 
+    name = "nlspn"
+    display_name = "NLSPN"
+    default_layers = 34
+
     def __init__(self, num_layers: int = 34, min_depth: float = 0.1, max_depth: float = 100.0,
                  iterations: int = ITERATIONS) -> None:
         super().__init__(min_depth, max_depth)
@@ -132,9 +134,7 @@ class NLSPN(DepthNet):
         offsets, logits = guidance[:, :2 * NEIGHBOURS], guidance[:, 2 * NEIGHBOURS:]
         return depth0, offsets, logits, torch.sigmoid(self.confidence_head(features))
 
-    def forward(self, image: Tensor, sparse_depth: Tensor | None = None) -> list[Tensor]:
-        check_image(image)
-        sparse_depth = check_sparse(image, sparse_depth, "NLSPN")
+    def disparities(self, image: Tensor, sparse_depth: Tensor | None, K: Tensor | None) -> list[Tensor]:
         depth0, offsets, logits, confidence = self.initial(image, sparse_depth)
         grid = sampling_grid(offsets.float())
         affinity = normalise_affinity(logits.float(), sample_neighbours(confidence.float(), grid)[:, 0],

@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from learn.networks.base import DepthNet, check_image, check_sparse
+from learn.networks.base import DepthNet
 
 # The output convolutions of the heads start at this fraction of their initial weights, and no bias: the
 # correction starts within ~2 % of the prior. Zeroed weights (an exact start) pass no gradient to the
@@ -44,6 +44,8 @@ class PriorCorrection(DepthNet):
 
     def __init__(self, inner: DepthNet, bound: float) -> None:
         super().__init__(inner.min_depth, inner.max_depth)
+        self.display_name = f"{inner.display_name} with a prior"
+        self.lidar_channels = 2
         if bound < 0:
             raise ValueError(f"prior_bound must be >= 0, got {bound}")
         self.inner = inner
@@ -59,12 +61,11 @@ class PriorCorrection(DepthNet):
     def disparity_heads(self) -> list[nn.Module]:
         return self.inner.disparity_heads()
 
-    def forward(self, image: Tensor, sparse_depth: Tensor | None = None) -> list[Tensor]:
+    def disparities(self, image: Tensor, sparse_depth: Tensor | None, K: Tensor | None) -> list[Tensor]:
         """image (B, 3, H, W) in [0, 1]; sparse_depth (B, 2, H, W) metres: the returns (0 = none) and
         the prior (dense; 0 where there is none, which is then the network's start depth)."""
-        check_image(image)
-        lidar = check_sparse(image, sparse_depth, type(self.inner).__name__ + " with a prior", 2)
-        disps = self.inner(image, lidar)
+        lidar = sparse_depth
+        disps = self.inner(image, lidar, K)
         if self.bound == 0:
             return disps
         prior = lidar[:, 1:].float()

@@ -10,20 +10,18 @@ from __future__ import annotations
 
 from torch import Tensor, nn
 
-from learn.networks.base import (
-    DepthNet,
-    check_image,
-    check_sparse,
-    disparity_head,
-    normalise_image,
-    sparse_to_inverse_depth,
-)
+from learn.networks.base import DepthNet, disparity_head, normalise_image, sparse_to_inverse_depth
 from learn.networks.depth_decoder import Conv3x3
 from learn.networks.fusion_backbone import FEATURE_CHANNELS, FusionBackbone
 
 
 class S2D(DepthNet):
     """``forward(image (B, 3, H, W) in [0, 1], sparse_depth (B, 1, H, W) metres) -> [disp (B, 1, H, W)]``."""
+
+    name = "s2d"
+    display_name = "S2D"
+    default_layers = 34
+    takes_prior = True
 
     def __init__(self, num_layers: int = 34, min_depth: float = 0.1, max_depth: float = 100.0,
                  lidar_channels: int = 1) -> None:
@@ -36,8 +34,6 @@ class S2D(DepthNet):
     def disparity_heads(self) -> list[nn.Module]:
         return [self.head]
 
-    def forward(self, image: Tensor, sparse_depth: Tensor | None = None) -> list[Tensor]:
-        check_image(image)
-        sparse_depth = check_sparse(image, sparse_depth, "S2D", self.lidar_channels)
+    def disparities(self, image: Tensor, sparse_depth: Tensor | None, K: Tensor | None) -> list[Tensor]:
         features = self.backbone(normalise_image(image), sparse_to_inverse_depth(sparse_depth))
         return [disparity_head(self.head, features)]

@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from learn.networks.base import DepthNet, check_image, check_sparse, normalise_image, sparse_to_inverse_depth
+from learn.networks.base import DepthNet, normalise_image, sparse_to_inverse_depth
 from learn.networks.depth_decoder import DepthDecoder
 from learn.networks.resnet import ResNetEncoder
 from learn.networks.sparse_conv import SparseEncoder
@@ -25,6 +25,10 @@ from learn.networks.sparse_conv import SparseEncoder
 class SAN(DepthNet):
     """``forward(image (B, 3, H, W) in [0, 1], sparse_depth (B, 1, H, W) metres or None)``
     -> [disp_0 .. disp_3] as Monodepth2."""
+
+    name = "san"
+    display_name = "SAN"
+    lidar_optional = True
 
     def __init__(self, num_layers: int = 18, min_depth: float = 0.1, max_depth: float = 100.0) -> None:
         super().__init__(min_depth, max_depth)
@@ -36,14 +40,9 @@ class SAN(DepthNet):
         self.decoder = DepthDecoder(self.encoder.num_ch_enc)
         self.start_at_the_middle_depth()
 
-    def disparity_heads(self) -> list[nn.Module]:
-        return list(self.decoder.dispconv)
-
-    def forward(self, image: Tensor, sparse_depth: Tensor | None = None) -> list[Tensor]:
-        check_image(image)
+    def disparities(self, image: Tensor, sparse_depth: Tensor | None, K: Tensor | None) -> list[Tensor]:
         features = self.encoder(normalise_image(image))
         if sparse_depth is not None:
-            check_sparse(image, sparse_depth, "SAN")
             mask = (sparse_depth > 0).to(image.dtype)
             sparse = self.sparse_encoder(sparse_to_inverse_depth(sparse_depth), mask)
             features = [f * w + s + b for f, w, s, b in

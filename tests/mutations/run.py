@@ -49,8 +49,8 @@ MUTATIONS = [
      "    img32 = np.ascontiguousarray(img, dtype=np.float64)\n",
      "    img32 = np.ascontiguousarray(img - K[:2, 2], dtype=np.float64)\n"),
     ("the service returning depth in centimetres", "api/service/routers/depth.py",
-     "    depth, model_s, waited_s = model.predict(rgb, lidar.sparse)\n",
-     "    depth, model_s, waited_s = model.predict(rgb, lidar.sparse)\n    depth = depth * 100\n"),
+     "    depth, model_s, waited_s = model.predict(rgb, lidar.sparse, lidar.K)\n",
+     "    depth, model_s, waited_s = model.predict(rgb, lidar.sparse, lidar.K)\n    depth = depth * 100\n"),
 ]
 
 

@@ -63,7 +63,7 @@ def _predict(state: ServiceState, image_bytes: bytes, geo: GeometryUploads, beam
         model_s, waited_s, info, max_depth = time.perf_counter() - t0, 0.0, {"name": CLASSICAL, **CLASSICAL_INFO}, None
     else:
         model = state.model   # a LiDAR model without LiDAR was refused before decoding (depth())
-        depth, model_s, waited_s = model.predict(rgb, lidar.sparse)
+        depth, model_s, waited_s = model.predict(rgb, lidar.sparse, lidar.K)
         info, max_depth = model.info, model.info.get("max_depth")
     if preview:
         return _Answer(render.preview_png(depth, max_depth), "image/png", model_s, waited_s)
@@ -102,6 +102,8 @@ async def depth(request: Request, state: State,
                                  "model=classical needs none")
     if not classical and state.model.needs_lidar and not geo.has_lidar:   # refused before any decoding
         raise HTTPException(422, "this model needs LiDAR: send scan with calib, or sparse_depth")
+    if not classical and state.model.needs_intrinsics and geo.calib is None and geo.intrinsics is None:
+        raise HTTPException(422, "this model back-projects its LiDAR: send calib, or fx, fy, cx and cy")
     image_bytes = await uploads.read_file(image, "image", uploads.IMAGE)
     answer = await state.compute(request, "sparse_depth" if classical else "depth", _predict, state, image_bytes, geo,
                                  beams_or_all(beams), format, preview, classical)
