@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -60,6 +61,9 @@ class DepthPredictor:
         self.spec = spec
         self.step = step
         self.source = source
+        # The seconds of the last predict's network forward alone (its inputs made, its output not yet
+        # resized), for the frame rates of lidartouch predict.
+        self.last_network_s = 0.0
         self._lock = threading.Lock()
         if isinstance(model, OnnxNetwork):
             if precision not in ("auto", "fp32") or compile:
@@ -190,11 +194,18 @@ class DepthPredictor:
                 K: np.ndarray | None = None) -> np.ndarray:
         """(H, W) float32 metres for an (H, W, 3) uint8 RGB image, its LiDAR and its camera's (3, 3)
         intrinsics (see :meth:`inputs`)."""
-        h0, w0 = image.shape[:2]
-        x, lidar, k = self.inputs(image, sparse, K)
+        return self.predict_inputs(self.inputs(image, sparse, K), image.shape[:2])
+
+    def predict_inputs(self, inputs: tuple[torch.Tensor | None, ...], size: tuple[int, int]) -> np.ndarray:
+        """(H, W) = ``size`` float32 metres from what :meth:`inputs` made of an image of that size (a
+        caller may make the inputs of the next frame in another thread meanwhile)."""
         with self._lock, torch.inference_mode():
+            t0 = time.perf_counter()
             with autocast(self.device, self.dtype):
-                disp = self.network(*(t.to(self.device) for t in (x, lidar, k) if t is not None))[0]
-            disp = F.interpolate(disp.float(), size=(h0, w0), mode="bilinear", align_corners=False)
+                disp = self.network(*(t.to(self.device) for t in inputs if t is not None))[0]
+            if self.device.type == "cuda":
+                torch.cuda.synchronize(self.device)
+            self.last_network_s = time.perf_counter() - t0
+            disp = F.interpolate(disp.float(), size=tuple(size), mode="bilinear", align_corners=False)
             depth = disp_to_depth(disp, self.spec.min_depth, self.spec.max_depth) * self.spec.depth_scale
         return depth[0, 0].float().cpu().numpy()

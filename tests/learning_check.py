@@ -84,7 +84,9 @@ def overfit_one_frame(arch: str, drive: Drive, pose_cache: Path, out: Path, seed
     from learn.trainer import Training, build_dataset, with_resolution
 
     cfg = with_resolution(load_config(config_path(arch), [
-        f"model.arch={arch}", "model.num_layers=18", f"optim.max_steps={steps}", f"optim.lr={LR}",
+        # The smallest ResNet body (ACMNet has none).
+        f"model.arch={arch}", f"model.num_layers={'null' if arch == 'acmnet' else 18}", f"optim.max_steps={steps}",
+        f"optim.lr={LR}",
         "data.batch_size=1", "data.flip_prob=0", "data.jitter=false", "data.cache_images=true",
         "run.precision=fp32", "run.channels_last=false", f"run.seed={seed}", "run.log_every=1",
         f"run.checkpoint_every={steps}",

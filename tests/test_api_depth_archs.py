@@ -40,7 +40,8 @@ def train_short(arch: str, drive, poses: Path, out: Path) -> Path:
 
     cfg = with_resolution(load_config(REPO / "configs" / f"lidartouch_{arch}.yaml",
                                       [f"optim.max_steps={STEPS}", f"optim.lr={LR}",
-                                       f"data.batch_size={BATCH}", "model.num_layers=18",
+                                       f"data.batch_size={BATCH}",
+                                       f"model.num_layers={'null' if arch == 'acmnet' else 18}",
                                        "run.checkpoint_every=1000", "run.precision=fp32",
                                        "run.channels_last=false", "data.cache_images=true"]), *SIZE)
     return Training.create(cfg, build_dataset(cfg, [drive], poses), out).run().last

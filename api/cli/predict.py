@@ -1,8 +1,10 @@
-"""``lidartouch predict``: the depth map of one image (and its scan) as a KITTI depth PNG."""
+"""``lidartouch predict``: depth maps as KITTI depth PNGs, of one image, or of every frame of a drive, a
+folder of images or a video in one process (:mod:`geoservice.frame_runner`)."""
 
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -10,48 +12,109 @@ import numpy as np
 from api.cli.common import CommandError, add_inference_options
 from geoservice.calibration import load_calibration
 from geoservice.depth_png import write_depth_png
+from geoservice.drive import open_drive
 from geoservice.fileio import read_image, write_png
+from geoservice.frame_runner import Inferred, run_frames
+from geoservice.frame_source import DriveFrames, Frame, FrameSource, ImageFolder, VideoFrames
 from geoservice.lidar import load_scan
 from geoservice.preview import depth_preview
 from geoservice.sparsify import scan_sparse_depth
+from geoservice.types import Calibration, SparseDepth
 from learn.inference import DepthPredictor
 
 
 def configure(p: argparse.ArgumentParser) -> None:
-    p.description = ("Depth of one image at its own size, written as a KITTI depth PNG (uint16, metres x 256). A "
-                     "LiDAR model (Monodepth2-L, S2D, NLSPN, ACMNet, SAN) also needs the frame's scan and "
-                     "calibration: --calib is a KITTI raw date folder, a calib_cam_to_cam.txt with "
-                     "calib_velo_to_cam.txt beside it, or an odometry "
-                     "calib.txt; the scan is reduced to the checkpoint's beams.")
+    p.description = ("Depth maps at the images' own size, written as KITTI depth PNGs (uint16, metres x 256): of "
+                     "one --image (OUT is the PNG), or of every frame of a --drive, an --images folder or a "
+                     "--video in one process (OUT is a folder: one <frame>.png each, written as it finishes, and "
+                     "predict.json with the frame rates; a progress bar on stderr, the frames/s at the end). A "
+                     "LiDAR model (Monodepth2-L, S2D, NLSPN, ACMNet, SAN) also needs each frame's scan and the "
+                     "calibration: a drive has both; otherwise --scan / --scans and --calib, which is a KITTI raw "
+                     "date folder, a calib_cam_to_cam.txt with calib_velo_to_cam.txt beside it, or an odometry "
+                     "calib.txt. Scans are reduced to the checkpoint's beams.")
     p.add_argument("--checkpoint", required=True,
                    help="a checkpoint (.pt) written by train, or a .onnx written by export (run by ONNX Runtime)")
-    p.add_argument("--image", required=True, help="PNG, JPEG, or .npy of (H, W, 3) uint8 RGB pixels")
-    p.add_argument("--scan", help="KITTI velodyne .bin of the same frame")
-    p.add_argument("--calib", help="calibration (see above); needed with --scan")
-    p.add_argument("--out", required=True, help="output depth PNG")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--image", help="one image: PNG, JPEG, or .npy of (H, W, 3) uint8 RGB pixels")
+    src.add_argument("--drive", help="a KITTI raw drive folder (..._sync) or an odometry sequence folder: its frames, "
+                                     "with their scans and calibration")
+    src.add_argument("--images", help="a folder of PNG / JPEG images, by name")
+    src.add_argument("--video", help="a video file (whatever OpenCV's FFmpeg decodes); frames named 000000, ...")
+    p.add_argument("--scan", help="with --image: the KITTI velodyne .bin of the same frame")
+    p.add_argument("--scans", help="with --images: a folder of .bin scans named as the images; with --video: the "
+                                   "i-th .bin by name for the i-th frame")
+    p.add_argument("--calib", help="calibration (see above); needed with --scan / --scans, and by ACMNet")
+    p.add_argument("--frames", help="with --drive: the frames to predict, FIRST:LAST (inclusive) or a comma list")
+    p.add_argument("--skip-existing", action="store_true",
+                   help="leave frames whose PNG is already in OUT (go on with a run that was stopped)")
+    p.add_argument("--out", required=True, help="output depth PNG (--image) or folder")
     p.add_argument("--preview", action="store_true",
-                   help="also write OUT with .preview.png: the image, the LiDAR input and the depth stacked")
+                   help="also write a .preview.png beside each PNG: the image, the LiDAR input and the depth stacked")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_inference_options(p)
     p.set_defaults(func=run)
 
 
+def parse_frames(text: str | None) -> list[int] | None:
+    if text is None:
+        return None
+    try:
+        if ":" in text:
+            first, last = (int(v) for v in text.split(":"))
+            return list(range(first, last + 1))
+        return [int(v) for v in text.split(",")]
+    except ValueError:
+        raise CommandError(f"--frames {text!r}: give FIRST:LAST or a comma list of frame numbers") from None
+
+
+def _calibration(args: argparse.Namespace) -> Calibration | None:
+    return None if not args.calib else load_calibration(args.calib)
+
+
+def source_of(args: argparse.Namespace) -> FrameSource:
+    """The frames that ``--drive``, ``--images`` or ``--video`` name."""
+    if args.scan or (args.frames and not args.drive) or (args.scans and args.drive):
+        raise CommandError("--scan goes with --image, --frames with --drive, --scans with --images or --video")
+    if args.drive:
+        if args.calib:
+            raise CommandError("a drive has its own calibration: leave out --calib")
+        return DriveFrames(open_drive(args.drive), parse_frames(args.frames))
+    if args.scans and not args.calib:
+        raise CommandError("--scans needs --calib")
+    if args.images:
+        return ImageFolder(args.images, args.scans, _calibration(args))
+    return VideoFrames(args.video, args.scans, _calibration(args))
+
+
+def frame_lidar(predictor: DepthPredictor, image: np.ndarray, scan_path: str | Path | None,
+                calib: Calibration | None) -> tuple[SparseDepth | None, np.ndarray | None]:
+    """The sparse depth of a frame (None without a scan) and the K to give the predictor (None without a
+    calibration); CommandError for what the checkpoint needs and does not have."""
+    h, w = image.shape[:2]
+    if calib is not None and calib.image_size is not None and tuple(calib.image_size) != (w, h):
+        raise CommandError(f"the image is {w}x{h} but the calibration is for {calib.image_size[0]}x"
+                           f"{calib.image_size[1]}")
+    if scan_path is None:
+        if predictor.needs_lidar:
+            raise CommandError(f"this {predictor.spec.arch} checkpoint needs the LiDAR: give the frames' scans and "
+                               "the calibration")
+        return None, None if calib is None else calib.K
+    if calib is None:
+        raise CommandError("a scan needs the calibration: give --calib")
+    return scan_sparse_depth(load_scan(scan_path), calib, (w, h), predictor.spec.beams)[0], calib.K
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.image is None:
+        return run_many(args)
+    if args.scans or args.frames or args.skip_existing:
+        raise CommandError("--scans, --frames and --skip-existing go with --drive, --images or --video")
     predictor = DepthPredictor.load(args.checkpoint, args.device, args.precision, args.compile)
     image = read_image(args.image)
     h, w = image.shape[:2]
-    sparse = K = None
-    if args.scan:
-        if not args.calib:
-            raise CommandError("--scan needs --calib")
-        calib = load_calibration(args.calib)
-        if calib.image_size is not None and tuple(calib.image_size) != (w, h):
-            raise CommandError(f"the image is {w}x{h} but the calibration is for {calib.image_size[0]}x"
-                               f"{calib.image_size[1]}")
-        scan = load_scan(args.scan)
-        sparse = scan_sparse_depth(scan, calib, (w, h), predictor.spec.beams)[0]
-        K = calib.K
-    elif predictor.needs_lidar:
-        raise CommandError(f"this {predictor.spec.arch} checkpoint needs the LiDAR: give --scan and --calib")
+    if args.scan and not args.calib:
+        raise CommandError("--scan needs --calib")
+    sparse, K = frame_lidar(predictor, image, args.scan, _calibration(args))
     try:
         depth = predictor.predict(image, sparse, K)
     except ValueError as exc:
@@ -65,4 +128,33 @@ def run(args: argparse.Namespace) -> int:
         write_png(preview, depth_preview(image, depth, lidar, predictor.spec.max_depth))
         msg += f"; preview {preview}"
     print(msg)
+    return 0
+
+
+def run_many(args: argparse.Namespace) -> int:
+    source = source_of(args)
+    predictor = DepthPredictor.load(args.checkpoint, args.device, args.precision, args.compile)
+    if predictor.needs_lidar and not source.has_scans:
+        raise CommandError(f"this {predictor.spec.arch} checkpoint needs the LiDAR: give --scans (and --calib), "
+                           "or a --drive with its velodyne_points")
+    print(f"{len(source)} frames; {predictor.spec.arch} on {predictor.backend} {predictor.precision}", file=sys.stderr)
+    predictor.warm_up()
+
+    def prepare(frame: Frame) -> tuple[tuple, tuple[int, int], np.ndarray | None]:
+        # In the loader thread: the scan projected, the network's inputs made (resize, prior).
+        sparse, K = frame_lidar(predictor, frame.image, frame.scan if predictor.needs_lidar else None,
+                                source.calibration)
+        try:
+            inputs = predictor.inputs(frame.image, sparse, K)
+        except ValueError as exc:
+            raise CommandError(str(exc)) from None
+        return inputs, frame.image.shape[:2], None if sparse is None else sparse.depth
+
+    def infer(prepared: tuple[tuple, tuple[int, int], np.ndarray | None]) -> Inferred:
+        inputs, size, lidar = prepared
+        return Inferred(predictor.predict_inputs(inputs, size), predictor.last_network_s, lidar)
+
+    summary = run_frames(source, prepare, infer, args.out, predictor.spec.max_depth if args.preview else None,
+                         args.skip_existing, progress=not args.quiet, info={"model": predictor.info})
+    print(f"{args.out}: {summary.line()}")
     return 0

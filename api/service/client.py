@@ -10,13 +10,36 @@ from __future__ import annotations
 import io
 import random
 import time
+from pathlib import Path
 from typing import Any
 
 import httpx
 import numpy as np
 
 from api.service.admission import TIMEOUT_HEADER
+from geoservice.calibration import ODOMETRY_CALIB, RAW_CAM_TO_CAM, RAW_VELO_TO_CAM
+from geoservice.drive import Drive
+from geoservice.frame_runner import Inferred, RunSummary, run_frames
+from geoservice.frame_source import DriveFrames, Frame, FrameSource
 from learn.retry import RetryPolicy, gave_up
+
+Upload = tuple[str, bytes, str]  # (file name, content, media type), as httpx takes a file field
+
+
+def calibration_uploads(drive: Drive) -> dict[str, Upload]:
+    """A drive's calibration as file fields: ``calib`` + ``calib_velo`` (the KITTI raw pair of the date
+    folder) or ``calib`` alone (an odometry ``calib.txt``)."""
+    if drive.layout == "raw":
+        return {field: (name, (drive.path.parent / name).read_bytes(), "text/plain")
+                for field, name in (("calib", RAW_CAM_TO_CAM), ("calib_velo", RAW_VELO_TO_CAM))}
+    return {"calib": (ODOMETRY_CALIB, (drive.path / ODOMETRY_CALIB).read_bytes(), "text/plain")}
+
+
+def npy_upload(name: str, image: np.ndarray) -> Upload:
+    """(H, W, 3) uint8 RGB pixels as an ``image`` field the service takes without decoding."""
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(image), allow_pickle=False)
+    return (f"{name}.npy", buf.getvalue(), "application/octet-stream")
 
 
 class ServiceBusy(RuntimeError):
@@ -65,6 +88,29 @@ class ServiceClient:
         r = self.request("POST", "/v1/depth", files=files, params={**params, "format": "npy"})
         r.raise_for_status()
         return np.load(io.BytesIO(r.content), allow_pickle=False)
+
+    def depth_frames(self, source: FrameSource, out_dir: str | Path, calibration: dict[str, Upload] | None = None,
+                     beams: int = 4, skip_existing: bool = False, progress: bool = True) -> RunSummary:
+        """The depth of every frame of ``source`` (:mod:`geoservice.frame_source`: a drive, a folder of
+        images, a video) from the service, written to ``out_dir`` as ``lidartouch predict`` writes them
+        (:func:`geoservice.frame_runner.run_frames`: one request at a time, the next frame read
+        meanwhile, a progress bar, the frames/s). ``calibration``: the calib file fields sent with each
+        scan (a drive's own by default); ``beams``: the LiDAR beams the server keeps."""
+        if calibration is None and isinstance(source, DriveFrames):
+            calibration = calibration_uploads(source.drive)
+
+        def prepare(frame: Frame) -> dict[str, Upload]:
+            files = {"image": npy_upload(frame.name, frame.image)}
+            if frame.scan is not None and calibration is not None:
+                files["scan"] = (frame.scan.name, frame.scan.read_bytes(), "application/octet-stream")
+                files.update(calibration)
+            return files
+
+        def infer(files: dict[str, Upload]) -> Inferred:
+            return Inferred(self.depth(files, beams=beams))
+
+        return run_frames(source, prepare, infer, out_dir, skip_existing=skip_existing, progress=progress,
+                          info={"service": str(self.http.base_url)})
 
 
 def _detail(r: httpx.Response) -> str:

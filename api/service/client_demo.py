@@ -12,11 +12,9 @@ from collections.abc import Iterator
 import uvicorn
 
 from api.service.app import create_app
+from api.service.client import Upload, calibration_uploads
 from api.service.settings import Settings
-from geoservice.calibration import ODOMETRY_CALIB, RAW_CAM_TO_CAM, RAW_VELO_TO_CAM
 from geoservice.drive import Drive
-
-Upload = tuple[str, bytes, str]  # (file name, content, media type), as httpx takes a file field
 
 
 def image_upload(drive: Drive, frame: int) -> Upload:
@@ -25,15 +23,9 @@ def image_upload(drive: Drive, frame: int) -> Upload:
 
 
 def lidar_uploads(drive: Drive, frame: int) -> dict[str, Upload]:
-    """The ``scan`` of ``frame`` with the drive's calibration: ``calib`` + ``calib_velo`` (the KITTI raw
-    pair of the date folder) or ``calib`` alone (an odometry ``calib.txt``)."""
-    fields = {"scan": (f"{frame:010d}.bin", drive.scan_path(frame).read_bytes(), "application/octet-stream")}
-    if drive.layout == "raw":
-        for field, name in (("calib", RAW_CAM_TO_CAM), ("calib_velo", RAW_VELO_TO_CAM)):
-            fields[field] = (name, (drive.path.parent / name).read_bytes(), "text/plain")
-    else:
-        fields["calib"] = (ODOMETRY_CALIB, (drive.path / ODOMETRY_CALIB).read_bytes(), "text/plain")
-    return fields
+    """The ``scan`` of ``frame`` with the drive's calibration (:func:`calibration_uploads`)."""
+    return {"scan": (f"{frame:010d}.bin", drive.scan_path(frame).read_bytes(), "application/octet-stream"),
+            **calibration_uploads(drive)}
 
 
 class BackgroundServer:

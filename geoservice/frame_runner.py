@@ -1,0 +1,122 @@
+"""Depth of every frame of a :class:`~geoservice.frame_source.FrameSource` in one process, written as
+each finishes.
+
+Three stages overlap: a loader thread decodes the next frame and prepares its inputs (``prepare``:
+the image, its scan projected into it) while the caller's thread computes the depth of this one
+(``infer``: a network, or a request to a service), and a writer thread encodes and writes the one
+before (KITTI depth PNG, and a preview if asked). A frame's PNG is written atomically, so a killed run
+leaves whole files only, and ``skip_existing`` goes on from where it stopped. A bad frame (a corrupt
+image, a truncated scan) stops the run with its error after the frames before it are written.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from geoservice.depth_png import write_depth_png
+from geoservice.fileio import atomic_write_bytes, write_png
+from geoservice.frame_source import Frame, FrameSource
+from geoservice.preview import depth_preview
+
+# Frames decoded ahead of the one being computed: enough to hide a slow decode, little memory.
+PREFETCH = 2
+SUMMARY_FILE = "predict.json"
+
+
+@dataclass(frozen=True)
+class Inferred:
+    """What ``infer`` gives for a frame: (H, W) float32 metres; the seconds of the network alone (None
+    where it is not known, e.g. behind a service); the LiDAR input as an (H, W) map for the preview."""
+
+    depth: np.ndarray
+    network_s: float | None = None
+    lidar: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """frames: written this run; skipped: already there (``skip_existing``); seconds: the whole run, from
+    the first decode to the last file written; network_s: the network alone, summed (None if unknown)."""
+
+    frames: int
+    skipped: int
+    seconds: float
+    network_s: float | None
+
+    @property
+    def frames_per_s(self) -> float:
+        return self.frames / self.seconds if self.seconds > 0 else 0.0
+
+    @property
+    def network_frames_per_s(self) -> float | None:
+        return None if not self.network_s else self.frames / self.network_s
+
+    def line(self) -> str:
+        text = f"{self.frames} frames in {self.seconds:.1f} s: {self.frames_per_s:.2f} frames/s"
+        if self.network_frames_per_s is not None:
+            text += (f" (the network alone: {self.network_frames_per_s:.2f} frames/s; the whole run "
+                     f"{self.frames_per_s / self.network_frames_per_s:.2f}x of it)")
+        if self.skipped:
+            text += f"; {self.skipped} already written, skipped"
+        return text
+
+
+def _write(out: Path, frame: Frame, result: Inferred, preview_max_depth: float | None) -> None:
+    write_depth_png(out / f"{frame.name}.png", result.depth)
+    if preview_max_depth is not None:
+        write_png(out / f"{frame.name}.preview.png",
+                  depth_preview(frame.image, result.depth, result.lidar, preview_max_depth))
+
+
+def run_frames(source: FrameSource, prepare: Callable[[Frame], Any], infer: Callable[[Any], Inferred],
+               out_dir: str | Path, preview_max_depth: float | None = None, skip_existing: bool = False,
+               progress: bool = True, info: dict | None = None) -> RunSummary:
+    """Depth of every frame of ``source`` into ``out_dir``/<name>.png (and <name>.preview.png with a
+    ``preview_max_depth``, metres); ``OUT/predict.json`` gets the summary and ``info`` at the end."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    todo = [not (skip_existing and (out / f"{n}.png").is_file()) for n in source.names]
+    frames = iter(source)
+    t0 = time.perf_counter()
+    network: list[float | None] = []
+
+    def next_inputs() -> tuple[Frame, Any] | None:
+        for frame, wanted in zip(frames, todo, strict=False):
+            if wanted:
+                return frame, prepare(frame)
+        return None
+
+    with ThreadPoolExecutor(1, "frame-loader") as loader, ThreadPoolExecutor(1, "frame-writer") as writer, \
+            tqdm(total=sum(todo), unit="frame", disable=not progress, desc=f"depth -> {out}") as bar:
+        ahead: deque[Future] = deque(loader.submit(next_inputs) for _ in range(PREFETCH))
+        written: deque[Future] = deque()
+        while True:
+            item = ahead.popleft().result()
+            if item is None:
+                break
+            ahead.append(loader.submit(next_inputs))
+            frame, inputs = item
+            result = infer(inputs)
+            network.append(result.network_s)
+            written.append(writer.submit(_write, out, frame, result, preview_max_depth))
+            while written and (written[0].done() or len(written) > PREFETCH):
+                written.popleft().result()
+            bar.update(1)
+        for w in written:
+            w.result()
+    known = None if None in network else float(sum(network))
+    summary = RunSummary(len(network), len(todo) - sum(todo), time.perf_counter() - t0, known)
+    record = {**asdict(summary), "frames_per_s": summary.frames_per_s,
+              "network_frames_per_s": summary.network_frames_per_s, **(info or {})}
+    atomic_write_bytes(out / SUMMARY_FILE, json.dumps(record, indent=2, default=str).encode())
+    return summary
