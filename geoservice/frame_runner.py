@@ -11,7 +11,6 @@ image, a truncated scan) stops the run with its error after the frames before it
 
 from __future__ import annotations
 
-import json
 import time
 from collections import deque
 from collections.abc import Callable
@@ -23,6 +22,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from geoservice import jsonio
 from geoservice.depth_png import write_depth_png
 from geoservice.fileio import atomic_write_bytes, write_png
 from geoservice.frame_source import Frame, FrameSource
@@ -118,5 +118,5 @@ def run_frames(source: FrameSource, prepare: Callable[[Frame], Any], infer: Call
     summary = RunSummary(len(network), len(todo) - sum(todo), time.perf_counter() - t0, known)
     record = {**asdict(summary), "frames_per_s": summary.frames_per_s,
               "network_frames_per_s": summary.network_frames_per_s, **(info or {})}
-    atomic_write_bytes(out / SUMMARY_FILE, json.dumps(record, indent=2, default=str).encode())
+    atomic_write_bytes(out / SUMMARY_FILE, jsonio.dumps(record, indent=2).encode())
     return summary

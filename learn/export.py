@@ -119,7 +119,7 @@ def export_onnx(ckpt: Checkpoint, out: str | Path, opset: int = OPSET, tolerance
             warnings.simplefilter("ignore", FutureWarning)   # deprecations inside the exporter, not ours
             warnings.filterwarnings("ignore", message="# The axis name")
             program = torch.onnx.export(model, args, dynamo=True, opset_version=opset, input_names=names,
-                                        output_names=[OUTPUT], dynamic_shapes={n: {0: batch} for n in names},
+                                        output_names=[OUTPUT], dynamic_shapes=tuple({0: batch} for _ in names),
                                         verbose=False, report=False)
     finally:
         onnx_log.setLevel(level)

@@ -90,7 +90,9 @@ class DepthPredictor:
 
     @property
     def precision(self) -> str:
-        """What the network computes in: "fp32", "bfloat16" or "float16"."""
+        """What the network computes in: "fp32", "bfloat16", "float16", or "int8" (a quantised ONNX file)."""
+        if isinstance(self.model, OnnxNetwork):
+            return self.model.precision
         return precision_name(self.dtype)
 
     @classmethod

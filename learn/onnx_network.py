@@ -25,6 +25,8 @@ FORMAT = "lidartouch-onnx/1"
 FORMAT_KEY = "lidartouch.format"
 SPEC_KEY = "lidartouch.spec"
 STEP_KEY = "lidartouch.step"
+# An int8 file's calibration summary (learn.quantize), JSON.
+QUANTIZATION_KEY = "lidartouch.quantization"
 IMAGE_INPUT = "image"
 SPARSE_INPUT = "sparse_depth"
 INTRINSICS_INPUT = "intrinsics"
@@ -61,10 +63,12 @@ class OnnxNetwork:
     """``network(image, sparse_depth) -> [disparity]`` on CPU tensors, as a PyTorch depth network is
     called for inference (:mod:`learn.networks.base`), computed by an ONNX Runtime session."""
 
-    def __init__(self, session, spec: ModelSpec, step: int, path: Path) -> None:
+    def __init__(self, session, spec: ModelSpec, step: int, path: Path, quantization: dict | None = None) -> None:
         self.session = session
         self.spec = spec
         self.step = step
+        # The calibration summary of an int8 file (learn.quantize.QuantizationReport), None for fp32.
+        self.quantization = quantization
         self.inputs = [i.name for i in session.get_inputs()]
         expected = input_names(spec)
         if self.inputs != expected:
@@ -95,9 +99,15 @@ class OnnxNetwork:
         try:
             spec = ModelSpec.from_dict(json.loads(meta[SPEC_KEY]))
             step = int(meta.get(STEP_KEY, 0))
+            quantization = json.loads(meta[QUANTIZATION_KEY]) if QUANTIZATION_KEY in meta else None
         except (KeyError, TypeError, ValueError) as exc:
             raise DataError(path, f"damaged {SPEC_KEY} metadata ({exc.__class__.__name__})") from None
-        return cls(session, spec, step, path)
+        return cls(session, spec, step, path, quantization)
+
+    @property
+    def precision(self) -> str:
+        """"int8" for a file quantised by learn.quantize, else "fp32"."""
+        return "fp32" if self.quantization is None else "int8"
 
     def __call__(self, image: Tensor, sparse_depth: Tensor | None = None, K: Tensor | None = None) -> list[Tensor]:
         given = {IMAGE_INPUT: image, SPARSE_INPUT: sparse_depth, INTRINSICS_INPUT: K}

@@ -98,7 +98,7 @@ def overfit_one_frame(arch: str, drive: Drive, pose_cache: Path, out: Path, seed
         result = Training.create(cfg, build_dataset(cfg, [drive], pose_cache, samples=[(0, FRAME)]), out).run()
         seconds = time.perf_counter() - t0
         lidar = frame_sparse_depth(drive, FRAME, SparsifyParams(beams=4))[0]
-        depth = DepthPredictor.load(result.last, "cpu", "fp32").predict(drive.image(FRAME), lidar)
+        depth = DepthPredictor.load(result.last, "cpu", "fp32").predict(drive.image(FRAME), lidar, drive.calibration.K)
     finally:
         torch.set_num_threads(threads)
     scan, _ = ground_truth_depth(drive, FRAME, "velodyne")

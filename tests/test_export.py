@@ -23,7 +23,7 @@ from geoservice.sparsify import SparsifyParams, frame_sparse_depth
 from learn.checkpoint import ModelSpec, load_checkpoint, save_checkpoint
 from learn.inference import DepthPredictor
 from learn.networks.depth_net import ARCHS
-from learn.onnx_network import SPEC_KEY
+from learn.onnx_network import QUANTIZATION_KEY, SPEC_KEY
 
 # The depth of an export against its checkpoint's, relative (the goal of the export).
 TOLERANCE = 1e-3
@@ -35,7 +35,8 @@ def relative(got: np.ndarray, want: np.ndarray) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def frame10(real_drive):
-    return real_drive.image(10), frame_sparse_depth(real_drive, 10, SparsifyParams(beams=4))[0]
+    return (real_drive.image(10), frame_sparse_depth(real_drive, 10, SparsifyParams(beams=4))[0],
+            real_drive.calibration.K)
 
 
 @pytest.mark.parametrize("arch", ARCHS)
@@ -49,15 +50,17 @@ def test_every_network_exports_a_checked_file_that_predicts_the_checkpoints_dept
     meta = {p.key: p.value for p in model.metadata_props}
     assert ModelSpec.from_dict(json.loads(meta[SPEC_KEY])) == ckpt.spec
     inputs = {i.name: i.type.tensor_type.shape.dim for i in model.graph.input}
-    assert list(inputs) == (["image", "sparse_depth"] if ckpt.spec.needs_lidar else ["image"])
-    for dims in inputs.values():  # any batch, the training size
-        assert dims[0].dim_param and [d.dim_value for d in dims[2:]] == [64, 192]
+    expected = ["image", "sparse_depth", "intrinsics"] if arch == "acmnet" else ["image", "sparse_depth"]
+    assert list(inputs) == (expected if ckpt.spec.needs_lidar else ["image"])
+    for name, dims in inputs.items():  # any batch, the training size (K: 3 x 3)
+        assert dims[0].dim_param and [d.dim_value for d in dims[1 + (name != "intrinsics"):]] == (
+            [3, 3] if name == "intrinsics" else [64, 192])
 
-    image, sparse = frame10
-    want = DepthPredictor.from_checkpoint(ckpt, precision="fp32").predict(image, sparse)
+    image, sparse, K = frame10
+    want = DepthPredictor.from_checkpoint(ckpt, precision="fp32").predict(image, sparse, K)
     onnx_predictor = DepthPredictor.load(export.path)
     assert onnx_predictor.backend == "onnxruntime" and onnx_predictor.info["arch"] == arch
-    got = onnx_predictor.predict(image, sparse)
+    got = onnx_predictor.predict(image, sparse, K)
     assert got.shape == (375, 1242)
     rel = relative(got, want)
     assert np.percentile(rel, 99) <= TOLERANCE
@@ -155,3 +158,35 @@ def test_export_refuses_an_output_that_is_not_onnx(checkpoint_and_export, tmp_pa
     broken.write_bytes(broken.read_bytes()[:1000])
     assert main(["export", "--checkpoint", str(broken), "--out", str(tmp_path / "x.onnx")]) == 2
     assert not (tmp_path / "x.onnx").exists()
+
+
+def test_int8_export_is_calibrated_on_real_frames_and_runs_like_any_onnx(checkpoint_and_export, real_drive,
+                                                                         real_drive_path, tmp_path, capsys) -> None:
+    checkpoint, fp32_file = checkpoint_and_export
+    out = tmp_path / "int8.onnx"
+    base = ["export", "--checkpoint", str(checkpoint), "--out", str(out)]
+    assert main([*base, "--int8"]) == 2
+    assert "--int8 and --calibration-drive go together" in capsys.readouterr().err
+    assert main([*base, "--int8", "--calibration-drive", str(real_drive_path), "--frames", "4"]) == 0
+    printed = capsys.readouterr().out
+    model = onnx.load(str(out))
+    meta = {p.key: p.value for p in model.metadata_props}
+    summary = json.loads(meta[QUANTIZATION_KEY])
+    assert ModelSpec.from_dict(json.loads(meta[SPEC_KEY])) == load_checkpoint(checkpoint).spec
+    assert summary["drive"] == real_drive.name and len(summary["frames"]) == len(summary["compared"]) == 4
+    assert not set(summary["frames"]) & set(summary["compared"])       # compared on frames it was not calibrated on
+    ops = {n.op_type for n in model.graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear"} <= ops
+    names = {n.name for n in model.graph.node}
+    # Kept in fp32: the first layer of the image and of the LiDAR branch, and the disparity head.
+    assert len(summary["fp32_nodes"]) == 3 and set(summary["fp32_nodes"]) <= names
+    assert ", ".join(summary["fp32_nodes"]) in printed and f"{100 * summary['depth_rel_p99']:.2f} % at p99" in printed
+    assert out.stat().st_size < 0.5 * fp32_file.stat().st_size
+    assert 0 < summary["depth_rel_median"] < summary["depth_rel_p99"] < 0.05
+    int8 = DepthPredictor.load(out)
+    assert int8.precision == "int8" and int8.info["precision"] == "int8"
+    f = summary["compared"][0]
+    sparse = frame_sparse_depth(real_drive, f, SparsifyParams(beams=4))[0]
+    want = DepthPredictor.load(fp32_file).predict(real_drive.image(f), sparse)
+    rel = np.abs(int8.predict(real_drive.image(f), sparse) - want) / want
+    assert 0 < np.median(rel) < 0.05

@@ -280,10 +280,17 @@ def test_inference_feeds_the_network_what_training_fed_it(drive):
     predictor = DepthPredictor.from_checkpoint(Checkpoint(spec, {}, spec.build().state_dict()))
     sample = DepthDataset([drive], DatasetConfig(height=64, width=192), train=False)[0]
     sd, _ = frame_sparse_depth(drive, int(sample.frame), SparsifyParams(beams=4))
-    image, lidar = predictor.inputs(drive.image(int(sample.frame)), sd)
-    assert torch.equal(image[0], sample.image)
+    image, lidar, no_K = predictor.inputs(drive.image(int(sample.frame)), sd)
+    assert torch.equal(image[0], sample.image) and no_K is None
     assert torch.equal(lidar[0], sample.sparse_depth) and (lidar > 0).sum() > 100
-    _, from_map = predictor.inputs(drive.image(int(sample.frame)), sd.depth)
+    # A network that back-projects its LiDAR gets the sample's K at the network's size.
+    acm = ModelSpec(arch="acmnet", num_layers=None, min_depth=0.1, max_depth=100.0, height=64, width=192, beams=4)
+    acm_predictor = DepthPredictor.from_checkpoint(Checkpoint(acm, {}, acm.build().state_dict()))
+    K = acm_predictor.inputs(drive.image(int(sample.frame)), sd, drive.calibration.K)[2]
+    torch.testing.assert_close(K[0], sample.K)
+    with pytest.raises(ValueError, match="intrinsics"):
+        acm_predictor.inputs(drive.image(int(sample.frame)), sd)
+    _, from_map, _ = predictor.inputs(drive.image(int(sample.frame)), sd.depth)
     assert not torch.equal(from_map[0], sample.sparse_depth)
     assert predictor.predict(drive.image(int(sample.frame)), sd).shape == (96, 320)
 

@@ -50,8 +50,9 @@ def test_every_shipped_config_builds_its_network_and_objective(path: Path) -> No
     sparse[..., 40::8, ::3] = 20.0
     if spec.needs_prior:
         sparse = torch.cat([sparse, torch.full_like(sparse, 20.0)], dim=1)
+    K = torch.tensor([[[37.0, 0.0, 32.0], [0.0, 123.0, 32.0], [0.0, 0.0, 1.0]]])
     with torch.no_grad():
-        disps = net(image, sparse if spec.needs_lidar else None)
+        disps = net(image, sparse if spec.needs_lidar else None, K)
     assert disps[0].shape == (1, 1, 64, 64) and all(((d > 0) & (d < 1)).all() for d in disps)
     # The loss terms the config names (paper, Table 5): its data term, smoothness when weighted.
     objective = Objective(cfg.loss)

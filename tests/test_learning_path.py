@@ -58,7 +58,8 @@ def test_a_checkpoint_gives_one_depth_through_predict_the_service_and_onnx(arch:
 
     checkpoint = trained(arch).checkpoint
     lidar = frame_sparse_depth(real_drive, FRAME, SparsifyParams(beams=4))[0]
-    want = DepthPredictor.load(checkpoint, "cpu", "fp32").predict(real_drive.image(FRAME), lidar)
+    K = real_drive.calibration.K
+    want = DepthPredictor.load(checkpoint, "cpu", "fp32").predict(real_drive.image(FRAME), lidar, K)
     assert want.shape == (375, 1242) and want.max() < 256
 
     png = tmp_path / "depth.png"
@@ -86,5 +87,5 @@ def test_a_checkpoint_gives_one_depth_through_predict_the_service_and_onnx(arch:
     else:
         assert without.status_code == 200
 
-    by_onnx = DepthPredictor.load(exported(arch).path).predict(real_drive.image(FRAME), lidar)
+    by_onnx = DepthPredictor.load(exported(arch).path).predict(real_drive.image(FRAME), lidar, K)
     assert np.percentile(np.abs(by_onnx - want) / want, 99) <= ONNX_TOLERANCE

@@ -4,13 +4,18 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 from api.cli.common import CommandError
+from geoservice.drive import open_drive
 from learn.checkpoint import load_checkpoint
 from learn.export import OPSET, TOLERANCE, export_onnx
+from learn.inference import DepthPredictor
 from learn.networks.depth_net import DISPLAY_NAMES
 from learn.onnx_network import input_names
+from learn.quantize import DEFAULT_FRAMES, check_calibration_drive, quantize_int8
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -25,23 +30,46 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", required=True, help="a lidartouch checkpoint (.pt)")
     p.add_argument("--out", required=True, help="the ONNX file to write (.onnx)")
     p.add_argument("--opset", type=int, default=OPSET, help=f"ONNX opset (default {OPSET})")
+    p.add_argument("--int8", action="store_true",
+                   help="write the network statically quantised to int8 (ONNX Runtime's quantiser: int8 weights per "
+                        "channel, uint8 activations; the disparity heads and the first layer of each input kept in "
+                        "fp32), calibrated on real frames of --calibration-drive and compared with fp32 on others "
+                        "(the summary is in the file's metadata)")
+    p.add_argument("--calibration-drive", help="with --int8: a KITTI drive (raw or odometry folder) to calibrate on")
+    p.add_argument("--frames", type=int, default=DEFAULT_FRAMES,
+                   help=f"with --int8: calibration frames, spread over the drive (default {DEFAULT_FRAMES})")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     if not str(args.out).lower().endswith(".onnx"):
         raise CommandError("--out must end in .onnx (predict, evaluate and serve tell the formats apart by it)")
+    if args.int8 != bool(args.calibration_drive):
+        raise CommandError("--int8 and --calibration-drive go together (int8 is calibrated on real frames)")
     ckpt = load_checkpoint(args.checkpoint)
     spec = ckpt.spec
+    drive = None
+    if args.int8:
+        drive = open_drive(args.calibration_drive)
+        check_calibration_drive(drive, spec)
     print(f"exporting {DISPLAY_NAMES[spec.arch]} {spec.height}x{spec.width} ...", file=sys.stderr, flush=True)
     t0 = time.perf_counter()
-    try:
-        report = export_onnx(ckpt, args.out, args.opset)
-    except ValueError as exc:
-        raise CommandError(str(exc)) from None
+    with tempfile.TemporaryDirectory() as tmp:
+        fp32_path = Path(tmp) / "fp32.onnx" if args.int8 else Path(args.out)
+        try:
+            report = export_onnx(ckpt, fp32_path, args.opset)
+        except ValueError as exc:
+            raise CommandError(str(exc)) from None
+        if drive is not None:
+            print(f"calibrating int8 on {args.frames} frames of {drive.name} ...", file=sys.stderr, flush=True)
+            q = quantize_int8(fp32_path, args.out, DepthPredictor.load(fp32_path), drive, args.frames)
     inputs = ", ".join(input_names(spec))
     print(f"{report.path}: {DISPLAY_NAMES[spec.arch]} at {spec.height}x{spec.width} ({inputs} -> disparity), step "
           f"{report.step}, opset {report.opset}, {report.size_bytes / 1e6:.1f} MB; onnx.checker passed; ONNX Runtime's "
           f"depth against the checkpoint's: {report.depth_rel_p99:.1e} relative at p99, {report.depth_rel_max:.1e} "
           f"at most; {time.perf_counter() - t0:.0f} s")
+    if drive is not None:
+        print(f"{args.out}: int8, {q.size_bytes / 1e6:.1f} MB, calibrated on {len(q.frames)} frames of {q.drive}; "
+              f"kept in fp32: {', '.join(q.fp32_nodes) or 'nothing'}; depth against fp32 on {len(q.compared)} other "
+              f"frames: {100 * q.depth_rel_median:.2f} % median, {100 * q.depth_rel_p99:.2f} % at p99")
     return 0

@@ -69,8 +69,8 @@ class PointGraph:
     valid: Tensor
     map_cells: int
 
-    def to(self, device: torch.device | str) -> PointGraph:
-        return PointGraph(*(t.to(device, non_blocking=True) for t in (self.cells, self.xyz, self.neighbours,
+    def to(self, device: torch.device | str, non_blocking: bool = False) -> PointGraph:
+        return PointGraph(*(t.to(device, non_blocking=non_blocking) for t in (self.cells, self.xyz, self.neighbours,
                                                                       self.valid)), self.map_cells)
 
     @property

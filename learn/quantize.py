@@ -1,0 +1,162 @@
+"""Static int8 quantisation of an exported network, calibrated on real frames of a drive.
+
+ONNX Runtime's static quantiser (QDQ, int8 weights per output channel, uint8 activations) reads the
+activation ranges of the fp32 network on ``frames`` frames spread over a calibration drive, made
+into the network's inputs exactly as predict makes them (:meth:`learn.inference.DepthPredictor.inputs`:
+resize, sparse depth, prior, K). Kept in fp32, always: the convolutions that feed a disparity head's
+sigmoid (an int8 logit moves a far depth by a few per cent, as bf16 logits did: learn.networks.base)
+and the first convolution of each input (the LiDAR's inverse depth spans 0 to 1 / min_depth, one
+scale for all of it loses the far returns). The int8 file's depth is then compared with the fp32
+file's on other frames of the drive (the ones between the calibration frames); the summary (frames,
+kept layers, median / p99 relative difference) goes into the file's metadata beside the spec.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from geoservice import jsonio
+from geoservice.drive import Drive
+from geoservice.errors import DataError
+from geoservice.fileio import atomic_write_bytes
+from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from learn.networks.base import disp_to_depth
+from learn.onnx_network import QUANTIZATION_KEY, input_names
+
+DEFAULT_FRAMES = 16
+
+
+@dataclass(frozen=True)
+class QuantizationReport:
+    """drive / frames: the calibration frames; fp32_nodes: the layers kept in fp32; compared: the
+    frames the int8 depth was compared on; depth_rel_median / _p99: relative to the fp32 file's."""
+
+    drive: str
+    frames: list[int]
+    fp32_nodes: list[str]
+    compared: list[int]
+    depth_rel_median: float
+    depth_rel_p99: float
+    size_bytes: int = 0
+
+
+def spread(frames: list[int], n: int) -> tuple[list[int], list[int]]:
+    """``n`` frames evenly spread over ``frames``, and as many others from between them to compare on."""
+    if len(frames) < 2:
+        raise ValueError("a calibration drive needs at least 2 frames")
+    n = max(1, min(n, len(frames) // 2))
+    picks = np.linspace(0, len(frames) - 1, 2 * n).round().astype(int)
+    return [frames[i] for i in picks[0::2]], [frames[i] for i in picks[1::2]]
+
+
+def _network_inputs(predictor, drive: Drive, frame: int) -> dict[str, np.ndarray]:
+    spec = predictor.spec
+    sparse = frame_sparse_depth(drive, frame, SparsifyParams(beams=spec.beams))[0] if spec.needs_lidar else None
+    tensors = [t for t in predictor.inputs(drive.image(frame), sparse, drive.calibration.K) if t is not None]
+    return {name: t.numpy() for name, t in zip(input_names(spec), tensors, strict=True)}
+
+
+# Between a head's convolution and its sigmoid: padding and casts only (an ELU, exported as Where of
+# Exp, must stop the walk, or the whole decoder would count as the head).
+HEAD_OPS = {"Cast", "Identity", "Pad"}
+# Between a graph input and the first convolution: the inputs' element-wise preparation (normalisation,
+# inverse depth where there is a return, the prior channel joined).
+INPUT_OPS = {"Cast", "Identity", "Add", "Sub", "Mul", "Div", "Where", "Greater", "Clip", "Reciprocal", "Pad",
+             "Concat", "Max", "Min"}
+
+
+def _upstream(producers: dict, name: str, ops: set, seen: set) -> list:
+    """The nodes that produce ``name`` through ``ops``: the first other node on each path (None for a
+    graph input; nothing for a weight or a constant)."""
+    node = producers.get(name)
+    if node is None:
+        return [None] if name in producers["<inputs>"] else []
+    if node.name in seen:
+        return []
+    seen.add(node.name)
+    if node.op_type not in ops:
+        return [node]
+    return [n for i in node.input for n in _upstream(producers, i, ops, seen)]
+
+
+def fp32_nodes(model) -> list[str]:
+    """The Conv nodes of an ONNX graph kept in fp32: those whose output reaches a Sigmoid through
+    :data:`HEAD_OPS` only (the disparity heads), and those that read a graph input through
+    :data:`INPUT_OPS` only (the first layer of each branch)."""
+    producers = {o: n for n in model.graph.node for o in n.output}
+    producers["<inputs>"] = {i.name for i in model.graph.input}
+    keep = set()
+    for node in model.graph.node:
+        if node.op_type == "Sigmoid":
+            keep.update(n.name for n in _upstream(producers, node.input[0], HEAD_OPS, set()) if n is not None
+                        and n.op_type == "Conv")
+        if node.op_type == "Conv" and None in _upstream(producers, node.input[0], INPUT_OPS, set()):
+            keep.add(node.name)
+    return sorted(keep)
+
+
+def quantize_int8(fp32_path: str | Path, out: str | Path, predictor, drive: Drive,
+                  frames: int = DEFAULT_FRAMES) -> QuantizationReport:
+    """Write to ``out`` (atomically) the int8 model of the fp32 export ``fp32_path``, calibrated on
+    ``frames`` frames of ``drive``; ``predictor``: the fp32 export loaded (it makes the inputs)."""
+    import onnx
+    import onnxruntime as ort
+    from onnxruntime.quantization import (
+        CalibrationDataReader,
+        CalibrationMethod,
+        QuantFormat,
+        QuantType,
+        quantize_static,
+    )
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    calib_frames, compare_frames = spread([f for f in drive.frames if f in set(drive.image_frames)], frames)
+    feeds = [_network_inputs(predictor, drive, f) for f in calib_frames]
+
+    class Frames(CalibrationDataReader):
+        def __init__(self) -> None:
+            self.items = iter(feeds)
+
+        def get_next(self) -> dict | None:
+            return next(self.items, None)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        prepared, quantized = Path(tmp) / "prepared.onnx", Path(tmp) / "int8.onnx"
+        quant_pre_process(str(fp32_path), str(prepared), skip_symbolic_shape=True)
+        keep = fp32_nodes(onnx.load(str(prepared)))
+        quantize_static(str(prepared), str(quantized), Frames(), quant_format=QuantFormat.QDQ, per_channel=True,
+                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, op_types_to_quantize=["Conv"],
+                        nodes_to_exclude=keep, calibrate_method=CalibrationMethod.MinMax)
+        int8 = ort.InferenceSession(str(quantized), providers=["CPUExecutionProvider"])
+        rel = []
+        for f in compare_frames:
+            x = _network_inputs(predictor, drive, f)
+            want = _depth(predictor, predictor.model.session.run(None, x)[0])
+            got = _depth(predictor, int8.run(None, x)[0])
+            rel.append(np.abs(got - want) / want)
+        rel = np.concatenate([r.ravel() for r in rel])
+        report = QuantizationReport(drive.name, calib_frames, keep, compare_frames, float(np.median(rel)),
+                                    float(np.percentile(rel, 99)))
+        model = onnx.load(str(quantized))
+        props = {p.key: p.value for p in onnx.load(str(fp32_path), load_external_data=False).metadata_props}
+        props[QUANTIZATION_KEY] = jsonio.dumps(asdict(report))
+        onnx.helper.set_model_props(model, props)
+        data = model.SerializeToString()
+    atomic_write_bytes(out, data)
+    return QuantizationReport(**{**asdict(report), "size_bytes": len(data)})
+
+
+def _depth(predictor, disparity: np.ndarray) -> np.ndarray:
+    return disp_to_depth(disparity.astype(np.float64), predictor.spec.min_depth, predictor.spec.max_depth)
+
+
+def check_calibration_drive(drive: Drive, spec) -> None:
+    """DataError unless ``drive`` can calibrate a network of ``spec`` (images, and scans for LiDAR)."""
+    if len(drive.image_frames) < 2:
+        raise DataError(drive.path, "a calibration drive needs at least 2 images")
+    if spec.needs_lidar and not drive.scan_frames:
+        raise DataError(drive.path, f"this {spec.arch} network needs the LiDAR: the calibration drive has no scans")
