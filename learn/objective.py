@@ -57,9 +57,27 @@ class PoseInputs:
 
 @dataclass
 class ObjectiveResult:
+    """loss: the scalar to minimise; parts: its logged parts, detached 0-dim tensors on the loss's device
+    (read them with :func:`read_values`: one transfer for all, where a float() each would wait for the
+    device once per part per scale); depth: (B, 1, H, W) full-resolution depth of scale 0, metres."""
+
     loss: Tensor
-    parts: dict[str, float] = field(default_factory=dict)
-    depth: Tensor | None = None          # (B, 1, H, W) full-resolution depth of scale 0, metres
+    parts: dict[str, Tensor] = field(default_factory=dict)
+    depth: Tensor | None = None
+
+    def read(self) -> dict[str, float]:
+        return read_values(self.parts)
+
+
+def read_values(values: dict[str, Tensor | float]) -> dict[str, float]:
+    """The values as floats, the tensors among them copied to the host at once."""
+    tensors = [k for k, v in values.items() if isinstance(v, Tensor)]
+    out = {k: float(v) for k, v in values.items() if not isinstance(v, Tensor)}
+    if tensors:
+        device = values[tensors[0]].device
+        stacked = torch.stack([values[k].detach().float().reshape(()).to(device) for k in tensors]).tolist()
+        out.update(zip(tensors, stacked, strict=True))
+    return out
 
 
 @dataclass(frozen=True)
@@ -158,12 +176,12 @@ def smoothness_term(x: ScaleInputs) -> tuple[Tensor, Parts]:
     return x.cfg.smoothness * smooth / (2 ** x.scale), {"smoothness": smooth.detach()}
 
 
-def imu_term(cfg: LossConfig, batch: Batch, poses: PoseInputs) -> tuple[Tensor, dict[str, float]]:
+def imu_term(cfg: LossConfig, batch: Batch, poses: PoseInputs) -> tuple[Tensor, Parts]:
     """| |t_pose network| - |t_OXTS| | over the sources with OXTS, weighted by ``cfg.imu``."""
     t = poses.translation
     imu = imu_loss(t.reshape(-1, 3), batch.imu_translation.reshape(-1), batch.imu_valid.reshape(-1))
-    return cfg.imu * imu, {"imu": float(imu.detach()),
-                           "pose_translation": float(t.detach().norm(dim=-1).mean()) if t.shape[1] else 0.0}
+    return cfg.imu * imu, {"imu": imu.detach(),
+                           "pose_translation": t.detach().norm(dim=-1).mean() if t.shape[1] else imu.new_zeros(())}
 
 
 def data_term(cfg: LossConfig) -> Term:
@@ -221,7 +239,7 @@ class Objective:
         w = [1.0] * n if weights is None else [float(v) for v in weights[:n]]
         total_weight = sum(w)
         total = torch.zeros((), device=batch.sparse_depth.device)
-        sums: dict[str, float] = {}
+        sums: dict[str, Tensor] = {}
         depth0 = None
         for s in range(n):
             depth = depth_of(_upsample(disps[s], size))
@@ -232,7 +250,7 @@ class Objective:
                 value, parts = fn(x)
                 term = value if term is None else term + value
                 for k, v in parts.items():
-                    sums[k] = sums.get(k, 0.0) + w[s] * float(v)
+                    sums[k] = sums.get(k, 0.0) + w[s] * v.detach().float()
             total = total + w[s] * term
         total = total / total_weight
         out = {k: v / total_weight for k, v in sums.items()}
@@ -240,5 +258,5 @@ class Objective:
             imu, parts = imu_term(cfg, batch, poses)
             total = total + imu
             out.update(parts)
-        out["loss"] = float(total.detach())
+        out["loss"] = total.detach()
         return ObjectiveResult(total, out, depth0)

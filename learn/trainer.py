@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
+from torch.profiler import record_function
 from torch.utils.data import DataLoader, Dataset
 
 from geoservice.completion import complete
@@ -40,7 +41,7 @@ from learn.evaluation.metrics import METRIC_NAMES
 from learn.inference import DepthPredictor
 from learn.networks.depth_net import network_class
 from learn.networks.pose_net import PoseNet
-from learn.objective import Objective, PoseInputs
+from learn.objective import Objective, PoseInputs, read_values
 from learn.precision import autocast, autocast_dtype
 from learn.runlog import RunLogger
 
@@ -155,15 +156,15 @@ def seed_everything(seed: int) -> None:
 
 def _diagnostics(disp0: torch.Tensor, sparse: torch.Tensor, T: torch.Tensor | None,
                  valid: torch.Tensor) -> dict[str, float]:
-    """The overfitting signs of the paper's appendix: median disparity with and without LiDAR, |t|."""
+    """The overfitting signs of the paper's appendix: median disparity with and without LiDAR, |t|
+    (NaN where there is none: the masks' sizes are not read back to decide)."""
     has = sparse > 0
-    out = {}
-    if has.any():
-        out["diag/median_disp_lidar"] = float(disp0.detach()[has].median())
-    if (~has).any():
-        out["diag/median_disp_no_lidar"] = float(disp0.detach()[~has].median())
-    if T is not None and valid.any():
-        out["diag/pose_translation_m"] = float(T.detach()[..., :3, 3].norm(dim=-1)[valid].mean())
+    d = disp0.detach()
+    out = {"diag/median_disp_lidar": d.masked_fill(~has, float("nan")).nanmedian(),
+           "diag/median_disp_no_lidar": d.masked_fill(has, float("nan")).nanmedian()}
+    if T is not None:
+        t = T.detach()[..., :3, 3].norm(dim=-1)
+        out["diag/pose_translation_m"] = (t * valid).sum() / valid.sum()
     return out
 
 
@@ -209,6 +210,7 @@ class Training:
         self.optimizer = torch.optim.Adam(params, lr=cfg.optim.lr, betas=(0.9, 0.999),
                                           weight_decay=cfg.optim.weight_decay, fused=True)
         self._time_fraction = 0.0  # of run.time_budget_s, the same on every process (see max_over_processes)
+        self._last_loss = math.nan   # the loss of the last step before the last checkpoint
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, lambda s: lr_factor(cfg, s, self.total_steps, self.steps_per_epoch, self._time_fraction))
         self.step = 0
@@ -313,25 +315,32 @@ class Training:
         # The translation of T is the network's translation (T = [R | t]), which the IMU loss supervises.
         return PoseInputs(T, torch.ones(T.shape[:2], dtype=torch.bool, device=T.device), T[..., :3, 3])
 
-    def train_step(self, batch: Batch) -> StepResult:
-        """One optimisation step on ``batch`` (already on :attr:`device`); the caller counts steps."""
+    def train_step(self, batch: Batch, diagnostics: bool = True) -> StepResult:
+        """One optimisation step on ``batch`` (already on :attr:`device`); the caller counts steps and
+        reads the values (:func:`learn.objective.read_values`) when it logs them; ``diagnostics``: add
+        the overfitting signs of :func:`_diagnostics` (a median over the batch, only worth it then)."""
         self.train_model.train()
         if self.train_pose is not None:
             self.train_pose.train()
-        with autocast(self.device, self.autocast_dtype):
+        # The named ranges are what bench/train_speed.py's profile sorts the step's time into.
+        with record_function("step/network"), autocast(self.device, self.autocast_dtype):
             disps = run_network(self.train_model, batch.image_aug, batch, self.spec)
             poses = self._poses(batch)
-        disps = [d.float() for d in disps]
-        if poses.T is not None:
-            poses = replace(poses, T=poses.T.float())
-        result = self.objective(disps, self.model.depth, batch, poses, self.model.output_weights)
-        self.optimizer.zero_grad(set_to_none=True)
-        self.scaler.scale(result.loss).backward()
-        self.scaler.step(self.optimizer)
-        self.scaler.update()
-        self.scheduler.step()
+        with record_function("step/objective"):
+            disps = [d.float() for d in disps]
+            if poses.T is not None:
+                poses = replace(poses, T=poses.T.float())
+            result = self.objective(disps, self.model.depth, batch, poses, self.model.output_weights)
+        with record_function("step/backward"):
+            self.optimizer.zero_grad(set_to_none=True)
+            self.scaler.scale(result.loss).backward()
+        with record_function("step/optimizer"):
+            self.scaler.step(self.optimizer)
+            self.scaler.update()
+            self.scheduler.step()
         values = dict(result.parts)
-        values.update(_diagnostics(disps[0], batch.sparse_depth, poses.T, poses.valid))
+        if diagnostics:
+            values.update(_diagnostics(disps[0], batch.sparse_depth, poses.T, poses.valid))
         values["lr"] = self.optimizer.param_groups[0]["lr"]
         return StepResult(values, result.depth)
 
@@ -349,18 +358,19 @@ class Training:
                             pin_memory=self.device.type == "cuda")
         t0 = time.perf_counter()
         first_step = self.step
-        window: list[float] = []
-        last_loss = float("nan")
+        # The losses of this checkpoint interval, left on the device until the checkpoint reads them.
+        window: list[torch.Tensor] = []
         try:
             for batch in loader:
-                step = self.train_step(batch.to(self.device))
-                values = mean_over_processes(step.values, self.env)
+                logs = (self.step + 1) % cfg.run.log_every == 0 or self.step + 1 == self.total_steps
+                step = self.train_step(batch.to(self.device), diagnostics=logs)
                 self.step += 1
-                last_loss = values["loss"]
-                window.append(last_loss)
+                window.append(step.values["loss"])
                 if self.progress:
                     self.progress(self.step, self.total_steps)
-                if self.step % cfg.run.log_every == 0 or self.step == self.total_steps:
+                if logs:
+                    values = {k: v for k, v in read_values(step.values).items() if math.isfinite(v)}
+                    values = mean_over_processes(values, self.env)
                     logger.scalars(self.step, {f"train/{k}" if "/" not in k else k: v for k, v in values.items()})
                 if self.step % cfg.run.image_every == 0 and step.depth is not None:
                     logger.depth_image(self.step, "train/depth", step.depth[0, 0], cfg.model.max_depth)
@@ -369,7 +379,7 @@ class Training:
                                                              self.env)
                 out_of_time = self._time_fraction >= 1.0
                 if self.step % cfg.run.checkpoint_every == 0 or self.step == self.total_steps or out_of_time:
-                    window = self._checkpoint(window, last_loss, logger)
+                    window = self._checkpoint(window, logger)
                 if out_of_time:
                     break
         finally:
@@ -377,17 +387,21 @@ class Training:
         seconds = time.perf_counter() - t0
         done = self.step - first_step
         best = self.ckpt_dir / "best.pt"
-        return TrainResult(self.step, last_loss, self.ckpt_dir / "last.pt", best if best.exists() else None, seconds,
+        return TrainResult(self.step, self._last_loss, self.ckpt_dir / "last.pt", best if best.exists() else None,
+                           seconds,
                            done * cfg.data.batch_size / seconds if seconds > 0 and done else 0.0)
 
-    def _checkpoint(self, window: list[float], last_loss: float, logger: RunLogger) -> list[float]:
+    def _checkpoint(self, window: list[torch.Tensor], logger: RunLogger) -> list[torch.Tensor]:
         """Write last.pt (and best.pt when this checkpoint scores best so far); a new window.
 
         A best checkpoint is written once, as best.pt, and last.pt becomes a second name of that file
         (Monodepth2-L's checkpoint with its optimiser state is 330 MB). best.pt first: a run killed
         in between resumes from the previous last.pt and scores this checkpoint again."""
+        losses = list(read_values(dict(enumerate(window))).values())
+        read = mean_over_processes({"mean": float(np.mean(losses)), "last": losses[-1]}, self.env)
+        last_loss = self._last_loss = read["last"]
         self._recalibrate_batchnorm()
-        score = self._score(window, logger)
+        score = self._score(read["mean"], logger)
         if score < self.best_loss:
             self.best_loss = score
             best = self._save("best.pt", last_loss)
@@ -397,11 +411,12 @@ class Training:
             self._save("last.pt", last_loss)
         return []
 
-    def _score(self, window: list[float], logger: RunLogger) -> float:
+    def _score(self, mean_loss: float, logger: RunLogger) -> float:
         """Lower is better: the validation AbsRel (logged with the other metrics as val/...), or the
-        interval's mean training loss. Every process computes it, so all agree on best.pt."""
+        interval's mean training loss (over the processes). Every process computes it, so all agree on
+        best.pt."""
         if not self.validation:
-            return float(np.mean(window)) if window else math.inf
+            return mean_loss if math.isfinite(mean_loss) else math.inf
         predictor = DepthPredictor(self.model, self.spec, self.device, self.step)
         ev = evaluate_frames(predictor, self.validation)
         self._previews(predictor, logger)

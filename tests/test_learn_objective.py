@@ -71,7 +71,7 @@ def test_masked_lidar_term_is_the_mean_abs_depth_error_at_lidar_pixels() -> None
     obj = compute_objective(disps, _depth, batch, None, torch.zeros(2, 2, dtype=torch.bool), cfg)
     expected = (_depth(torch.tensor(0.3)) - 8.0).abs()
     assert torch.allclose(obj.loss, expected, rtol=1e-5)
-    assert obj.parts["photometric"] == 0
+    assert obj.read()["photometric"] == 0
 
 
 def test_supervised_ground_truth_loss() -> None:
@@ -93,7 +93,7 @@ def test_imu_loss_joins_with_its_weight() -> None:
     trans[..., 2] = 3.0                      # |t| = 3 m against an IMU magnitude of 1 m
     with_imu = compute_objective(_disps(), _depth, batch, T, valid, cfg, trans)
     without = compute_objective(_disps(), _depth, batch, T, valid, cfg.model_copy(update={"imu": 0.0}), trans)
-    assert abs(with_imu.parts["imu"] - 2.0) < 1e-6
+    assert abs(with_imu.read()["imu"] - 2.0) < 1e-6
     assert torch.allclose(with_imu.loss - without.loss, torch.tensor(1.0))
 
 
@@ -108,7 +108,7 @@ def test_the_default_photometric_term_weighs_ssim_by_the_papers_alpha() -> None:
     cfg = LossConfig().model_copy(update={"lidar": "none", "smoothness": 0.0, "automask": False, "scales": 1})
     obj = compute_objective(_disps(), _depth, batch, T, torch.ones(2, 2, dtype=torch.bool), cfg)
     s = (2 * 0.2 * 0.5 + C1) / (0.04 + 0.25 + C1)  # variances and covariance of uniform images are 0
-    assert obj.parts["photometric"] == pytest.approx(0.85 * (1 - s) / 2 + 0.15 * 0.3, rel=1e-5)  # float32
+    assert obj.read()["photometric"] == pytest.approx(0.85 * (1 - s) / 2 + 0.15 * 0.3, rel=1e-5)  # float32
 
 
 def test_photometric_objective_is_lowest_at_the_true_depth_with_cached_pnp_poses(synthetic_drive, pose_cache_of
@@ -130,7 +130,7 @@ def test_photometric_objective_is_lowest_at_the_true_depth_with_cached_pnp_poses
         d = (gt * scale).clamp(0.1, 100.0)
         disp = (1 / d - 1 / 100.0) / (1 / 0.1 - 1 / 100.0)
         obj = compute_objective([disp], _depth, batch, batch.T, batch.pose_valid, cfg_loss)
-        errors[scale] = obj.parts["photometric"]
+        errors[scale] = obj.read()["photometric"]
     assert min(errors, key=errors.get) == 1.0
     # at 96x320 interpolation blurs the optimum: measured 0.041 at the true depth, 0.050 at x0.9, 0.054 at x1.1
     assert errors[1.0] < 0.9 * min(errors[0.9], errors[1.1])

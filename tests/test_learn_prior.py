@@ -140,7 +140,7 @@ def test_the_lidar_term_supervises_the_held_out_ring() -> None:
     disp = torch.full((1, 1, 64, 192), 0.5)
     depth_of = lambda d: torch.full_like(d, 6.0)  # noqa: E731
     result = objective([disp], depth_of, batch, PoseInputs(None, batch.pose_valid))
-    assert result.parts["lidar"] == pytest.approx(4.0)
+    assert result.read()["lidar"] == pytest.approx(4.0)
 
 
 def test_an_untrained_prior_checkpoint_predicts_the_classical_completion_of_a_real_frame(real_drive) -> None:
