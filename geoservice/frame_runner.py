@@ -11,6 +11,8 @@ image, a truncated scan) stops the run with its error after the frames before it
 
 from __future__ import annotations
 
+import os
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -71,6 +73,17 @@ class RunSummary:
         return text
 
 
+def _lower_priority() -> None:
+    """Run this thread at a lower priority than the caller's: the network's threads, which wait for
+    each other at every operator, then lose no time slice to a decode or a PNG; these get the gaps.
+    (Linux: a thread's nice value is its own.)"""
+    try:
+        nice = min(19, os.getpriority(os.PRIO_PROCESS, 0) + 10)
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+    except (AttributeError, OSError):
+        pass   # elsewhere the threads keep the process's priority
+
+
 def _write(out: Path, frame: Frame, result: Inferred, preview_max_depth: float | None) -> None:
     write_depth_png(out / f"{frame.name}.png", result.depth)
     if preview_max_depth is not None:
@@ -96,7 +109,8 @@ def run_frames(source: FrameSource, prepare: Callable[[Frame], Any], infer: Call
                 return frame, prepare(frame)
         return None
 
-    with ThreadPoolExecutor(1, "frame-loader") as loader, ThreadPoolExecutor(1, "frame-writer") as writer, \
+    with ThreadPoolExecutor(1, "frame-loader", _lower_priority) as loader, \
+            ThreadPoolExecutor(1, "frame-writer", _lower_priority) as writer, \
             tqdm(total=sum(todo), unit="frame", disable=not progress, desc=f"depth -> {out}") as bar:
         ahead: deque[Future] = deque(loader.submit(next_inputs) for _ in range(PREFETCH))
         written: deque[Future] = deque()

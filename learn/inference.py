@@ -27,6 +27,7 @@ from learn.config import Precision
 from learn.data.resize import prior_map, resize_image, resize_sparse_depth, sparse_map_to_points
 from learn.networks.base import DepthNet, cast_weights_for_autocast, disp_to_depth
 from learn.networks.depth_decoder import DepthDecoder
+from learn.networks.depth_net import DISPLAY_NAMES
 from learn.onnx_network import OnnxNetwork, is_onnx_path
 from learn.precision import autocast, autocast_dtype, precision_name
 
@@ -73,6 +74,7 @@ class DepthPredictor:
             self.model = self.network = model
             return
         self.device = torch.device(device)
+        self._asked = precision
         self.dtype = autocast_dtype(precision, self.device)
         self.model = model.to(self.device).eval()
         if self.dtype is not None:
@@ -126,6 +128,20 @@ class DepthPredictor:
     @property
     def needs_lidar(self) -> bool:
         return self.spec.needs_lidar
+
+    def describe(self) -> str:
+        """One line of what runs the network and why (printed at start-up by predict and evaluate,
+        logged by the service), e.g. "Monodepth2-L 96x320 (step 1300) on PyTorch cpu, bfloat16 autocast +
+        channels-last: this CPU computes bf16 natively"."""
+        head = f"{DISPLAY_NAMES[self.spec.arch]} {self.spec.height}x{self.spec.width} (step {self.step})"
+        if isinstance(self.model, OnnxNetwork):
+            return f"{head} on ONNX Runtime, {self.precision} (as exported)"
+        if self.dtype is None:
+            why = ("no native bf16 on this CPU (an exported .onnx is the faster path here)"
+                   if self.device.type == "cpu" and self._asked == "auto" else f"--precision {self._asked}")
+            return f"{head} on PyTorch {self.device}, fp32: {why}"
+        why = "this CPU computes bf16 natively" if self._asked == "auto" else f"--precision {self._asked}"
+        return f"{head} on PyTorch {self.device}, {self.precision} autocast + channels-last: {why}"
 
     @property
     def info(self) -> dict:

@@ -97,6 +97,7 @@ def _evaluate(args, predictors: list) -> list[Evaluation]:
 
 def run(args: argparse.Namespace) -> int:
     predictor = DepthPredictor.load(args.checkpoint, args.device, args.precision, args.compile)
+    print(predictor.describe(), file=sys.stderr)
     beams = predictor.spec.beams if predictor.needs_lidar else 4
     classical = [] if args.no_classical else [ClassicalPredictor(m, beams) for m in METHODS]
     result, *baselines = _evaluate(args, [predictor, *classical])

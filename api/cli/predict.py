@@ -110,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
     if args.scans or args.frames or args.skip_existing:
         raise CommandError("--scans, --frames and --skip-existing go with --drive, --images or --video")
     predictor = DepthPredictor.load(args.checkpoint, args.device, args.precision, args.compile)
+    print(predictor.describe(), file=sys.stderr)
     image = read_image(args.image)
     h, w = image.shape[:2]
     if args.scan and not args.calib:
@@ -137,7 +138,7 @@ def run_many(args: argparse.Namespace) -> int:
     if predictor.needs_lidar and not source.has_scans:
         raise CommandError(f"this {predictor.spec.arch} checkpoint needs the LiDAR: give --scans (and --calib), "
                            "or a --drive with its velodyne_points")
-    print(f"{len(source)} frames; {predictor.spec.arch} on {predictor.backend} {predictor.precision}", file=sys.stderr)
+    print(f"{len(source)} frames; {predictor.describe()}", file=sys.stderr)
     predictor.warm_up()
 
     def prepare(frame: Frame) -> tuple[tuple, tuple[int, int], np.ndarray | None]:

@@ -43,7 +43,7 @@ class ServiceState:
         model = None
         if settings.checkpoint is not None:
             model = DepthModel.load(settings.checkpoint, settings.device, settings.precision, settings.compile)
-            log.info("depth model %s loaded on %s", settings.checkpoint.name, settings.device)
+            log.info("depth model %s loaded: %s", settings.checkpoint.name, model.predictor.describe())
         metrics.model_loaded.set(1 if model is not None else 0)
         s = settings
         gates = make_gates({"depth": s.depth_concurrency, "pose": s.compute_threads, "sparse_depth": s.compute_threads,
