@@ -1,8 +1,10 @@
 """Depth inference speed, per path: eager fp32 (the reference) against the default fast path of
 `predict`, `evaluate` and the service (`--precision auto`: channels-last + bf16 autocast where the CPU
-computes bf16 natively), the same through torch.compile (`--compile`) and the network exported to
-ONNX and run by ONNX Runtime (`lidartouch export`, CPU provider), for Monodepth2-L and the other
-networks, at 96x320, 192x640 and 384x1280.
+computes bf16 natively), the same through torch.compile (`--compile`), the network exported to
+ONNX and run by ONNX Runtime (`lidartouch export`, CPU provider), and that file quantised to int8
+(`lidartouch export --int8`, calibrated on 16 frames of the shared drive), for Monodepth2-L and the
+other networks, at 96x320, 192x640 and 384x1280. ``--checkpoint``: a trained checkpoint instead of
+seeded weights (its own arch and size), for the accuracy of int8 on weights that mean something.
 
 Per row: ms per frame of the whole `DepthPredictor.predict` of a real 1242x375 frame with its 4-beam
 LiDAR (resize, network, upsampling, depth), of the network alone at the training size, and the relative
@@ -28,14 +30,17 @@ from common import real_drive_path, untrained
 
 from geoservice.drive import open_drive
 from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from learn.checkpoint import load_checkpoint
 from learn.export import export_onnx
 from learn.inference import DepthPredictor, use_available_cpus
 from learn.networks.depth_net import ARCHS, DISPLAY_NAMES
 from learn.precision import autocast
+from learn.quantize import quantize_int8
 
 # (label, precision, compile, backend)
 PATHS = (("eager fp32", "fp32", False, "pytorch"), ("default (auto)", "auto", False, "pytorch"),
-         ("auto + compile", "auto", True, "pytorch"), ("onnxruntime", "fp32", False, "onnx"))
+         ("auto + compile", "auto", True, "pytorch"), ("onnxruntime", "fp32", False, "onnx"),
+         ("onnxruntime int8", "fp32", False, "int8"))
 
 
 def median_ms(fn, repeat: int) -> float:
@@ -48,11 +53,17 @@ def median_ms(fn, repeat: int) -> float:
     return statistics.median(times)
 
 
-def predictor(arch: str, h: int, w: int, precision: str, compiled: bool, backend: str, tmp: Path) -> DepthPredictor:
-    ckpt = untrained(arch, h, w)
-    if backend == "onnx":
-        path = tmp / f"{arch}_{h}x{w}.onnx"
-        export_onnx(ckpt, path)
+def predictor(ckpt, precision: str, compiled: bool, backend: str, tmp: Path, drive) -> DepthPredictor:
+    name = f"{ckpt.spec.arch}_{ckpt.spec.height}x{ckpt.spec.width}"
+    if backend in ("onnx", "int8"):
+        path = tmp / f"{name}.onnx"
+        if not path.exists():
+            export_onnx(ckpt, path)
+        if backend == "int8":
+            path8 = tmp / f"{name}.int8.onnx"
+            if not path8.exists():
+                quantize_int8(path, path8, DepthPredictor.load(path), drive)
+            path = path8
         return DepthPredictor.load(path, "cpu", precision)
     return DepthPredictor.from_checkpoint(ckpt, "cpu", "", precision, compiled)
 
@@ -64,6 +75,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--no-compile", action="store_true", help="leave out the torch.compile rows (~40 s each)")
     ap.add_argument("--no-onnx", action="store_true", help="leave out the ONNX Runtime rows")
+    ap.add_argument("--checkpoint", help="a trained checkpoint: its arch and size only (--archs, --sizes unused)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         run(args, Path(tmp))
@@ -80,30 +92,35 @@ def run(args: argparse.Namespace, tmp: Path) -> None:
     print("x fp32: the eager fp32 network alone over the path's whole predict (> 1: the whole predict is faster)")
     print(f"{'network':14} {'size':9} {'path':15} {'predict ms':>10} {'network ms':>10} {'x fp32':>7} "
           f"{'diff med %':>10} {'diff p99 %':>10}")
-    for arch in args.archs.split(","):
-        for size in args.sizes.split(","):
-            h, w = (int(v) for v in size.split("x"))
-            ref = None
-            fp32_network_ms = None
-            for label, precision, compiled, backend in PATHS:
-                if (compiled and args.no_compile) or (backend == "onnx" and args.no_onnx):
-                    continue
-                p = predictor(arch, h, w, precision, compiled, backend, tmp)
-                inputs = [t for t in p.inputs(image, sparse, K) if t is not None]
+    if args.checkpoint:
+        trained = load_checkpoint(args.checkpoint)
+        cases = [(trained.spec.arch, f"{trained.spec.height}x{trained.spec.width}", trained)]
+    else:
+        cases = [(a, size, None) for a in args.archs.split(",") for size in args.sizes.split(",")]
+    for arch, size, ckpt in cases:
+        h, w = (int(v) for v in size.split("x"))
+        ckpt = ckpt or untrained(arch, h, w)
+        ref = None
+        fp32_network_ms = None
+        for label, precision, compiled, backend in PATHS:
+            if (compiled and args.no_compile) or (backend in ("onnx", "int8") and args.no_onnx):
+                continue
+            p = predictor(ckpt, precision, compiled, backend, tmp, drive)
+            inputs = [t for t in p.inputs(image, sparse, K) if t is not None]
 
-                def network(p=p, inputs=inputs):
-                    with torch.inference_mode(), autocast(p.device, p.dtype):
-                        p.network(*inputs)
+            def network(p=p, inputs=inputs):
+                with torch.inference_mode(), autocast(p.device, p.dtype):
+                    p.network(*inputs)
 
-                whole = median_ms(lambda p=p: p.predict(image, sparse, K), args.repeat)
-                net = median_ms(network, args.repeat)
-                depth = p.predict(image, sparse, K)
-                if ref is None:
-                    ref, fp32_network_ms = depth, net
-                rel = 100 * np.abs(depth - ref) / ref
-                print(f"{DISPLAY_NAMES[arch]:14} {size:9} {label:15} {whole:10.1f} {net:10.1f} "
-                      f"{fp32_network_ms / whole:7.2f} {np.median(rel):10.3f} {np.percentile(rel, 99):10.3f}",
-                      flush=True)
+            whole = median_ms(lambda p=p: p.predict(image, sparse, K), args.repeat)
+            net = median_ms(network, args.repeat)
+            depth = p.predict(image, sparse, K)
+            if ref is None:
+                ref, fp32_network_ms = depth, net
+            rel = 100 * np.abs(depth - ref) / ref
+            print(f"{DISPLAY_NAMES[arch]:14} {size:9} {label:15} {whole:10.1f} {net:10.1f} "
+                  f"{fp32_network_ms / whole:7.2f} {np.median(rel):10.3f} {np.percentile(rel, 99):10.3f}",
+                  flush=True)
 
 
 if __name__ == "__main__":
