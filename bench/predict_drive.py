@@ -6,7 +6,7 @@ run's own figure, from predict.json), and the network alone on the same frames' 
 process, nothing else running (median forward). The ratio run / network-alone is the goal's figure
 (>= 0.9). Default model: an untrained Monodepth2-L at 192x640 (speed needs no training).
 
-    python bench/predict_drive.py [--checkpoint A.pt,B.onnx] [--frames 0:39] [--drive DIR]
+    python bench/predict_drive.py [--checkpoint A.pt,B.onnx] [--frames 0:39] [--drive DIR] [--precision fp32]
 """
 
 from __future__ import annotations
@@ -29,9 +29,9 @@ from learn.inference import DepthPredictor
 from learn.precision import autocast
 
 
-def network_alone_fps(path: Path, drive, frames: list[int]) -> float:
+def network_alone_fps(path: Path, drive, frames: list[int], precision: str) -> float:
     """Frames/s of the network's forward alone on the inputs of ``frames`` (made beforehand)."""
-    p = DepthPredictor.load(path, "cpu", "auto")   # what the command runs by default
+    p = DepthPredictor.load(path, "cpu", precision)
     inputs = []
     for f in frames:
         sparse = frame_sparse_depth(drive, f, SparsifyParams(beams=p.spec.beams))[0] if p.needs_lidar else None
@@ -52,6 +52,7 @@ def main() -> None:
                                          "Monodepth2-L at 192x640")
     ap.add_argument("--drive", default=None, help="default: the shared KITTI raw drive")
     ap.add_argument("--frames", default="0:39")
+    ap.add_argument("--precision", default="auto", help="the command's --precision (default auto, its default)")
     args = ap.parse_args()
     drive_path = Path(args.drive) if args.drive else real_drive_path()
     drive = open_drive(drive_path)
@@ -71,13 +72,14 @@ def main() -> None:
             out = tmp / f"out_{model.stem}"
             t0 = time.perf_counter()
             done = subprocess.run([exe, "predict", "--checkpoint", str(model), "--drive", str(drive_path), "--frames",
-                                   args.frames, "--out", str(out), "--quiet"], capture_output=True, text=True)
+                                   args.frames, "--out", str(out), "--quiet", "--precision", args.precision],
+                                  capture_output=True, text=True)
             whole = time.perf_counter() - t0
             if done.returncode:
                 sys.exit(done.stderr)
             run = json.loads((out / "predict.json").read_text())
             path = done.stderr.strip().splitlines()[0].split("; ", 1)[-1].split(" on ", 1)[-1]
-            net = network_alone_fps(model, drive, frames)
+            net = network_alone_fps(model, drive, frames, args.precision)
             print(f"{model.name:28s} {path[:44]:44s} {whole:9.1f} {len(frames) / whole:8.2f} "
                   f"{run['frames_per_s']:8.2f} {run['network_frames_per_s']:8.2f} {net:8.2f} "
                   f"{run['frames_per_s'] / net:7.2f}", flush=True)
