@@ -28,6 +28,9 @@ from learn.networks.base import disp_to_depth
 from learn.onnx_network import QUANTIZATION_KEY, input_names
 
 DEFAULT_FRAMES = 16
+# The int8 depth may differ from the fp32 file's by at most this (relative, 99th percentile of the pixels
+# of the compared frames), or the file is not written: the goal bf16 meets (learn.networks.base).
+INT8_TOLERANCE = 0.02
 
 
 @dataclass(frozen=True)
@@ -100,9 +103,10 @@ def fp32_nodes(model) -> list[str]:
 
 
 def quantize_int8(fp32_path: str | Path, out: str | Path, predictor, drive: Drive,
-                  frames: int = DEFAULT_FRAMES) -> QuantizationReport:
+                  frames: int = DEFAULT_FRAMES, tolerance: float = INT8_TOLERANCE) -> QuantizationReport:
     """Write to ``out`` (atomically) the int8 model of the fp32 export ``fp32_path``, calibrated on
-    ``frames`` frames of ``drive``; ``predictor``: the fp32 export loaded (it makes the inputs)."""
+    ``frames`` frames of ``drive``; ``predictor``: the fp32 export loaded (it makes the inputs).
+    ValueError, nothing written, when its depth differs from fp32 by more than ``tolerance`` at p99."""
     import onnx
     import onnxruntime as ort
     from onnxruntime.quantization import (
@@ -141,6 +145,11 @@ def quantize_int8(fp32_path: str | Path, out: str | Path, predictor, drive: Driv
         rel = np.concatenate([r.ravel() for r in rel])
         report = QuantizationReport(drive.name, calib_frames, keep, compare_frames, float(np.median(rel)),
                                     float(np.percentile(rel, 99)))
+        if not report.depth_rel_p99 <= tolerance:
+            raise ValueError(f"the int8 depth differs from fp32 by {100 * report.depth_rel_p99:.1f} % at p99 on "
+                             f"{len(compare_frames)} frames of {drive.name} (median {100 * report.depth_rel_median:.2f}"
+                             f" %), more than {100 * tolerance:g} %: not written (keep the fp32 export, or allow "
+                             "more with --int8-tolerance)")
         model = onnx.load(str(quantized))
         props = {p.key: p.value for p in onnx.load(str(fp32_path), load_external_data=False).metadata_props}
         props[QUANTIZATION_KEY] = jsonio.dumps(asdict(report))

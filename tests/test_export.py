@@ -190,3 +190,8 @@ def test_int8_export_is_calibrated_on_real_frames_and_runs_like_any_onnx(checkpo
     want = DepthPredictor.load(fp32_file).predict(real_drive.image(f), sparse)
     rel = np.abs(int8.predict(real_drive.image(f), sparse) - want) / want
     assert 0 < np.median(rel) < 0.05
+    # A file further from fp32 than asked is not written.
+    refused = tmp_path / "refused.onnx"
+    assert main(["export", "--checkpoint", str(checkpoint), "--out", str(refused), "--int8", "--calibration-drive",
+                 str(real_drive_path), "--frames", "4", "--int8-tolerance", "0.0001"]) == 2
+    assert "not written" in capsys.readouterr().err and not refused.exists()

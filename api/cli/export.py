@@ -15,7 +15,7 @@ from learn.export import OPSET, TOLERANCE, export_onnx
 from learn.inference import DepthPredictor
 from learn.networks.depth_net import DISPLAY_NAMES
 from learn.onnx_network import input_names
-from learn.quantize import DEFAULT_FRAMES, check_calibration_drive, quantize_int8
+from learn.quantize import DEFAULT_FRAMES, INT8_TOLERANCE, check_calibration_drive, quantize_int8
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -36,6 +36,9 @@ def configure(p: argparse.ArgumentParser) -> None:
                         "fp32), calibrated on real frames of --calibration-drive and compared with fp32 on others "
                         "(the summary is in the file's metadata)")
     p.add_argument("--calibration-drive", help="with --int8: a KITTI drive (raw or odometry folder) to calibrate on")
+    p.add_argument("--int8-tolerance", type=float, default=100 * INT8_TOLERANCE, metavar="PERCENT",
+                   help=f"with --int8: the largest depth difference to fp32 at p99 of the compared frames that is "
+                        f"written (default {100 * INT8_TOLERANCE:g} %%)")
     p.add_argument("--frames", type=int, default=DEFAULT_FRAMES,
                    help=f"with --int8: calibration frames, spread over the drive (default {DEFAULT_FRAMES})")
     p.set_defaults(func=run)
@@ -62,7 +65,11 @@ def run(args: argparse.Namespace) -> int:
             raise CommandError(str(exc)) from None
         if drive is not None:
             print(f"calibrating int8 on {args.frames} frames of {drive.name} ...", file=sys.stderr, flush=True)
-            q = quantize_int8(fp32_path, args.out, DepthPredictor.load(fp32_path), drive, args.frames)
+            try:
+                q = quantize_int8(fp32_path, args.out, DepthPredictor.load(fp32_path), drive, args.frames,
+                                  args.int8_tolerance / 100)
+            except ValueError as exc:
+                raise CommandError(str(exc)) from None
     inputs = ", ".join(input_names(spec))
     print(f"{report.path}: {DISPLAY_NAMES[spec.arch]} at {spec.height}x{spec.width} ({inputs} -> disparity), step "
           f"{report.step}, opset {report.opset}, {report.size_bytes / 1e6:.1f} MB; onnx.checker passed; ONNX Runtime's "
