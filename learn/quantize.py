@@ -14,7 +14,7 @@ kept layers, median / p99 relative difference) goes into the file's metadata bes
 from __future__ import annotations
 
 import tempfile
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -31,12 +31,18 @@ DEFAULT_FRAMES = 16
 # The int8 depth may differ from the fp32 file's by at most this (relative, 99th percentile of the pixels
 # of the compared frames), or the file is not written: the goal bf16 meets (learn.networks.base).
 INT8_TOLERANCE = 0.02
+# While it differs by more: this many more convolutions, the lossiest measured, kept in fp32, at most
+# this many times.
+MEASURED_STEP = 2
+MEASURED_ROUNDS = 4
 
 
 @dataclass(frozen=True)
 class QuantizationReport:
-    """drive / frames: the calibration frames; fp32_nodes: the layers kept in fp32; compared: the
-    frames the int8 depth was compared on; depth_rel_median / _p99: relative to the fp32 file's."""
+    """drive / frames: the calibration frames; fp32_nodes: the layers kept in fp32 by rule (the first
+    layer of each input, the disparity heads); measured: those kept in fp32 because they measured too
+    lossy; compared: the frames the int8 depth was compared on; depth_rel_median / _p99: relative to
+    the fp32 file's."""
 
     drive: str
     frames: list[int]
@@ -44,6 +50,7 @@ class QuantizationReport:
     compared: list[int]
     depth_rel_median: float
     depth_rel_p99: float
+    measured: list[str] = field(default_factory=list)
     size_bytes: int = 0
 
 
@@ -102,54 +109,113 @@ def fp32_nodes(model) -> list[str]:
     return sorted(keep)
 
 
+class _Feeds:
+    """Prepared input dicts as ONNX Runtime's calibration reader (``get_next``) and the debugger's
+    (an iterable), each read once."""
+
+    def __init__(self, feeds: list[dict[str, np.ndarray]]) -> None:
+        self.items = iter(feeds)
+
+    def get_next(self) -> dict | None:
+        return next(self.items, None)
+
+    def __iter__(self):
+        return self.items
+
+
+def _quantize(prepared: Path, out: Path, feeds: list[dict], keep: list[str]) -> None:
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+
+    quantize_static(str(prepared), str(out), _Feeds(feeds), quant_format=QuantFormat.QDQ, per_channel=True,
+                    activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, op_types_to_quantize=["Conv"],
+                    nodes_to_exclude=keep, calibrate_method=CalibrationMethod.MinMax)
+
+
+def _compare(quantized: Path, predictor, drive: Drive, frames: list[int]) -> tuple[float, float]:
+    """Median and p99 relative depth difference of the int8 file to the fp32 one on ``frames``."""
+    import onnxruntime as ort
+
+    int8 = ort.InferenceSession(str(quantized), providers=["CPUExecutionProvider"])
+    rel = []
+    for f in frames:
+        x = _network_inputs(predictor, drive, f)
+        want = _depth(predictor, predictor.model.session.run(None, x)[0])
+        rel.append((np.abs(_depth(predictor, int8.run(None, x)[0]) - want) / want).ravel())
+    rel = np.concatenate(rel)
+    return float(np.median(rel)), float(np.percentile(rel, 99))
+
+
+def lossiest_convs(prepared_model, quantized: Path, feed: dict, tmp: Path, keep: set[str], n: int) -> list[str]:
+    """The ``n`` Conv nodes (not in ``keep``) whose quantised input loses the most: the signal to
+    quantisation noise ratio of every activation before and after its QuantizeLinear / DequantizeLinear
+    pair in ``quantized`` on one frame (ONNX Runtime's qdq_loss_debug), lowest first, each mapped to
+    the convolutions that read it in ``prepared_model``."""
+    import onnx
+    from onnxruntime.quantization.qdq_loss_debug import (
+        collect_activations,
+        compute_activation_error,
+        create_activation_matching,
+        modify_model_output_intermediate_tensors,
+    )
+
+    augmented, floats = tmp / "augmented.onnx", tmp / "floats.onnx"
+    modify_model_output_intermediate_tensors(str(quantized), str(augmented),
+                                             op_types_for_saving=["QuantizeLinear", "DequantizeLinear"])
+    onnx.save(prepared_model, str(tmp / "prepared_copy.onnx"))
+    modify_model_output_intermediate_tensors(str(tmp / "prepared_copy.onnx"), str(floats), op_types_for_saving=["Conv"])
+    matched = create_activation_matching(collect_activations(str(augmented), _Feeds([feed])),
+                                         collect_activations(str(floats), _Feeds([feed])))
+    errors = compute_activation_error({k: v for k, v in matched.items()
+                                       if {"pre_qdq", "post_qdq", "float"} <= set(v)})
+    ranked = sorted((v["qdq_err"], name) for name, v in errors.items()
+                    if np.isfinite(v.get("qdq_err", np.nan)))
+    readers: dict[str, list[str]] = {}
+    for node in prepared_model.graph.node:
+        if node.op_type == "Conv":
+            readers.setdefault(node.input[0], []).append(node.name)
+    out: list[str] = []
+    for _, name in ranked:
+        out += [c for c in readers.get(name, []) if c not in keep and c not in out]
+        if len(out) >= n:
+            break
+    return out[:n]
+
+
 def quantize_int8(fp32_path: str | Path, out: str | Path, predictor, drive: Drive,
                   frames: int = DEFAULT_FRAMES, tolerance: float = INT8_TOLERANCE) -> QuantizationReport:
     """Write to ``out`` (atomically) the int8 model of the fp32 export ``fp32_path``, calibrated on
     ``frames`` frames of ``drive``; ``predictor``: the fp32 export loaded (it makes the inputs).
-    ValueError, nothing written, when its depth differs from fp32 by more than ``tolerance`` at p99."""
+
+    Starting from the rules of :func:`fp32_nodes`, while the depth differs from fp32 by more than
+    ``tolerance`` at p99, the :data:`MEASURED_STEP` convolutions whose inputs measure lossiest
+    (:func:`lossiest_convs`) are kept in fp32 too, at most :data:`MEASURED_ROUNDS` times; ValueError,
+    nothing written, when it still differs by more."""
     import onnx
-    import onnxruntime as ort
-    from onnxruntime.quantization import (
-        CalibrationDataReader,
-        CalibrationMethod,
-        QuantFormat,
-        QuantType,
-        quantize_static,
-    )
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
     calib_frames, compare_frames = spread([f for f in drive.frames if f in set(drive.image_frames)], frames)
     feeds = [_network_inputs(predictor, drive, f) for f in calib_frames]
-
-    class Frames(CalibrationDataReader):
-        def __init__(self) -> None:
-            self.items = iter(feeds)
-
-        def get_next(self) -> dict | None:
-            return next(self.items, None)
-
     with tempfile.TemporaryDirectory() as tmp:
-        prepared, quantized = Path(tmp) / "prepared.onnx", Path(tmp) / "int8.onnx"
+        tmp = Path(tmp)
+        prepared, quantized = tmp / "prepared.onnx", tmp / "int8.onnx"
         quant_pre_process(str(fp32_path), str(prepared), skip_symbolic_shape=True)
-        keep = fp32_nodes(onnx.load(str(prepared)))
-        quantize_static(str(prepared), str(quantized), Frames(), quant_format=QuantFormat.QDQ, per_channel=True,
-                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, op_types_to_quantize=["Conv"],
-                        nodes_to_exclude=keep, calibrate_method=CalibrationMethod.MinMax)
-        int8 = ort.InferenceSession(str(quantized), providers=["CPUExecutionProvider"])
-        rel = []
-        for f in compare_frames:
-            x = _network_inputs(predictor, drive, f)
-            want = _depth(predictor, predictor.model.session.run(None, x)[0])
-            got = _depth(predictor, int8.run(None, x)[0])
-            rel.append(np.abs(got - want) / want)
-        rel = np.concatenate([r.ravel() for r in rel])
-        report = QuantizationReport(drive.name, calib_frames, keep, compare_frames, float(np.median(rel)),
-                                    float(np.percentile(rel, 99)))
-        if not report.depth_rel_p99 <= tolerance:
-            raise ValueError(f"the int8 depth differs from fp32 by {100 * report.depth_rel_p99:.1f} % at p99 on "
-                             f"{len(compare_frames)} frames of {drive.name} (median {100 * report.depth_rel_median:.2f}"
-                             f" %), more than {100 * tolerance:g} %: not written (keep the fp32 export, or allow "
-                             "more with --int8-tolerance)")
+        prepared_model = onnx.load(str(prepared))
+        keep, measured = fp32_nodes(prepared_model), []
+        for attempt in range(MEASURED_ROUNDS + 1):
+            _quantize(prepared, quantized, feeds, keep + measured)
+            median, p99 = _compare(quantized, predictor, drive, compare_frames)
+            if p99 <= tolerance or attempt == MEASURED_ROUNDS:
+                break
+            more = lossiest_convs(prepared_model, quantized, feeds[0], tmp, set(keep + measured), MEASURED_STEP)
+            if not more:
+                break
+            measured += more
+        report = QuantizationReport(drive.name, calib_frames, keep, compare_frames, median, p99, measured=measured)
+        if not p99 <= tolerance:
+            raise ValueError(f"the int8 depth differs from fp32 by {100 * p99:.1f} % at p99 on {len(compare_frames)} "
+                             f"frames of {drive.name} (median {100 * median:.2f} %; {len(measured)} more layers "
+                             f"kept in fp32 as measured), more than {100 * tolerance:g} %: not written (keep the "
+                             "fp32 export, or allow more with --int8-tolerance)")
         model = onnx.load(str(quantized))
         props = {p.key: p.value for p in onnx.load(str(fp32_path), load_external_data=False).metadata_props}
         props[QUANTIZATION_KEY] = jsonio.dumps(asdict(report))

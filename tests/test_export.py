@@ -194,4 +194,6 @@ def test_int8_export_is_calibrated_on_real_frames_and_runs_like_any_onnx(checkpo
     refused = tmp_path / "refused.onnx"
     assert main(["export", "--checkpoint", str(checkpoint), "--out", str(refused), "--int8", "--calibration-drive",
                  str(real_drive_path), "--frames", "4", "--int8-tolerance", "0.0001"]) == 2
-    assert "not written" in capsys.readouterr().err and not refused.exists()
+    err = capsys.readouterr().err
+    # ... after keeping in fp32, 2 at a time, 4 times, the convolutions whose inputs measured lossiest.
+    assert "8 more layers kept in fp32 as measured" in err and "not written" in err and not refused.exists()

@@ -77,6 +77,8 @@ def run(args: argparse.Namespace) -> int:
           f"at most; {time.perf_counter() - t0:.0f} s")
     if drive is not None:
         print(f"{args.out}: int8, {q.size_bytes / 1e6:.1f} MB, calibrated on {len(q.frames)} frames of {q.drive}; "
-              f"kept in fp32: {', '.join(q.fp32_nodes) or 'nothing'}; depth against fp32 on {len(q.compared)} other "
+              f"kept in fp32: {', '.join(q.fp32_nodes) or 'nothing'} (first layers, heads)"
+              f"{'' if not q.measured else ', ' + ', '.join(q.measured) + ' (measured too lossy)'}; "
+              f"depth against fp32 on {len(q.compared)} other "
               f"frames: {100 * q.depth_rel_median:.2f} % median, {100 * q.depth_rel_p99:.2f} % at p99")
     return 0
