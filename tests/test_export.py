@@ -24,6 +24,7 @@ from learn.checkpoint import ModelSpec, load_checkpoint, save_checkpoint
 from learn.inference import DepthPredictor
 from learn.networks.depth_net import ARCHS
 from learn.onnx_network import QUANTIZATION_KEY, SPEC_KEY
+from learn.quantize import quantize_int8
 
 # The depth of an export against its checkpoint's, relative (the goal of the export).
 TOLERANCE = 1e-3
@@ -190,10 +191,9 @@ def test_int8_export_is_calibrated_on_real_frames_and_runs_like_any_onnx(checkpo
     want = DepthPredictor.load(fp32_file).predict(real_drive.image(f), sparse)
     rel = np.abs(int8.predict(real_drive.image(f), sparse) - want) / want
     assert 0 < np.median(rel) < 0.05
-    # A file further from fp32 than asked is not written.
+    # A file further from fp32 than asked is not written, after keeping in fp32, 2 at a time and 4 times,
+    # the convolutions whose inputs measured lossiest (the CLI's --int8-tolerance; the export is not redone).
     refused = tmp_path / "refused.onnx"
-    assert main(["export", "--checkpoint", str(checkpoint), "--out", str(refused), "--int8", "--calibration-drive",
-                 str(real_drive_path), "--frames", "4", "--int8-tolerance", "0.0001"]) == 2
-    err = capsys.readouterr().err
-    # ... after keeping in fp32, 2 at a time, 4 times, the convolutions whose inputs measured lossiest.
-    assert "8 more layers kept in fp32 as measured" in err and "not written" in err and not refused.exists()
+    with pytest.raises(ValueError, match="8 more layers kept in fp32 as measured.*not written"):
+        quantize_int8(fp32_file, refused, DepthPredictor.load(fp32_file), real_drive, 2, tolerance=1e-6)
+    assert not refused.exists()
