@@ -194,6 +194,6 @@ def test_int8_export_is_calibrated_on_real_frames_and_runs_like_any_onnx(checkpo
     # A file further from fp32 than asked is not written, after keeping in fp32, 2 at a time and 4 times,
     # the convolutions whose inputs measured lossiest (the CLI's --int8-tolerance; the export is not redone).
     refused = tmp_path / "refused.onnx"
-    with pytest.raises(ValueError, match="8 more layers kept in fp32 as measured.*not written"):
+    with pytest.raises(ValueError, match=r"8 more layers kept in fp32 as measured.*not written"):
         quantize_int8(fp32_file, refused, DepthPredictor.load(fp32_file), real_drive, 2, tolerance=1e-6)
     assert not refused.exists()
