@@ -182,13 +182,14 @@ def lossiest_convs(prepared_model, quantized: Path, feed: dict, tmp: Path, keep:
 
 
 def quantize_int8(fp32_path: str | Path, out: str | Path, predictor, drive: Drive,
-                  frames: int = DEFAULT_FRAMES, tolerance: float = INT8_TOLERANCE) -> QuantizationReport:
+                  frames: int = DEFAULT_FRAMES, tolerance: float = INT8_TOLERANCE,
+                  rounds: int = MEASURED_ROUNDS) -> QuantizationReport:
     """Write to ``out`` (atomically) the int8 model of the fp32 export ``fp32_path``, calibrated on
     ``frames`` frames of ``drive``; ``predictor``: the fp32 export loaded (it makes the inputs).
 
     Starting from the rules of :func:`fp32_nodes`, while the depth differs from fp32 by more than
     ``tolerance`` at p99, the :data:`MEASURED_STEP` convolutions whose inputs measure lossiest
-    (:func:`lossiest_convs`) are kept in fp32 too, at most :data:`MEASURED_ROUNDS` times; ValueError,
+    (:func:`lossiest_convs`) are kept in fp32 too, at most ``rounds`` times; ValueError,
     nothing written, when it still differs by more."""
     import onnx
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -201,10 +202,10 @@ def quantize_int8(fp32_path: str | Path, out: str | Path, predictor, drive: Driv
         quant_pre_process(str(fp32_path), str(prepared), skip_symbolic_shape=True)
         prepared_model = onnx.load(str(prepared))
         keep, measured = fp32_nodes(prepared_model), []
-        for attempt in range(MEASURED_ROUNDS + 1):
+        for attempt in range(rounds + 1):
             _quantize(prepared, quantized, feeds, keep + measured)
             median, p99 = _compare(quantized, predictor, drive, compare_frames)
-            if p99 <= tolerance or attempt == MEASURED_ROUNDS:
+            if p99 <= tolerance or attempt == rounds:
                 break
             more = lossiest_convs(prepared_model, quantized, feeds[0], tmp, set(keep + measured), MEASURED_STEP)
             if not more:

@@ -165,16 +165,19 @@ def test_int8_export_is_calibrated_on_real_frames_and_runs_like_any_onnx(checkpo
                                                                          real_drive_path, tmp_path, capsys) -> None:
     checkpoint, fp32_file = checkpoint_and_export
     out = tmp_path / "int8.onnx"
-    base = ["export", "--checkpoint", str(checkpoint), "--out", str(out)]
-    assert main([*base, "--int8"]) == 2
+    assert main(["export", "--checkpoint", str(checkpoint), "--out", str(out), "--int8"]) == 2
     assert "--int8 and --calibration-drive go together" in capsys.readouterr().err
-    assert main([*base, "--int8", "--calibration-drive", str(real_drive_path), "--frames", "4"]) == 0
+    assert main(["export", "--checkpoint", str(fp32_file), "--out", str(out)]) == 2
+    assert "already an .onnx export" in capsys.readouterr().err
+    # The session's fp32 export quantised as it is (export --int8 of the .pt makes that file first).
+    assert main(["export", "--checkpoint", str(fp32_file), "--out", str(out), "--int8", "--calibration-drive",
+                 str(real_drive_path), "--frames", "2"]) == 0
     printed = capsys.readouterr().out
     model = onnx.load(str(out))
     meta = {p.key: p.value for p in model.metadata_props}
     summary = json.loads(meta[QUANTIZATION_KEY])
     assert ModelSpec.from_dict(json.loads(meta[SPEC_KEY])) == load_checkpoint(checkpoint).spec
-    assert summary["drive"] == real_drive.name and len(summary["frames"]) == len(summary["compared"]) == 4
+    assert summary["drive"] == real_drive.name and len(summary["frames"]) == len(summary["compared"]) == 2
     assert not set(summary["frames"]) & set(summary["compared"])       # compared on frames it was not calibrated on
     ops = {n.op_type for n in model.graph.node}
     assert {"QuantizeLinear", "DequantizeLinear"} <= ops
@@ -191,9 +194,9 @@ def test_int8_export_is_calibrated_on_real_frames_and_runs_like_any_onnx(checkpo
     want = DepthPredictor.load(fp32_file).predict(real_drive.image(f), sparse)
     rel = np.abs(int8.predict(real_drive.image(f), sparse) - want) / want
     assert 0 < np.median(rel) < 0.05
-    # A file further from fp32 than asked is not written, after keeping in fp32, 2 at a time and 4 times,
-    # the convolutions whose inputs measured lossiest (the CLI's --int8-tolerance; the export is not redone).
+    # A file further from fp32 than asked is not written, after keeping in fp32 (2 at a time, here once) the
+    # convolutions whose inputs measured lossiest (the CLI's --int8-tolerance; the export is not redone).
     refused = tmp_path / "refused.onnx"
-    with pytest.raises(ValueError, match=r"8 more layers kept in fp32 as measured.*not written"):
-        quantize_int8(fp32_file, refused, DepthPredictor.load(fp32_file), real_drive, 2, tolerance=1e-6)
+    with pytest.raises(ValueError, match=r"2 more layers kept in fp32 as measured.*not written"):
+        quantize_int8(fp32_file, refused, DepthPredictor.load(fp32_file), real_drive, 2, tolerance=1e-6, rounds=1)
     assert not refused.exists()

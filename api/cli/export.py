@@ -14,7 +14,7 @@ from learn.checkpoint import load_checkpoint
 from learn.export import OPSET, TOLERANCE, export_onnx
 from learn.inference import DepthPredictor
 from learn.networks.depth_net import DISPLAY_NAMES
-from learn.onnx_network import input_names
+from learn.onnx_network import input_names, is_onnx_path
 from learn.quantize import DEFAULT_FRAMES, INT8_TOLERANCE, check_calibration_drive, quantize_int8
 
 
@@ -27,7 +27,9 @@ def configure(p: argparse.ArgumentParser) -> None:
                      "`evaluate` and `serve` (LIDARTOUCH_CHECKPOINT) take the .onnx wherever they take a "
                      "checkpoint and run it with ONNX Runtime. The file is checked with onnx.checker and run "
                      f"beside the checkpoint before it is written (depth within {TOLERANCE:g}, relative, at p99).")
-    p.add_argument("--checkpoint", required=True, help="a lidartouch checkpoint (.pt)")
+    p.add_argument("--checkpoint", required=True,
+                   help="a lidartouch checkpoint (.pt); with --int8 also an fp32 .onnx written by export, quantised "
+                        "as it is")
     p.add_argument("--out", required=True, help="the ONNX file to write (.onnx)")
     p.add_argument("--opset", type=int, default=OPSET, help=f"ONNX opset (default {OPSET})")
     p.add_argument("--int8", action="store_true",
@@ -49,12 +51,14 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError("--out must end in .onnx (predict, evaluate and serve tell the formats apart by it)")
     if args.int8 != bool(args.calibration_drive):
         raise CommandError("--int8 and --calibration-drive go together (int8 is calibrated on real frames)")
+    if is_onnx_path(args.checkpoint):
+        if not args.int8:
+            raise CommandError("--checkpoint is already an .onnx export: give --int8 to quantise it, or a .pt")
+        return _int8(args, DepthPredictor.load(args.checkpoint), Path(args.checkpoint))
     ckpt = load_checkpoint(args.checkpoint)
     spec = ckpt.spec
-    drive = None
     if args.int8:
-        drive = open_drive(args.calibration_drive)
-        check_calibration_drive(drive, spec)
+        check_calibration_drive(open_drive(args.calibration_drive), spec)
     print(f"exporting {DISPLAY_NAMES[spec.arch]} {spec.height}x{spec.width} ...", file=sys.stderr, flush=True)
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
@@ -63,22 +67,28 @@ def run(args: argparse.Namespace) -> int:
             report = export_onnx(ckpt, fp32_path, args.opset)
         except ValueError as exc:
             raise CommandError(str(exc)) from None
-        if drive is not None:
-            print(f"calibrating int8 on {args.frames} frames of {drive.name} ...", file=sys.stderr, flush=True)
-            try:
-                q = quantize_int8(fp32_path, args.out, DepthPredictor.load(fp32_path), drive, args.frames,
-                                  args.int8_tolerance / 100)
-            except ValueError as exc:
-                raise CommandError(str(exc)) from None
-    inputs = ", ".join(input_names(spec))
-    print(f"{report.path}: {DISPLAY_NAMES[spec.arch]} at {spec.height}x{spec.width} ({inputs} -> disparity), step "
-          f"{report.step}, opset {report.opset}, {report.size_bytes / 1e6:.1f} MB; onnx.checker passed; ONNX Runtime's "
-          f"depth against the checkpoint's: {report.depth_rel_p99:.1e} relative at p99, {report.depth_rel_max:.1e} "
-          f"at most; {time.perf_counter() - t0:.0f} s")
-    if drive is not None:
-        print(f"{args.out}: int8, {q.size_bytes / 1e6:.1f} MB, calibrated on {len(q.frames)} frames of {q.drive}; "
-              f"kept in fp32: {', '.join(q.fp32_nodes) or 'nothing'} (first layers, heads)"
-              f"{'' if not q.measured else ', ' + ', '.join(q.measured) + ' (measured too lossy)'}; "
-              f"depth against fp32 on {len(q.compared)} other "
-              f"frames: {100 * q.depth_rel_median:.2f} % median, {100 * q.depth_rel_p99:.2f} % at p99")
+        inputs = ", ".join(input_names(spec))
+        print(f"{report.path}: {DISPLAY_NAMES[spec.arch]} at {spec.height}x{spec.width} ({inputs} -> disparity), "
+              f"step {report.step}, opset {report.opset}, {report.size_bytes / 1e6:.1f} MB; onnx.checker passed; ONNX "
+              f"Runtime's depth against the checkpoint's: {report.depth_rel_p99:.1e} relative at p99, "
+              f"{report.depth_rel_max:.1e} at most; {time.perf_counter() - t0:.0f} s")
+        if args.int8:
+            _int8(args, DepthPredictor.load(fp32_path), fp32_path)
+    return 0
+
+
+def _int8(args: argparse.Namespace, fp32: DepthPredictor, fp32_path: Path) -> int:
+    """Quantise the fp32 export ``fp32_path`` (loaded as ``fp32``) into ``args.out``."""
+    drive = open_drive(args.calibration_drive)
+    check_calibration_drive(drive, fp32.spec)
+    print(f"calibrating int8 on {args.frames} frames of {drive.name} ...", file=sys.stderr, flush=True)
+    try:
+        q = quantize_int8(fp32_path, args.out, fp32, drive, args.frames, args.int8_tolerance / 100)
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
+    print(f"{args.out}: int8, {q.size_bytes / 1e6:.1f} MB, calibrated on {len(q.frames)} frames of {q.drive}; "
+          f"kept in fp32: {', '.join(q.fp32_nodes) or 'nothing'} (first layers, heads)"
+          f"{'' if not q.measured else ', ' + ', '.join(q.measured) + ' (measured too lossy)'}; "
+          f"depth against fp32 on {len(q.compared)} other "
+          f"frames: {100 * q.depth_rel_median:.2f} % median, {100 * q.depth_rel_p99:.2f} % at p99")
     return 0
