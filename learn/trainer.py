@@ -56,7 +56,8 @@ def dataset_config(cfg: TrainConfig, train: bool = True) -> DatasetConfig:
                          cache_images=cfg.data.cache_images, cache_dir=cfg.data.cache_dir,
                          prior=None if cfg.model.prior == "none" else cfg.model.prior,
                          holdout_ring_prob=cfg.data.holdout_ring_prob if train else 0.0,
-                         graph_strides=network.graph_strides, graph_k=network.graph_k)
+                         # Graphs for the batches the network is fed; evaluation predicts frame by frame.
+                         graph_strides=network.graph_strides if train else (), graph_k=network.graph_k)
 
 
 def network_lidar(batch: Batch, spec: ModelSpec) -> torch.Tensor | None:
@@ -155,7 +156,7 @@ def seed_everything(seed: int) -> None:
 
 
 def _diagnostics(disp0: torch.Tensor, sparse: torch.Tensor, T: torch.Tensor | None,
-                 valid: torch.Tensor) -> dict[str, float]:
+                 valid: torch.Tensor) -> dict[str, torch.Tensor]:
     """The overfitting signs of the paper's appendix: median disparity with and without LiDAR, |t|
     (NaN where there is none: the masks' sizes are not read back to decide)."""
     has = sparse > 0
@@ -170,10 +171,11 @@ def _diagnostics(disp0: torch.Tensor, sparse: torch.Tensor, T: torch.Tensor | No
 
 @dataclass
 class StepResult:
-    """What one optimisation step reports: the loss parts, diagnostics and learning rate, and the
+    """What one optimisation step reports: the loss parts and diagnostics (0-dim tensors, on the device
+    until :func:`learn.objective.read_values` reads them) and the learning rate, and the
     full-resolution depth of the batch's scale 0 (B, 1, H, W), metres."""
 
-    values: dict[str, float]
+    values: dict[str, torch.Tensor | float]
     depth: torch.Tensor | None
 
 
