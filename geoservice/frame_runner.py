@@ -99,12 +99,13 @@ def run_frames(source: FrameSource, prepare: Callable[[Frame], Any], infer: Call
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     todo = [not (skip_existing and (out / f"{n}.png").is_file()) for n in source.names]
-    frames = iter(source)
+    # One iterator of (frame, wanted) for every call of next_inputs: each goes on where the last stopped.
+    frames = zip(iter(source), todo, strict=False)
     t0 = time.perf_counter()
     network: list[float | None] = []
 
     def next_inputs() -> tuple[Frame, Any] | None:
-        for frame, wanted in zip(frames, todo, strict=False):
+        for frame, wanted in frames:
             if wanted:
                 return frame, prepare(frame)
         return None

@@ -49,13 +49,17 @@ def test_predict_a_drive_in_one_process(real_drive_path, trained_checkpoint, sin
     assert summary["frames"] == 4 and summary["skipped"] == 0 and summary["network_frames_per_s"] > 0
     assert summary["model"]["arch"] == "monodepth2l"
     assert "4 frames in" in capsys.readouterr().out
-    # Again with --skip-existing: nothing to do; a removed frame is made again.
-    (out / "0000000002.png").unlink()
+    # Again with --skip-existing: only the removed frames are made again, each as it was.
+    for f in (0, 2):
+        (out / f"{f:010d}.png").unlink()
+    (out / "0000000003.png").write_bytes(b"kept as it is")
     assert main(["predict", "--checkpoint", str(trained_checkpoint), "--drive", str(real_drive_path),
                  "--frames", "0:3", "--out", str(out), "--quiet", "--skip-existing"]) == 0
     summary = json.loads((out / "predict.json").read_text())
-    assert (summary["frames"], summary["skipped"]) == (1, 3)
-    np.testing.assert_allclose(_written(out, "0000000002"), single[2], atol=1 / 256 + 1e-6)
+    assert (summary["frames"], summary["skipped"]) == (2, 2)
+    assert (out / "0000000003.png").read_bytes() == b"kept as it is"
+    for f in (0, 2):
+        np.testing.assert_allclose(_written(out, f"{f:010d}"), single[f], atol=1 / 256 + 1e-6)
 
 
 def test_predict_a_folder_of_images_with_their_scans(real_drive, trained_checkpoint, single, tmp_path,
