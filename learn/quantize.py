@@ -79,18 +79,18 @@ INPUT_OPS = {"Cast", "Identity", "Add", "Sub", "Mul", "Div", "Where", "Greater",
              "Concat", "Max", "Min"}
 
 
-def _upstream(producers: dict, name: str, ops: set, seen: set) -> list:
-    """The nodes that produce ``name`` through ``ops``: the first other node on each path (None for a
-    graph input; nothing for a weight or a constant)."""
+def _upstream(producers: dict, inputs: set[str], name: str, ops: set, seen: set) -> list:
+    """The nodes that produce ``name`` through ``ops``: the first other node on each path (None for one
+    of the graph's ``inputs``; nothing for a weight or a constant)."""
     node = producers.get(name)
     if node is None:
-        return [None] if name in producers["<inputs>"] else []
+        return [None] if name in inputs else []
     if node.name in seen:
         return []
     seen.add(node.name)
     if node.op_type not in ops:
         return [node]
-    return [n for i in node.input for n in _upstream(producers, i, ops, seen)]
+    return [n for i in node.input for n in _upstream(producers, inputs, i, ops, seen)]
 
 
 def fp32_nodes(model) -> list[str]:
@@ -98,13 +98,13 @@ def fp32_nodes(model) -> list[str]:
     :data:`HEAD_OPS` only (the disparity heads), and those that read a graph input through
     :data:`INPUT_OPS` only (the first layer of each branch)."""
     producers = {o: n for n in model.graph.node for o in n.output}
-    producers["<inputs>"] = {i.name for i in model.graph.input}
+    inputs = {i.name for i in model.graph.input}
     keep = set()
     for node in model.graph.node:
         if node.op_type == "Sigmoid":
-            keep.update(n.name for n in _upstream(producers, node.input[0], HEAD_OPS, set()) if n is not None
-                        and n.op_type == "Conv")
-        if node.op_type == "Conv" and None in _upstream(producers, node.input[0], INPUT_OPS, set()):
+            keep.update(n.name for n in _upstream(producers, inputs, node.input[0], HEAD_OPS, set())
+                        if n is not None and n.op_type == "Conv")
+        if node.op_type == "Conv" and None in _upstream(producers, inputs, node.input[0], INPUT_OPS, set()):
             keep.add(node.name)
     return sorted(keep)
 
@@ -145,12 +145,13 @@ def _compare(quantized: Path, predictor, drive: Drive, frames: list[int]) -> tup
     return float(np.median(rel)), float(np.percentile(rel, 99))
 
 
-def lossiest_convs(prepared_model, quantized: Path, feed: dict, tmp: Path, keep: set[str], n: int) -> list[str]:
+def lossiest_convs(prepared: Path, prepared_model, quantized: Path, feed: dict, tmp: Path, keep: set[str],
+                   n: int) -> list[str]:
     """The ``n`` Conv nodes (not in ``keep``) whose quantised input loses the most: the signal to
     quantisation noise ratio of every activation before and after its QuantizeLinear / DequantizeLinear
     pair in ``quantized`` on one frame (ONNX Runtime's qdq_loss_debug), lowest first, each mapped to
-    the convolutions that read it in ``prepared_model``."""
-    import onnx
+    the convolutions that read it in ``prepared_model`` (the fp32 file ``prepared``, loaded), beside
+    whose activations the quantised ones are measured."""
     from onnxruntime.quantization.qdq_loss_debug import (
         collect_activations,
         compute_activation_error,
@@ -161,8 +162,7 @@ def lossiest_convs(prepared_model, quantized: Path, feed: dict, tmp: Path, keep:
     augmented, floats = tmp / "augmented.onnx", tmp / "floats.onnx"
     modify_model_output_intermediate_tensors(str(quantized), str(augmented),
                                              op_types_for_saving=["QuantizeLinear", "DequantizeLinear"])
-    onnx.save(prepared_model, str(tmp / "prepared_copy.onnx"))
-    modify_model_output_intermediate_tensors(str(tmp / "prepared_copy.onnx"), str(floats), op_types_for_saving=["Conv"])
+    modify_model_output_intermediate_tensors(str(prepared), str(floats), op_types_for_saving=["Conv"])
     matched = create_activation_matching(collect_activations(str(augmented), _Feeds([feed])),
                                          collect_activations(str(floats), _Feeds([feed])))
     errors = compute_activation_error({k: v for k, v in matched.items()
@@ -207,7 +207,8 @@ def quantize_int8(fp32_path: str | Path, out: str | Path, predictor, drive: Driv
             median, p99 = _compare(quantized, predictor, drive, compare_frames)
             if p99 <= tolerance or attempt == rounds:
                 break
-            more = lossiest_convs(prepared_model, quantized, feeds[0], tmp, set(keep + measured), MEASURED_STEP)
+            more = lossiest_convs(prepared, prepared_model, quantized, feeds[0], tmp, set(keep + measured),
+                                  MEASURED_STEP)
             if not more:
                 break
             measured += more
