@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from geoservice.errors import DataError
 from geoservice.projection import scale_intrinsics
 from geoservice.types import SparseDepth
+from learn import int8_cpu
 from learn.checkpoint import Checkpoint, ModelSpec, load_checkpoint
 from learn.config import Precision
 from learn.data.resize import prior_map, resize_image, resize_sparse_depth, sparse_map_to_points
@@ -128,6 +129,15 @@ class DepthPredictor:
     @property
     def needs_lidar(self) -> bool:
         return self.spec.needs_lidar
+
+    @property
+    def warning(self) -> str | None:
+        """One line where this model may compute wrong depth on this CPU (an int8 file made for CPUs
+        with VNNI on an x86 CPU without: :func:`learn.int8_cpu.mismatch_warning`), else None."""
+        if not isinstance(self.model, OnnxNetwork) or self.model.quantization is None:
+            return None
+        return int8_cpu.mismatch_warning(self.model.quantization, int8_cpu.this_cpu(),
+                                         Path(self.source).name or "this model")
 
     def describe(self) -> str:
         """One line of what runs the network and why (printed at start-up by predict and evaluate,

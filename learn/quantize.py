@@ -8,7 +8,12 @@ sigmoid (an int8 logit moves a far depth by a few per cent, as bf16 logits did: 
 and the first convolution of each input (the LiDAR's inverse depth spans 0 to 1 / min_depth, one
 scale for all of it loses the far returns). The int8 file's depth is then compared with the fp32
 file's on other frames of the drive (the ones between the calibration frames); the summary (frames,
-kept layers, median / p99 relative difference) goes into the file's metadata beside the spec.
+kept layers, median / p99 relative difference, the int8 target and the CPU it was made on) goes into
+the file's metadata beside the spec.
+
+The weights are 8-bit for CPUs with VNNI or AMX, 7-bit (ONNX Runtime's ``reduce_range``) for the
+others, whose int8 sums can saturate with 8 bits: the target is chosen by the CPU the export runs on,
+or asked for (:mod:`learn.int8_cpu`).
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from geoservice.drive import Drive
 from geoservice.errors import DataError
 from geoservice.fileio import atomic_write_bytes
 from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from learn.int8_cpu import CpuInfo, Target, choose_target, reduce_range, this_cpu
 from learn.networks.base import disp_to_depth
 from learn.onnx_network import QUANTIZATION_KEY, input_names
 
@@ -42,7 +48,8 @@ class QuantizationReport:
     """drive / frames: the calibration frames; fp32_nodes: the layers kept in fp32 by rule (the first
     layer of each input, the disparity heads); measured: those kept in fp32 because they measured too
     lossy; compared: the frames the int8 depth was compared on; depth_rel_median / _p99: relative to
-    the fp32 file's."""
+    the fp32 file's (as computed on the CPU it was made on); target: "vnni" (8-bit weights) or
+    "portable" (7-bit), weight_bits; made_on: that CPU (:meth:`learn.int8_cpu.CpuInfo.describe`)."""
 
     drive: str
     frames: list[int]
@@ -52,6 +59,10 @@ class QuantizationReport:
     depth_rel_p99: float
     measured: list[str] = field(default_factory=list)
     size_bytes: int = 0
+    # A summary without these was written before targets existed, with 8-bit weights.
+    target: Target = "vnni"
+    weight_bits: int = 8
+    made_on: str = ""
 
 
 def spread(frames: list[int], n: int) -> tuple[list[int], list[int]]:
@@ -123,12 +134,13 @@ class _Feeds:
         return self.items
 
 
-def _quantize(prepared: Path, out: Path, feeds: list[dict], keep: list[str]) -> None:
+def _quantize(prepared: Path, out: Path, feeds: list[dict], keep: list[str], target: Target) -> None:
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
     quantize_static(str(prepared), str(out), _Feeds(feeds), quant_format=QuantFormat.QDQ, per_channel=True,
-                    activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, op_types_to_quantize=["Conv"],
-                    nodes_to_exclude=keep, calibrate_method=CalibrationMethod.MinMax)
+                    reduce_range=reduce_range(target), activation_type=QuantType.QUInt8,
+                    weight_type=QuantType.QInt8, op_types_to_quantize=["Conv"], nodes_to_exclude=keep,
+                    calibrate_method=CalibrationMethod.MinMax)
 
 
 def _compare(quantized: Path, predictor, drive: Drive, frames: list[int]) -> tuple[float, float]:
@@ -183,9 +195,12 @@ def lossiest_convs(prepared: Path, prepared_model, quantized: Path, feed: dict, 
 
 def quantize_int8(fp32_path: str | Path, out: str | Path, predictor, drive: Drive,
                   frames: int = DEFAULT_FRAMES, tolerance: float = INT8_TOLERANCE,
-                  rounds: int = MEASURED_ROUNDS) -> QuantizationReport:
+                  rounds: int = MEASURED_ROUNDS, target: Target | str = "auto",
+                  cpu: CpuInfo | None = None) -> QuantizationReport:
     """Write to ``out`` (atomically) the int8 model of the fp32 export ``fp32_path``, calibrated on
     ``frames`` frames of ``drive``; ``predictor``: the fp32 export loaded (it makes the inputs).
+    ``target``: "vnni", "portable", or "auto": chosen by ``cpu`` (default: this CPU), which also
+    computes the comparison with fp32.
 
     Starting from the rules of :func:`fp32_nodes`, while the depth differs from fp32 by more than
     ``tolerance`` at p99, the :data:`MEASURED_STEP` convolutions whose inputs measure lossiest
@@ -194,6 +209,8 @@ def quantize_int8(fp32_path: str | Path, out: str | Path, predictor, drive: Driv
     import onnx
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
+    cpu = cpu or this_cpu()
+    target = choose_target(target, cpu)
     calib_frames, compare_frames = spread([f for f in drive.frames if f in set(drive.image_frames)], frames)
     feeds = [_network_inputs(predictor, drive, f) for f in calib_frames]
     with tempfile.TemporaryDirectory() as tmp:
@@ -203,7 +220,7 @@ def quantize_int8(fp32_path: str | Path, out: str | Path, predictor, drive: Driv
         prepared_model = onnx.load(str(prepared))
         keep, measured = fp32_nodes(prepared_model), []
         for attempt in range(rounds + 1):
-            _quantize(prepared, quantized, feeds, keep + measured)
+            _quantize(prepared, quantized, feeds, keep + measured, target)
             median, p99 = _compare(quantized, predictor, drive, compare_frames)
             if p99 <= tolerance or attempt == rounds:
                 break
@@ -212,12 +229,15 @@ def quantize_int8(fp32_path: str | Path, out: str | Path, predictor, drive: Driv
             if not more:
                 break
             measured += more
-        report = QuantizationReport(drive.name, calib_frames, keep, compare_frames, median, p99, measured=measured)
+        report = QuantizationReport(drive.name, calib_frames, keep, compare_frames, median, p99, measured=measured,
+                                    target=target, weight_bits=7 if reduce_range(target) else 8,
+                                    made_on=cpu.describe())
         if not p99 <= tolerance:
             raise ValueError(f"the int8 depth differs from fp32 by {100 * p99:.1f} % at p99 on {len(compare_frames)} "
                              f"frames of {drive.name} (median {100 * median:.2f} %; {len(measured)} more layers "
-                             f"kept in fp32 as measured), more than {100 * tolerance:g} %: not written (keep the "
-                             "fp32 export, or allow more with --int8-tolerance)")
+                             f"kept in fp32 as measured; target {target}, on {cpu.describe()}), more than "
+                             f"{100 * tolerance:g} %: not written (keep the fp32 export, or allow more with "
+                             "--int8-tolerance)")
         model = onnx.load(str(quantized))
         props = {p.key: p.value for p in onnx.load(str(fp32_path), load_external_data=False).metadata_props}
         props[QUANTIZATION_KEY] = jsonio.dumps(asdict(report))

@@ -20,11 +20,12 @@ from api.service.settings import Settings
 from geoservice.depth_png import decode_depth_png, read_depth_png
 from geoservice.errors import DataError
 from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from learn import int8_cpu
 from learn.checkpoint import ModelSpec, load_checkpoint, save_checkpoint
 from learn.inference import DepthPredictor
 from learn.networks.depth_net import ARCHS
 from learn.onnx_network import QUANTIZATION_KEY, SPEC_KEY
-from learn.quantize import quantize_int8
+from learn.quantize import INT8_TOLERANCE, quantize_int8
 
 # The depth of an export against its checkpoint's, relative (the goal of the export).
 TOLERANCE = 1e-3
@@ -161,6 +162,14 @@ def test_export_refuses_an_output_that_is_not_onnx(checkpoint_and_export, tmp_pa
     assert not (tmp_path / "x.onnx").exists()
 
 
+def int8_weights(model) -> np.ndarray:
+    """Every quantised weight of an int8 ONNX model (the int8 initialisers its DequantizeLinear nodes read)."""
+    int8 = {t.name: onnx.numpy_helper.to_array(t) for t in model.graph.initializer
+            if t.data_type == onnx.TensorProto.INT8}
+    names = {n.input[0] for n in model.graph.node if n.op_type == "DequantizeLinear"} & set(int8)
+    return np.concatenate([int8[n].ravel().astype(np.int32) for n in sorted(names)])
+
+
 def test_int8_export_is_calibrated_on_real_frames_and_runs_like_any_onnx(checkpoint_and_export, real_drive,
                                                                          real_drive_path, tmp_path, capsys) -> None:
     checkpoint, fp32_file = checkpoint_and_export
@@ -178,6 +187,14 @@ def test_int8_export_is_calibrated_on_real_frames_and_runs_like_any_onnx(checkpo
     summary = json.loads(meta[QUANTIZATION_KEY])
     assert ModelSpec.from_dict(json.loads(meta[SPEC_KEY])) == load_checkpoint(checkpoint).spec
     assert summary["drive"] == real_drive.name and len(summary["frames"]) == len(summary["compared"]) == 2
+    # The target this CPU computes right: 8-bit weights with VNNI / AMX, else 7-bit (they never saturate).
+    cpu = int8_cpu.this_cpu()
+    target = int8_cpu.choose_target("auto", cpu)
+    assert (summary["target"], summary["made_on"]) == (target, cpu.describe())
+    assert f"target {target}" in printed and cpu.describe() in printed
+    weights = int8_weights(model)
+    assert summary["weight_bits"] == {"portable": 7, "vnni": 8}[target]
+    assert np.abs(weights).max() == {"portable": 64, "vnni": 127}[target]
     assert not set(summary["frames"]) & set(summary["compared"])       # compared on frames it was not calibrated on
     ops = {n.op_type for n in model.graph.node}
     assert {"QuantizeLinear", "DequantizeLinear"} <= ops
@@ -186,7 +203,8 @@ def test_int8_export_is_calibrated_on_real_frames_and_runs_like_any_onnx(checkpo
     assert len(summary["fp32_nodes"]) == 3 and set(summary["fp32_nodes"]) <= names
     assert ", ".join(summary["fp32_nodes"]) in printed and f"{100 * summary['depth_rel_p99']:.2f} % at p99" in printed
     assert out.stat().st_size < 0.5 * fp32_file.stat().st_size
-    assert 0 < summary["depth_rel_median"] < summary["depth_rel_p99"] < 0.05
+    # Written, so within the tolerance on this CPU with the target chosen for it.
+    assert 0 < summary["depth_rel_median"] < summary["depth_rel_p99"] <= INT8_TOLERANCE
     int8 = DepthPredictor.load(out)
     assert int8.precision == "int8" and int8.info["precision"] == "int8"
     f = summary["compared"][0]
@@ -200,3 +218,4 @@ def test_int8_export_is_calibrated_on_real_frames_and_runs_like_any_onnx(checkpo
     with pytest.raises(ValueError, match=r"2 more layers kept in fp32 as measured.*not written"):
         quantize_int8(fp32_file, refused, DepthPredictor.load(fp32_file), real_drive, 2, tolerance=1e-6, rounds=1)
     assert not refused.exists()
+

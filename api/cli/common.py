@@ -27,6 +27,14 @@ def progress_bar(total: int, desc: str, quiet: bool = False) -> Iterator[Callabl
         bar.close()
 
 
+def announce(predictor, prefix: str = "") -> None:
+    """What runs the network (:meth:`learn.inference.DepthPredictor.describe`) on standard error at
+    start-up, and on a line of its own the warning of a model this CPU may compute wrong, if any."""
+    print(f"{prefix}{predictor.describe()}", file=sys.stderr)
+    if predictor.warning:
+        print(predictor.warning, file=sys.stderr)
+
+
 def print_json(obj) -> None:
     """Strict JSON on standard output: absent or non-finite numbers are null."""
     sys.stdout.write(jsonio.dumps(obj, indent=1) + "\n")

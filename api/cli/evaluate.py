@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from api.cli.common import CommandError, add_inference_options, print_json, print_table, progress_bar
+from api.cli.common import CommandError, add_inference_options, announce, print_json, print_table, progress_bar
 from geoservice.completion import METHODS
 from geoservice.drive import open_drive
 from geoservice.errors import DataError
@@ -97,7 +97,7 @@ def _evaluate(args, predictors: list) -> list[Evaluation]:
 
 def run(args: argparse.Namespace) -> int:
     predictor = DepthPredictor.load(args.checkpoint, args.device, args.precision, args.compile)
-    print(predictor.describe(), file=sys.stderr)
+    announce(predictor)
     beams = predictor.spec.beams if predictor.needs_lidar else 4
     classical = [] if args.no_classical else [ClassicalPredictor(m, beams) for m in METHODS]
     result, *baselines = _evaluate(args, [predictor, *classical])

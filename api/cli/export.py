@@ -13,6 +13,7 @@ from geoservice.drive import open_drive
 from learn.checkpoint import load_checkpoint
 from learn.export import OPSET, TOLERANCE, export_onnx
 from learn.inference import DepthPredictor
+from learn.int8_cpu import TARGETS
 from learn.networks.depth_net import DISPLAY_NAMES
 from learn.onnx_network import input_names, is_onnx_path
 from learn.quantize import DEFAULT_FRAMES, INT8_TOLERANCE, check_calibration_drive, quantize_int8
@@ -41,6 +42,11 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--int8-tolerance", type=float, default=100 * INT8_TOLERANCE, metavar="PERCENT",
                    help=f"with --int8: the largest depth difference to fp32 at p99 of the compared frames that is "
                         f"written (default {100 * INT8_TOLERANCE:g} %%)")
+    p.add_argument("--int8-target", choices=("auto", *TARGETS), default="auto",
+                   help="with --int8: the CPUs the file is for. vnni: 8-bit weights, for x86 CPUs with VNNI or AMX "
+                        "(elsewhere ONNX Runtime's int8 sums can saturate: wrong depth); portable: 7-bit weights, "
+                        "right on every CPU (a file made on one machine to serve on others); auto (default): vnni "
+                        "where this CPU has VNNI, else portable. The choice and this CPU go into the metadata")
     p.add_argument("--frames", type=int, default=DEFAULT_FRAMES,
                    help=f"with --int8: calibration frames, spread over the drive (default {DEFAULT_FRAMES})")
     p.set_defaults(func=run)
@@ -83,10 +89,13 @@ def _int8(args: argparse.Namespace, fp32: DepthPredictor, fp32_path: Path) -> in
     check_calibration_drive(drive, fp32.spec)
     print(f"calibrating int8 on {args.frames} frames of {drive.name} ...", file=sys.stderr, flush=True)
     try:
-        q = quantize_int8(fp32_path, args.out, fp32, drive, args.frames, args.int8_tolerance / 100)
+        q = quantize_int8(fp32_path, args.out, fp32, drive, args.frames, args.int8_tolerance / 100,
+                          target=args.int8_target)
     except ValueError as exc:
         raise CommandError(str(exc)) from None
-    print(f"{args.out}: int8, {q.size_bytes / 1e6:.1f} MB, calibrated on {len(q.frames)} frames of {q.drive}; "
+    print(f"{args.out}: int8 for {'CPUs with VNNI' if q.target == 'vnni' else 'every CPU'} (target {q.target}, "
+          f"{q.weight_bits}-bit weights, made on {q.made_on}), {q.size_bytes / 1e6:.1f} MB, "
+          f"calibrated on {len(q.frames)} frames of {q.drive}; "
           f"kept in fp32: {', '.join(q.fp32_nodes) or 'nothing'} (first layers, heads)"
           f"{'' if not q.measured else ', ' + ', '.join(q.measured) + ' (measured too lossy)'}; "
           f"depth against fp32 on {len(q.compared)} other "

@@ -4,12 +4,11 @@ folder of images or a video in one process (:mod:`geoservice.frame_runner`)."""
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
 
-from api.cli.common import CommandError, add_inference_options
+from api.cli.common import CommandError, add_inference_options, announce
 from geoservice.calibration import load_calibration
 from geoservice.depth_png import write_depth_png
 from geoservice.drive import open_drive
@@ -110,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
     if args.scans or args.frames or args.skip_existing:
         raise CommandError("--scans, --frames and --skip-existing go with --drive, --images or --video")
     predictor = DepthPredictor.load(args.checkpoint, args.device, args.precision, args.compile)
-    print(predictor.describe(), file=sys.stderr)
+    announce(predictor)
     image = read_image(args.image)
     h, w = image.shape[:2]
     if args.scan and not args.calib:
@@ -138,7 +137,7 @@ def run_many(args: argparse.Namespace) -> int:
     if predictor.needs_lidar and not source.has_scans:
         raise CommandError(f"this {predictor.spec.arch} checkpoint needs the LiDAR: give --scans (and --calib), "
                            "or a --drive with its velodyne_points")
-    print(f"{len(source)} frames; {predictor.describe()}", file=sys.stderr)
+    announce(predictor, f"{len(source)} frames; ")
     predictor.warm_up()
 
     def prepare(frame: Frame) -> tuple[tuple, tuple[int, int], np.ndarray | None]:
