@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -21,6 +22,24 @@ def data_root() -> Path:
 
 def real_drive_path() -> Path:
     return data_root() / "kitti_raw" / "2011_09_26" / "2011_09_26_drive_0009_sync"
+
+
+def median_ms_in_rounds(fns: dict, rounds: int = 3, block: int = 5) -> dict[str, float]:
+    """Milliseconds per call of each of ``fns`` (name -> fn()), measured side by side: in each of
+    ``rounds`` rounds every fn runs once to warm up, then ``block`` timed calls in a row; the median of
+    the rounds' medians. The machine's speed drifts over a minute (eager fp32 235-297 ms a frame in
+    one hour), so the paths are timed in the same stretch of time, not one after the other."""
+    medians: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            fn()
+            times = []
+            for _ in range(block):
+                t = time.perf_counter()
+                fn()
+                times.append(1000 * (time.perf_counter() - t))
+            medians[name].append(statistics.median(times))
+    return {name: statistics.median(v) for name, v in medians.items()}
 
 
 def best_of(fn, repeat: int = 3) -> float:

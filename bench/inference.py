@@ -9,24 +9,24 @@ seeded weights (its own arch and size), for the accuracy of int8 on weights that
 Per row: ms per frame of the whole `DepthPredictor.predict` of a real 1242x375 frame with its 4-beam
 LiDAR (resize, network, upsampling, depth), of the network alone at the training size, and the relative
 depth difference of the path to eager fp32 (median and p99 over the frame's pixels). Networks are
-initialised from a fixed seed (speed and the fp32 agreement do not need trained weights). Median of
---repeat runs after a warm-up, one process, every path on the same frame.
+initialised from a fixed seed (speed and the fp32 agreement do not need trained weights). One
+process, every path on the same frame, timed side by side: --rounds rounds in each of which every
+path runs a warm-up and --repeat timed calls (bench/common.median_ms_in_rounds), the median of the
+rounds' medians.
 
     python bench/inference.py [--archs monodepth2l,s2d,...] [--sizes 96x320,192x640,384x1280] [--repeat 5]
-                              [--no-compile] [--no-onnx]
+                              [--rounds 3] [--no-compile] [--no-onnx] [--checkpoint CKPT]
 """
 
 from __future__ import annotations
 
 import argparse
-import statistics
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
-from common import real_drive_path, untrained
+from common import median_ms_in_rounds, real_drive_path, untrained
 
 from geoservice.drive import open_drive
 from geoservice.sparsify import SparsifyParams, frame_sparse_depth
@@ -41,16 +41,6 @@ from learn.quantize import quantize_int8
 PATHS = (("eager fp32", "fp32", False, "pytorch"), ("default (auto)", "auto", False, "pytorch"),
          ("auto + compile", "auto", True, "pytorch"), ("onnxruntime", "fp32", False, "onnx"),
          ("onnxruntime int8", "fp32", False, "int8"))
-
-
-def median_ms(fn, repeat: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        times.append(1000 * (time.perf_counter() - t))
-    return statistics.median(times)
 
 
 def predictor(ckpt, precision: str, compiled: bool, backend: str, tmp: Path, drive) -> DepthPredictor:
@@ -72,7 +62,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--archs", default=",".join(ARCHS))
     ap.add_argument("--sizes", default="96x320,192x640,384x1280")
-    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--repeat", type=int, default=5, help="timed calls of a path in a row, each round")
+    ap.add_argument("--rounds", type=int, default=3, help="rounds of every path in turn")
     ap.add_argument("--no-compile", action="store_true", help="leave out the torch.compile rows (~40 s each)")
     ap.add_argument("--no-onnx", action="store_true", help="leave out the ONNX Runtime rows")
     ap.add_argument("--checkpoint", help="a trained checkpoint: its arch and size only (--archs, --sizes unused)")
@@ -88,7 +79,7 @@ def run(args: argparse.Namespace, tmp: Path) -> None:
     sparse = frame_sparse_depth(drive, 10, SparsifyParams(beams=4))[0]
     K = drive.calibration.K
     print(f"frame {drive.name} 10 ({image.shape[1]}x{image.shape[0]}) with 4-beam LiDAR; CPU, {threads} threads; "
-          f"median of {args.repeat}")
+          f"median of {args.rounds} rounds of {args.repeat} calls, every path in turn")
     print("x fp32: the eager fp32 network alone over the path's whole predict (> 1: the whole predict is faster)")
     print(f"{'network':14} {'size':9} {'path':15} {'predict ms':>10} {'network ms':>10} {'x fp32':>7} "
           f"{'diff med %':>10} {'diff p99 %':>10}")
@@ -100,28 +91,28 @@ def run(args: argparse.Namespace, tmp: Path) -> None:
     for arch, size, ckpt in cases:
         h, w = (int(v) for v in size.split("x"))
         ckpt = ckpt or untrained(arch, h, w)
-        ref = None
-        fp32_network_ms = None
-        for label, precision, compiled, backend in PATHS:
-            if (compiled and args.no_compile) or (backend in ("onnx", "int8") and args.no_onnx):
-                continue
-            p = predictor(ckpt, precision, compiled, backend, tmp, drive)
+        paths = {label: predictor(ckpt, precision, compiled, backend, tmp, drive)
+                 for label, precision, compiled, backend in PATHS
+                 if not ((compiled and args.no_compile) or (backend in ("onnx", "int8") and args.no_onnx))}
+        timed = {}
+        for label, p in paths.items():
             inputs = [t for t in p.inputs(image, sparse, K) if t is not None]
 
             def network(p=p, inputs=inputs):
                 with torch.inference_mode(), autocast(p.device, p.dtype):
                     p.network(*inputs)
 
-            whole = median_ms(lambda p=p: p.predict(image, sparse, K), args.repeat)
-            net = median_ms(network, args.repeat)
-            depth = p.predict(image, sparse, K)
-            if ref is None:
-                ref, fp32_network_ms = depth, net
-            rel = 100 * np.abs(depth - ref) / ref
+            timed[(label, "predict")] = lambda p=p: p.predict(image, sparse, K)
+            timed[(label, "network")] = network
+        ms = median_ms_in_rounds(timed, args.rounds, args.repeat)
+        fp32_network_ms = ms[(PATHS[0][0], "network")]
+        ref = paths[PATHS[0][0]].predict(image, sparse, K)
+        for label, p in paths.items():
+            whole, net = ms[(label, "predict")], ms[(label, "network")]
+            rel = 100 * np.abs(p.predict(image, sparse, K) - ref) / ref
             print(f"{DISPLAY_NAMES[arch]:14} {size:9} {label:15} {whole:10.1f} {net:10.1f} "
                   f"{fp32_network_ms / whole:7.2f} {np.median(rel):10.3f} {np.percentile(rel, 99):10.3f}",
                   flush=True)
-
 
 if __name__ == "__main__":
     main()
