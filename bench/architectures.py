@@ -1,7 +1,7 @@
 """The depth networks side by side: size, inference speed, memory and training-step time.
 
 For Monodepth2, Monodepth2-L and the depth-completion networks of the paper (LiDARTouch-S2D, -NLSPN,
--ACMNet, -SAN): parameters (beside the count of the original implementation, REFERENCE section 5),
+-ACMNet, -SAN): parameters (beside the count of the original implementation, docs/training.md),
 forward ms per frame (batch 1, eval mode, no gradient) at 96x320, 192x640 and 384x1280 in fp32 and in
 the default fast path (channels-last + bf16 autocast where the CPU computes bf16 natively), the peak
 resident memory of those forwards, and the ms of one training step (forward, a loss on every output,
@@ -32,7 +32,7 @@ from learn.precision import autocast, autocast_dtype, precision_name
 
 SIZES = ((96, 320), (192, 640), (384, 1280))
 # Each network is built with the body it has in the paper (S2D and NLSPN: ResNet-34, the registry's
-# default). The original parameter counts, millions (REFERENCE section 5; Monodepth2's from its
+# default). The original parameter counts, millions (docs/training.md; Monodepth2's from its
 # ResNet-18 encoder and decoder).
 ORIGINAL_M = {"monodepth2": 14.3, "monodepth2l": None, "s2d": 26.1, "nlspn": 26.2, "acmnet": 4.94, "san": None}
 

@@ -18,27 +18,14 @@ import cv2
 import numpy as np
 
 from api.cli.common import print_table
-from geoservice.completion import METHODS, complete, nearest_fill
-from geoservice.drive import open_drive
-from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.depth.completion import METHODS, complete, nearest_fill, ring_profiles
+from geoservice.kitti.drive import open_drive
 from learn.evaluation.ground_truth import find_ground_truth
 from learn.evaluation.metrics import MAX_DEPTH, MIN_DEPTH, evaluation_mask
 from learn.inference import DepthPredictor
 
 EDGE_WINDOW = 7
 EDGE_LOG_RATIO = 0.15
-
-
-def ring_rows(uv: np.ndarray, rings: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """(W,) image row of the top and of the lowest ring in each column (each ring's row interpolated
-    along the image between its points)."""
-    rows = []
-    for r in np.unique(rings):
-        sel = rings == r
-        order = np.argsort(uv[sel, 0])
-        rows.append(np.interp(np.arange(width), uv[sel, 0][order], uv[sel, 1][order]))
-    rows = np.stack(rows)
-    return rows.min(axis=0), rows.max(axis=0)
 
 
 def near_edges(gt: np.ndarray) -> np.ndarray:
@@ -59,14 +46,16 @@ def main() -> None:
     for path in args.drive:
         drive = open_drive(path)
         err: dict[str, list[list[np.ndarray]]] = {}
-        for f in sorted(set(drive.image_frames) & set(drive.scan_frames)):
+        for f in drive.paired_frames:
             gt, _ = find_ground_truth(drive, f, "auto")
-            sd, _ = frame_sparse_depth(drive, f, SparsifyParams(beams=predictor.spec.beams))
+            sd = predictor.drive_lidar(drive, f, always=True)
             learned = np.clip(predictor.predict(drive.image(f), sd, drive.calibration.K), MIN_DEPTH, MAX_DEPTH)
             classical = np.clip(complete(sd, args.method), MIN_DEPTH, MAX_DEPTH)
             valid = evaluation_mask(gt)
             h, w = gt.shape
-            top, low = ring_rows(sd.uv, sd.rings, w)
+            ok = np.isfinite(sd.z) & (sd.z > 0)
+            rows, _ = ring_profiles(sd.uv[ok], sd.z[ok], sd.rings[ok], w)
+            top, low = rows[0], rows[-1]
             v = np.arange(h, dtype=np.float64)[:, None]
             bands = {"all": valid, "between rings": valid & (v >= top) & (v <= low),
                      "above top ring": valid & (v < top), "below lowest ring": valid & (v > low),

@@ -55,8 +55,10 @@ def best_of(fn, repeat: int = 3) -> float:
 def build_pose_cache(drives, path: Path, workers: int = 2) -> Path:
     """The pose cache of ``drives`` (one opened drive or a list of them) at ``path`` as the training
     configs use it: 4 beams, sources at -1 and +1."""
-    from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
-    from geoservice.posecache import PoseCache
+    from geoservice.poses.build import build_poses
+    from geoservice.poses.cache import PoseCache
+    from geoservice.poses.estimate import PoseBuildParams
+    from geoservice.poses.plan import plan_drive
 
     drives = drives if isinstance(drives, (list, tuple)) else [drives]
     params = PoseBuildParams(beams=4, offsets=(-1, 1))

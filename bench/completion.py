@@ -13,8 +13,8 @@ import time
 from common import data_root
 
 from api.cli.common import print_table
-from geoservice.completion import METHODS
-from geoservice.drive import open_drive
+from geoservice.depth.completion import METHODS
+from geoservice.kitti.drive import open_drive
 from learn.evaluate import evaluate_drive
 from learn.evaluation.classical import ClassicalPredictor
 
@@ -29,7 +29,7 @@ def main() -> None:
     rows = []
     for path in drives:
         drive = open_drive(path)
-        frames = sorted(set(drive.image_frames) & set(drive.scan_frames))
+        frames = drive.paired_frames
         if "kitti_raw" in path.parts:
             frames = frames[::args.every]
         for method in METHODS:

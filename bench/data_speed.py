@@ -25,7 +25,7 @@ from common import build_pose_cache, real_drive_path
 from torch.utils.data import DataLoader
 
 import learn.data.augment as augment
-from geoservice.drive import open_drive
+from geoservice.kitti.drive import open_drive
 from learn.config import load_config
 from learn.data.batch import collate
 from learn.trainer import build_dataset, with_resolution

@@ -28,8 +28,8 @@ import numpy as np
 import torch
 from common import median_ms_in_rounds, real_drive_path, untrained
 
-from geoservice.drive import open_drive
-from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.kitti.drive import open_drive
 from learn.checkpoint import load_checkpoint
 from learn.export import export_onnx
 from learn.inference import DepthPredictor, use_available_cpus
@@ -37,6 +37,8 @@ from learn.networks.depth_net import ARCHS, DISPLAY_NAMES
 from learn.precision import autocast
 from learn.quantize import quantize_int8
 
+# The frame of the shared drive every path predicts.
+FRAME = 10
 # (label, precision, compile, backend)
 PATHS = (("eager fp32", "fp32", False, "pytorch"), ("default (auto)", "auto", False, "pytorch"),
          ("auto + compile", "auto", True, "pytorch"), ("onnxruntime", "fp32", False, "onnx"),
@@ -75,10 +77,10 @@ def main() -> None:
 def run(args: argparse.Namespace, tmp: Path) -> None:
     threads = use_available_cpus()
     drive = open_drive(real_drive_path())
-    image = drive.image(10)
-    sparse = frame_sparse_depth(drive, 10, SparsifyParams(beams=4))[0]
+    image = drive.image(FRAME)
+    sparse = frame_sparse_depth(drive, FRAME, SparsifyParams(beams=4))[0]
     K = drive.calibration.K
-    print(f"frame {drive.name} 10 ({image.shape[1]}x{image.shape[0]}) with 4-beam LiDAR; CPU, {threads} threads; "
+    print(f"frame {drive.name} {FRAME} ({image.shape[1]}x{image.shape[0]}) with 4-beam LiDAR; CPU, {threads} threads; "
           f"median of {args.rounds} rounds of {args.repeat} calls, every path in turn")
     print("x fp32: the eager fp32 network alone over the path's whole predict (> 1: the whole predict is faster)")
     print(f"{'network':14} {'size':9} {'path':15} {'predict ms':>10} {'network ms':>10} {'x fp32':>7} "
@@ -96,7 +98,7 @@ def run(args: argparse.Namespace, tmp: Path) -> None:
                  if not ((compiled and args.no_compile) or (backend in ("onnx", "int8") and args.no_onnx))}
         timed = {}
         for label, p in paths.items():
-            inputs = [t for t in p.inputs(image, sparse, K) if t is not None]
+            inputs = p.drive_inputs(drive, FRAME)
 
             def network(p=p, inputs=inputs):
                 with torch.inference_mode(), autocast(p.device, p.dtype):

@@ -41,7 +41,7 @@ from pathlib import Path
 
 from common import build_pose_cache, real_drive_path
 
-from geoservice.drive import open_drive
+from geoservice.kitti.drive import open_drive
 from geoservice.synth.writer import write_synthetic_drive
 from learn.config import load_config
 from learn.data.dataset import DepthDataset, valid_targets
@@ -182,7 +182,7 @@ def main() -> None:
                                                      workers=2, **size))
             test = open_drive(write_synthetic_drive(tmp / "test", 20, seed=22, lead_vehicles=2, workers=2,
                                                     drive_id=2, **size))
-            table("synthetic", train, train.frames, test, sorted(set(test.image_frames) & set(test.scan_frames)),
+            table("synthetic", train, train.frames, test, test.paired_frames,
                   args, tmp)
         if not args.skip_real:
             real = open_drive(real_drive_path())

@@ -4,7 +4,7 @@
    +-2 in the graph as README's): its PnP poses, then the same with 5 % of the successful pairs
    replaced by poses of the right length, a direction turned by 30-180 degrees and 12-25 inliers
    (geoservice.synth.outliers), for five seeds. Per pipeline (length rule + Huber smoothing, as before
-   issue 27; the length rule + the robust pass; every rule + the robust pass, now): the worst requested
+   the direction rules; the length rule + the robust pass; every rule + the robust pass, now): the worst requested
    pair after filtering and smoothing, the count above 0.5 m, how far the good pairs move from their
    poses when the outliers' measurements are absent (the outliers' own influence) and from the clean
    drive's (which also holds the true measurements the outliers replaced), and the clean drive's poses
@@ -26,13 +26,15 @@ from pathlib import Path
 import numpy as np
 from common import data_root
 
-from geoservice.drive import open_drive
-from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
-from geoservice.posecache import PoseCache
-from geoservice.poseeval import pair_errors, reference_poses, summarize
-from geoservice.rejection import reject_by_translation_median, reject_outliers
-from geoservice.se3 import relative, translation_error
-from geoservice.smoothing import smooth
+from geoservice.geometry.se3 import relative, translation_error
+from geoservice.kitti.drive import open_drive
+from geoservice.poses.build import build_poses
+from geoservice.poses.cache import PoseCache
+from geoservice.poses.estimate import PoseBuildParams
+from geoservice.poses.evaluation import pair_errors, reference_poses, summarize
+from geoservice.poses.plan import plan_drive
+from geoservice.poses.rejection import reject_by_translation_median, reject_outliers
+from geoservice.poses.smoothing import smooth
 from geoservice.synth.outliers import direction_outliers
 from geoservice.synth.writer import drive_path as drive_folder
 from geoservice.synth.writer import write_synthetic_drive

@@ -26,13 +26,16 @@ import cv2
 import numpy as np
 from common import data_root, real_drive_path
 
-from geoservice.drive import open_drive, read_poses_file
-from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
-from geoservice.posecache import PoseCache
-from geoservice.poseeval import ErrorSummary, pair_errors, reference_poses, summarize
-from geoservice.se3 import invert, make_T, so3_exp
-from geoservice.smoothing import smooth
-from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.geometry.se3 import invert, make_T, so3_exp
+from geoservice.kitti.drive import open_drive
+from geoservice.kitti.formats import read_poses_file
+from geoservice.poses.build import build_poses
+from geoservice.poses.cache import PoseCache
+from geoservice.poses.estimate import PoseBuildParams
+from geoservice.poses.evaluation import ErrorSummary, pair_errors, reference_poses, summarize
+from geoservice.poses.plan import plan_drive
+from geoservice.poses.smoothing import smooth
 from geoservice.types import POSE_METHODS, PoseStatus, RelativePose
 
 ROUNDS = 3

@@ -23,8 +23,7 @@ from pathlib import Path
 import torch
 from common import real_drive_path, untrained_checkpoint
 
-from geoservice.drive import open_drive
-from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.kitti.drive import open_drive
 from learn.inference import DepthPredictor
 from learn.precision import autocast
 
@@ -32,10 +31,7 @@ from learn.precision import autocast
 def network_alone_fps(path: Path, drive, frames: list[int], precision: str) -> float:
     """Frames/s of the network's forward alone on the inputs of ``frames`` (made beforehand)."""
     p = DepthPredictor.load(path, "cpu", precision)
-    inputs = []
-    for f in frames:
-        sparse = frame_sparse_depth(drive, f, SparsifyParams(beams=p.spec.beams))[0] if p.needs_lidar else None
-        inputs.append([t for t in p.inputs(drive.image(f), sparse, drive.calibration.K) if t is not None])
+    inputs = [p.drive_inputs(drive, f) for f in frames]
     times = []
     with torch.inference_mode(), autocast(p.device, p.dtype):
         p.network(*inputs[0])

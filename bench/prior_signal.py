@@ -23,7 +23,7 @@ import torch
 from common import build_pose_cache, data_root
 
 from api.cli.common import print_table
-from geoservice.drive import open_drive
+from geoservice.kitti.drive import open_drive
 from learn.data import DatasetConfig, DepthDataset, collate
 from learn.objective import NO_SOURCE, PoseInputs, warped_errors
 

@@ -29,10 +29,10 @@ from pathlib import Path
 import numpy as np
 from common import REPO, best_of, real_drive_path
 
-from geoservice.depth_png import depth_to_uint16
-from geoservice.drive import open_drive
-from geoservice.lidar import sweep_motion
-from geoservice.sparsify import SparsifyParams, frame_sparse_depth, run_sparsify
+from geoservice.depth.lidar import sweep_motion
+from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth, run_sparsify
+from geoservice.kitti.depth_png import depth_to_uint16
+from geoservice.kitti.drive import open_drive
 
 
 def official_recipe(scan_path, T_cam_velo: np.ndarray, K: np.ndarray, size, motion: np.ndarray | None) -> np.ndarray:

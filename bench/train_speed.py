@@ -24,7 +24,7 @@ from pathlib import Path
 import torch
 from common import build_pose_cache, real_drive_path
 
-from geoservice.drive import open_drive
+from geoservice.kitti.drive import open_drive
 from learn.checkpoint import Checkpoint, save_checkpoint
 from learn.config import load_config
 from learn.data.batch import collate

@@ -1,4 +1,4 @@
-# The CPU recipe of issue 24: LiDARTouch-Monodepth2-L that starts from the classical completion of its
+# The CPU recipe: LiDARTouch-Monodepth2-L that starts from the classical completion of its
 # own 4-beam input (the "ground" ring interpolation, as a second LiDAR channel) and learns a bounded
 # correction of it, with the LiDARTouch losses only (photometric with PnP poses + masked 4-beam LiDAR,
 # one ring held out of the input of half the samples and supervising there),

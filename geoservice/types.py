@@ -8,9 +8,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import StrEnum
+from pathlib import Path
 from typing import Literal, get_args
 
 import numpy as np
+
+from geoservice.errors import DataError
 
 
 @dataclass(frozen=True)
@@ -38,6 +41,13 @@ class Calibration:
     def T_cam_imu(self) -> np.ndarray | None:
         """(4, 4) IMU -> rectified colour camera, or None without IMU calibration."""
         return None if self.T_velo_imu is None else self.T_cam_velo @ self.T_velo_imu
+
+    def check_image_size(self, size: tuple[int, int], where: str | Path | None) -> None:
+        """DataError naming ``where`` when the calibration is for another image size than ``size``
+        ((width, height) px); nothing to check where the calibration does not say its size."""
+        if self.image_size is not None and tuple(self.image_size) != tuple(size):
+            cw, ch = self.image_size
+            raise DataError(where, f"image is {size[0]}x{size[1]} but the calibration is for {cw}x{ch}")
 
     def with_image_size(self, size: tuple[int, int]) -> Calibration:
         return Calibration(self.K, self.P, self.T_cam_velo, self.T_cam_cam0, self.T_velo_imu,
@@ -90,7 +100,7 @@ class SparseDepth:
     in_image: number of input points that projected inside the image in front of the camera
              (before the z-buffer kept the nearest per pixel).
     rings:   (M,) ring id of each kept point where the scan's rings are known
-             (:func:`geoservice.sparsify.scan_sparse_depth`), else None.
+             (:func:`geoservice.depth.sparsify.scan_sparse_depth`), else None.
     """
 
     depth: np.ndarray
@@ -107,7 +117,7 @@ class PoseStatus(StrEnum):
     ``smoothed`` and ``dropped_by_smoothing`` carry a usable transform.
 
     few_inliers: kept, but with too few inliers for its covariance to mean anything. rejected_by_*:
-    the rules of :mod:`geoservice.rejection` (the transform is kept for inspection, not used).
+    the rules of :mod:`geoservice.poses.rejection` (the transform is kept for inspection, not used).
     smoothed: no usable measurement, the pose is the graph's. dropped_by_smoothing: the robust pass
     of the graph dropped its measurement as beyond its covariance; the pose is the graph's without it.
     """

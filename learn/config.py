@@ -1,6 +1,6 @@
 """Typed training configuration: YAML files under ``configs/``, ``--set key=value`` overrides.
 
-Defaults follow the paper (REFERENCE sections 4-6) where it and the official code differ; the
+Defaults follow the paper (docs/training.md) where it and the official code differ; the
 official choices are options (``loss.lidar_space: inverse_depth``, ``optim.schedule: official``,
 ``loss.smoothness: 0.01``, ``pose.output_scale: 0.1``).
 """

@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from geoservice.drive import Drive
+from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.errors import DataError
 from geoservice.fileio import atomic_write_text
-from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.kitti.drive import Drive
 from learn.evaluation.cdr import CDRAccumulator
 from learn.evaluation.ground_truth import find_ground_truth
 from learn.evaluation.metrics import METRIC_NAMES, DepthMetrics, MetricsAccumulator, MetricsSummary
@@ -58,10 +58,7 @@ class Evaluation:
 
 def predict_frame(predictor: DepthPredictor, drive: Drive, frame: int) -> np.ndarray:
     """(H, W) float32 metres of one frame of a drive, with its LiDAR when the model needs it."""
-    sparse = None
-    if predictor.needs_lidar:
-        sparse, _ = frame_sparse_depth(drive, frame, SparsifyParams(beams=predictor.spec.beams))
-    return predictor.predict(drive.image(frame), sparse, drive.calibration.K)
+    return predictor.predict(drive.image(frame), predictor.drive_lidar(drive, frame), drive.calibration.K)
 
 
 class _Scores:
@@ -124,7 +121,7 @@ def evaluate_drive(predictor: DepthPredictor, drive: Drive, frames: Sequence[int
                    gt_source: str = "auto", progress: Callable[[int], None] | None = None) -> Evaluation:
     """Metrics over ``frames`` of one drive (default: every frame with an image and a scan)."""
     if frames is None:
-        frames = sorted(set(drive.image_frames) & set(drive.scan_frames))
+        frames = drive.paired_frames
     if not frames:
         raise DataError(drive.path, "has no frame with both an image and a scan to evaluate")
     return evaluate_frames(predictor, [(drive, f) for f in frames], gt_source, progress)

@@ -19,8 +19,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.errors import DataError
-from geoservice.projection import scale_intrinsics
+from geoservice.geometry.projection import scale_intrinsics
+from geoservice.kitti.drive import Drive
 from geoservice.types import SparseDepth
 from learn import int8_cpu
 from learn.checkpoint import Checkpoint, ModelSpec, load_checkpoint
@@ -157,6 +159,20 @@ class DepthPredictor:
     def info(self) -> dict:
         return {**self.spec.as_dict(), "step": self.step, "checkpoint": self.source, "backend": self.backend,
                 "precision": self.precision}
+
+    def drive_lidar(self, drive: Drive, frame: int, always: bool = False) -> SparseDepth | None:
+        """The LiDAR of a frame of a drive as this model takes it: its ``spec.beams``-beam sparse depth
+        (:func:`geoservice.depth.sparsify.frame_sparse_depth`), None for a camera-only model unless
+        ``always`` (for a preview or a completion beside it)."""
+        if not (self.needs_lidar or always):
+            return None
+        return frame_sparse_depth(drive, frame, SparsifyParams(beams=self.spec.beams))[0]
+
+    def drive_inputs(self, drive: Drive, frame: int) -> list[torch.Tensor]:
+        """The tensors the network is given for a frame of a drive (those of :meth:`inputs` that are not
+        None, in the network's order): for timing the network alone and calibrating int8."""
+        image, sparse = drive.image(frame), self.drive_lidar(drive, frame)
+        return [t for t in self.inputs(image, sparse, drive.calibration.K) if t is not None]
 
     def inputs(self, image: np.ndarray, sparse: SparseDepth | np.ndarray | None = None, K: np.ndarray | None = None
                ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:

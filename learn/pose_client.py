@@ -1,6 +1,6 @@
 """Poses from the lidartouch HTTP service instead of a pose cache file.
 
-:class:`HttpPoseSource` has the ``get`` of :class:`geoservice.posecache.PoseCache`, so the trainer
+:class:`HttpPoseSource` has the ``get`` of :class:`geoservice.poses.cache.PoseCache`, so the trainer
 reads poses from a running ``lidartouch serve`` exactly as it reads them from a file. A dataset that
 announces its pairs (:meth:`HttpPoseSource.expect`) has them fetched in blocks through ``POST
 /v1/poses/batch`` on first use and kept for the process; other pairs go through ``GET /v1/poses``.

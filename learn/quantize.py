@@ -25,10 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from geoservice import jsonio
-from geoservice.drive import Drive
 from geoservice.errors import DataError
 from geoservice.fileio import atomic_write_bytes
-from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.kitti.drive import Drive
 from learn.int8_cpu import CpuInfo, Target, choose_target, reduce_range, this_cpu
 from learn.networks.base import disp_to_depth
 from learn.onnx_network import QUANTIZATION_KEY, input_names
@@ -75,10 +74,8 @@ def spread(frames: list[int], n: int) -> tuple[list[int], list[int]]:
 
 
 def _network_inputs(predictor, drive: Drive, frame: int) -> dict[str, np.ndarray]:
-    spec = predictor.spec
-    sparse = frame_sparse_depth(drive, frame, SparsifyParams(beams=spec.beams))[0] if spec.needs_lidar else None
-    tensors = [t for t in predictor.inputs(drive.image(frame), sparse, drive.calibration.K) if t is not None]
-    return {name: t.numpy() for name, t in zip(input_names(spec), tensors, strict=True)}
+    tensors = predictor.drive_inputs(drive, frame)
+    return {name: t.numpy() for name, t in zip(input_names(predictor.spec), tensors, strict=True)}
 
 
 # Between a head's convolution and its sigmoid: padding and casts only (an ELU, exported as Where of

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from geoservice import jsonio
-from geoservice.preview import colourise_depth
+from geoservice.depth.preview import colourise_depth
 
 
 class RunLogger:

@@ -24,12 +24,12 @@ from torch import nn
 from torch.profiler import record_function
 from torch.utils.data import DataLoader, Dataset
 
-from geoservice.completion import complete
-from geoservice.drive import Drive
+from geoservice.depth.completion import complete
+from geoservice.depth.preview import depth_preview
+from geoservice.depth.sparsify import SparsifyParams
 from geoservice.errors import DataError
 from geoservice.fileio import atomic_link, atomic_write_text, write_png
-from geoservice.preview import depth_preview
-from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.kitti.drive import Drive
 from learn.checkpoint import Checkpoint, ModelSpec, TrainState, load_checkpoint, save_checkpoint
 from learn.config import TrainConfig
 from learn.data.augment import JitterParams
@@ -439,7 +439,7 @@ class Training:
         picks = sorted({0, len(self.validation) // 2})
         for drive, frame in (self.validation[i] for i in picks):
             image = drive.image(frame)
-            sparse = frame_sparse_depth(drive, frame, SparsifyParams(beams=self.spec.beams))[0]
+            sparse = predictor.drive_lidar(drive, frame, always=True)
             depth = predictor.predict(image, sparse if self.spec.needs_lidar else None, drive.calibration.K)
             rgb = depth_preview(image, depth, sparse.depth, self.spec.max_depth, complete(sparse, method))
             name = f"{drive.name.replace('/', '_')}_{frame:06d}"

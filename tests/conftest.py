@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from geoservice.drive import open_drive
+from geoservice.kitti.drive import open_drive
 from geoservice.synth.writer import write_synthetic_drive
 
 REPO = Path(__file__).resolve().parents[1]
@@ -119,8 +119,10 @@ def synthetic_drive(tmp_path_factory) -> Callable[..., Path]:
 def pose_cache_of(tmp_path_factory) -> Callable[..., Path]:
     """``pose_cache_of(drive, **PoseBuildParams fields)``: the pose cache of a drive built with those
     parameters (the defaults of ``lidartouch poses build`` otherwise), made once per session."""
-    from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
-    from geoservice.posecache import PoseCache
+    from geoservice.poses.build import build_poses
+    from geoservice.poses.cache import PoseCache
+    from geoservice.poses.estimate import PoseBuildParams
+    from geoservice.poses.plan import plan_drive
 
     base = tmp_path_factory.mktemp("pose_caches")
 

@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from geoservice.drive import Drive
-from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.kitti.drive import Drive
 
 REPO = Path(__file__).resolve().parents[1]
 FRAME = 10

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from geoservice.drive import open_drive
+from geoservice.kitti.drive import open_drive
 from learn.checkpoint import ModelSpec
 from learn.config import ConfigError, load_config
 from learn.data import DatasetConfig, DepthDataset, collate

@@ -15,8 +15,8 @@ from learning_check import HELD_OUT_REL, held_out_pixels, median_rel
 
 from api.service.client_demo import image_upload, lidar_uploads, serve_in_background
 from api.service.settings import Settings
-from geoservice.depth_png import decode_depth_png, encode_depth_png
-from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.kitti.depth_png import decode_depth_png, encode_depth_png
 
 
 @pytest.fixture(scope="module")

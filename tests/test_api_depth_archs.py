@@ -14,8 +14,8 @@ from learning_check import held_out_pixels, median_rel
 
 from api.service.client_demo import image_upload, lidar_uploads, serve_in_background
 from api.service.settings import Settings
-from geoservice.depth_png import decode_depth_png
-from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.kitti.depth_png import decode_depth_png
 
 pytestmark = pytest.mark.learning
 

@@ -20,10 +20,11 @@ from api.cli.main import main
 from api.service.client_demo import serve_in_background
 from api.service.jobs import JobState, JobStore
 from api.service.settings import Settings
-from geoservice.depth_png import decode_depth_png, depth_to_uint16, encode_depth_png
-from geoservice.posebuild import PoseBuildParams, compute_chunk
-from geoservice.posecache import PoseCache
-from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.kitti.depth_png import decode_depth_png, depth_to_uint16, encode_depth_png
+from geoservice.poses.cache import PoseCache
+from geoservice.poses.compute import compute_chunk
+from geoservice.poses.estimate import PoseBuildParams
 from geoservice.synth.writer import drive_path
 from learn.pose_client import HttpPoseSource
 
@@ -196,7 +197,7 @@ def _bad_cases(f: dict) -> list[tuple[str, str, dict, int, str]]:
          422, "calib: not a text file"),
         ("image of another size than the calibration", "/v1/pose",
          {"files": pair | {"image_target": ("a.png", small), "image_source": ("b.png", small)}}, 422,
-         "the calibration (S_rect_02) is for 1242x375"),
+         "the calibration is for 1242x375"),
         ("incomplete intrinsics", "/v1/pose", {"files": pair, "data": {"fx": "700"}}, 422, "all four"),
         ("negative focal length", "/v1/pose", {"files": pair, "data": {"fx": "-1", "fy": "1", "cx": "1", "cy": "1"}},
          422, "fx"),

@@ -16,7 +16,7 @@ from api.service.security import PathError, confine, key_problem
 from api.service.settings import Settings, SettingsError, load_settings
 from geoservice.errors import DataError
 from geoservice.fileio import image_header_size
-from geoservice.posebuild import PoseBuildParams
+from geoservice.poses.estimate import PoseBuildParams
 from learn.pose_client import HttpPoseSource, pose_from_json
 
 

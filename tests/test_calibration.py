@@ -7,8 +7,8 @@ import contextlib
 import numpy as np
 import pytest
 
-from geoservice.calibration import load_calibration, load_raw_calibration, parse_odometry_calibration
 from geoservice.errors import DataError
+from geoservice.kitti.calibration import load_calibration, load_raw_calibration, parse_odometry_calibration
 
 
 def _read(path):
@@ -111,3 +111,15 @@ def test_odometry_calibration_checks_tr():
         parse_odometry_calibration(text, "calib.txt")
     with pytest.raises(DataError, match="missing Tr"):
         parse_odometry_calibration("P2: 700 0 600 40 0 700 170 0 0 0 1 0\n", "calib.txt")
+
+
+def test_an_image_of_another_size_than_the_calibration_is_named(real_drive):
+    calib = real_drive.calibration
+    assert calib.image_size == (1242, 375)
+    calib.check_image_size((1242, 375), "x.png")
+    with pytest.raises(DataError, match=r"^x\.png: image is 1240x376 but the calibration is for 1242x375$"):
+        calib.check_image_size((1240, 376), "x.png")
+    # A calibration that does not say its size checks nothing.
+    calib.with_image_size((1, 1)).check_image_size((1, 1), "x.png")
+    unsized = type(calib)(calib.K, calib.P, calib.T_cam_velo, calib.T_cam_cam0)
+    unsized.check_image_size((640, 480), "x.png")

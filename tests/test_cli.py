@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from api.cli.main import COMMANDS, main, parse_args
-from geoservice.depth_png import read_depth_png
+from geoservice.kitti.depth_png import read_depth_png
 
 
 def run_cli(*args) -> subprocess.CompletedProcess:

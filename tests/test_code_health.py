@@ -98,6 +98,48 @@ def test_layers_import_downwards_only(package: str, forbidden: tuple[str, ...]) 
     assert not bad, "\n".join(bad)
 
 
+# The rooms of geoservice, each importing only from those before it (and the top modules: types,
+# errors and the small helpers), as the package's docstring draws them; synth renders drives with
+# the readers and the geometry only.
+GEOSERVICE_ROOMS = {
+    "geometry": set(),
+    "kitti": {"geometry"},
+    "depth": {"geometry", "kitti"},
+    "poses": {"geometry", "kitti", "depth"},
+    "synth": {"geometry", "kitti"},
+}
+
+
+def _room(module: str) -> str | None:
+    """The room of a geoservice module ("top" for geoservice.types and its like), None outside."""
+    parts = module.split(".")
+    if parts[0] != "geoservice":
+        return None
+    return parts[1] if len(parts) > 2 and parts[1] in GEOSERVICE_ROOMS else "top"
+
+
+def test_geoservice_rooms_import_downwards_only() -> None:
+    assert {n.split(".")[1] for n in SOURCES if n.count(".") >= 2 and n.startswith("geoservice.")} == set(
+        GEOSERVICE_ROOMS), "a new room of geoservice: give it its place in GEOSERVICE_ROOMS"
+    bad = []
+    for name, (path, tree) in SOURCES.items():
+        room = _room(name)
+        if room is None:
+            continue
+        allowed = {"top", room} | GEOSERVICE_ROOMS.get(room, set())
+        for module, names, line in _imports(name, tree):
+            for target in _project_target(module, names) or [module]:
+                if _room(target) is not None and _room(target) not in allowed:
+                    bad.append(f"{path.relative_to(REPO)}:{line} ({room}) imports {target} ({_room(target)})")
+    assert not bad, "\n".join(bad)
+
+
+def test_geoservice_modules_are_small() -> None:
+    long = [f"{path.relative_to(REPO)}: {n} lines" for name, (path, _) in SOURCES.items()
+            if name.startswith("geoservice") and (n := len(path.read_text().splitlines())) > 300]
+    assert not long, long
+
+
 def test_no_private_name_is_used_across_modules() -> None:
     everything = {**SOURCES, **_sources("bench", "tests")}
     bad = []

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from geoservice.completion import nearest_fill, ring_interpolation
+from geoservice.depth.completion import nearest_fill, ring_interpolation
 
 W, H = 320, 120
 K = np.array([[200.0, 0, 159.5], [0, 200.0, 40.0], [0, 0, 1]])
@@ -122,10 +122,10 @@ def test_complete_writes_the_rings_completion_of_each_frame_near_its_64_beam_sca
     4 beams (to the PNG's 1/256 m), dense, and near the 64-beam scan it never saw (measured on drive
     0009: AbsRel 0.106 over 11 frames)."""
     from api.cli.main import main
-    from geoservice.completion import complete
-    from geoservice.depth_png import read_depth_png
-    from geoservice.drive import open_drive
-    from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+    from geoservice.depth.completion import complete
+    from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
+    from geoservice.kitti.depth_png import read_depth_png
+    from geoservice.kitti.drive import open_drive
     from learn.evaluation.ground_truth import ground_truth_depth
     from learn.evaluation.metrics import compute_depth_metrics
 
@@ -149,8 +149,8 @@ def test_complete_writes_the_rings_completion_of_each_frame_near_its_64_beam_sca
 def test_the_classical_predictor_scores_like_a_model_in_evaluate_drive(real_drive) -> None:
     """``evaluate_drive`` of the ring interpolation: per-frame metrics of its completion against the
     64-beam scan, averaged like a network's (and better than the nearest fill on these frames)."""
-    from geoservice.completion import complete
-    from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+    from geoservice.depth.completion import complete
+    from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
     from learn.evaluate import evaluate_drive
     from learn.evaluation.classical import ClassicalPredictor
     from learn.evaluation.ground_truth import ground_truth_depth
@@ -170,7 +170,7 @@ def test_evaluate_prints_the_classical_completions_beside_the_model(real_excerpt
     """``lidartouch evaluate`` scores, on the model's own frames, the classical completions of the same
     4-beam input: in its table and under "classical" in its JSON, the values of ``evaluate_drive``."""
     from api.cli.main import main
-    from geoservice.drive import open_drive
+    from geoservice.kitti.drive import open_drive
     from learn.checkpoint import Checkpoint, ModelSpec, save_checkpoint
     from learn.config import load_config
     from learn.evaluate import evaluate_drive
@@ -206,9 +206,9 @@ def test_the_service_answers_model_classical_without_a_checkpoint(real_drive) ->
 
     from api.service.client_demo import image_upload, lidar_uploads, serve_in_background
     from api.service.settings import Settings
-    from geoservice.completion import complete
-    from geoservice.depth_png import decode_depth_png
-    from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+    from geoservice.depth.completion import complete
+    from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
+    from geoservice.kitti.depth_png import decode_depth_png
 
     frame = 10
     image, lidar = image_upload(real_drive, frame), lidar_uploads(real_drive, frame)

@@ -7,9 +7,9 @@ import shutil
 import numpy as np
 import pytest
 
-from geoservice.drive import open_drive
 from geoservice.errors import DataError
-from geoservice.poseeval import reference_poses
+from geoservice.kitti.drive import open_drive
+from geoservice.poses.evaluation import reference_poses
 
 
 def test_real_raw_drive(real_drive, data_root):
@@ -54,6 +54,15 @@ def test_excerpt_with_fewer_frames_than_timestamps(real_drive, tmp_path):
     assert len(ts) == 51  # the file lists all; frames index into it
     assert ts[20] == real_drive.timestamps()[20]
     assert list(d.oxts().frames) == [7, 8, 9, 20]
+
+
+def test_paired_frames_are_those_with_both_an_image_and_a_scan(real_drive, tmp_path):
+    path = _partial_copy(real_drive, tmp_path, [7, 8, 9, 20], with_oxts=False)
+    (path / "image_02" / "data" / "0000000008.png").unlink()
+    (path / "velodyne_points" / "data" / "0000000020.bin").unlink()
+    d = open_drive(path)
+    assert d.frames == [7, 8, 9, 20] and d.image_frames == [7, 9, 20] and d.scan_frames == [7, 8, 9]
+    assert d.paired_frames == [7, 9]
 
 
 def test_scans_only_drive_needs_no_timestamps_or_oxts(real_drive, tmp_path):

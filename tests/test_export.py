@@ -17,9 +17,9 @@ import torch
 from api.cli.main import main
 from api.service.client_demo import image_upload, lidar_uploads, serve_in_background
 from api.service.settings import Settings
-from geoservice.depth_png import decode_depth_png, read_depth_png
+from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.errors import DataError
-from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.kitti.depth_png import decode_depth_png, read_depth_png
 from learn import int8_cpu
 from learn.checkpoint import ModelSpec, load_checkpoint, save_checkpoint
 from learn.inference import DepthPredictor

@@ -14,10 +14,10 @@ import pytest
 from eigen_reference import frame_metrics, mean_metrics, velodyne_depth
 
 from api.cli.main import main
-from geoservice.depth_png import read_depth_png, write_depth_png
-from geoservice.drive import open_drive
-from geoservice.posecache import PoseCache
-from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.kitti.depth_png import read_depth_png, write_depth_png
+from geoservice.kitti.drive import open_drive
+from geoservice.poses.cache import PoseCache
 from learn.checkpoint import Checkpoint, ModelSpec, load_checkpoint, save_checkpoint
 from learn.config import load_config
 from learn.inference import DepthPredictor

@@ -11,12 +11,18 @@ import numpy as np
 import pytest
 import torch
 
-from geoservice.drive import open_drive
+from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.errors import DataError
-from geoservice.posecache import PoseCache
-from geoservice.projection import backproject, pixel_indices, project, scale_intrinsics, sparse_depth_from_camera_points
-from geoservice.se3 import make_T, relative, rot_y, transform_points
-from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.geometry.projection import (
+    backproject,
+    pixel_indices,
+    project,
+    scale_intrinsics,
+    sparse_depth_from_camera_points,
+)
+from geoservice.geometry.se3 import make_T, relative, rot_y, transform_points
+from geoservice.kitti.drive import open_drive
+from geoservice.poses.cache import PoseCache
 from geoservice.types import PoseStatus, RelativePose
 from learn.checkpoint import Checkpoint, ModelSpec
 from learn.data import (

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from geoservice.errors import DataError
-from geoservice.projection import sparse_depth
+from geoservice.geometry.projection import sparse_depth
 from learn.evaluation.ground_truth import ground_truth_depth
 from learn.evaluation.metrics import (
     MetricsAccumulator,
@@ -20,7 +20,7 @@ from learn.evaluation.metrics import (
 
 @pytest.fixture(scope="module")
 def small_drive(synthetic_drive):
-    from geoservice.drive import open_drive
+    from geoservice.kitti.drive import open_drive
 
     return open_drive(synthetic_drive(frames=2, seed=5, width=160, height=64))
 

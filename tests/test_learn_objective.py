@@ -99,7 +99,7 @@ def test_imu_loss_joins_with_its_weight() -> None:
 
 def test_the_default_photometric_term_weighs_ssim_by_the_papers_alpha() -> None:
     """Identity poses on uniform images: the default config's photometric part is, by hand,
-    0.85 (1 - SSIM) / 2 + 0.15 |I_t - I_s| (the paper's alpha, REFERENCE.md)."""
+    0.85 (1 - SSIM) / 2 + 0.15 |I_t - I_s| (the paper's alpha, docs/training.md)."""
     from learn.losses.ssim import C1
 
     batch = _batch()

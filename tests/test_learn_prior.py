@@ -1,5 +1,5 @@
 """Networks that start from the classical completion of their LiDAR (learn.networks.prior), the rings
-held out of the input, and what a prior checkpoint predicts (issue 24)."""
+held out of the input, and what a prior checkpoint predicts (docs/training.md)."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from geoservice.completion import complete, complete_points
-from geoservice.drive import open_drive
-from geoservice.projection import resize_pixels
-from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.depth.completion import complete, complete_points
+from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.geometry.projection import resize_pixels
+from geoservice.kitti.drive import open_drive
 from learn.checkpoint import Checkpoint, ModelSpec
 from learn.config import ConfigError, LossConfig, load_config
 from learn.data import DatasetConfig, DepthDataset, collate

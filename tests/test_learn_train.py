@@ -16,9 +16,9 @@ import torch
 from eigen_reference import frame_metrics, mean_metrics
 
 from api.cli.main import main
-from geoservice.depth_png import read_depth_png
-from geoservice.drive import open_drive
-from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.kitti.depth_png import read_depth_png
+from geoservice.kitti.drive import open_drive
 from learn.checkpoint import ModelSpec, load_checkpoint
 from learn.config import ConfigError, load_config
 from learn.inference import DepthPredictor

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from geoservice.drive import open_drive
-from geoservice.se3 import relative, so3_exp
+from geoservice.geometry.se3 import relative, so3_exp
+from geoservice.kitti.drive import open_drive
 from geoservice.synth.writer import synthetic_ground_truth
 from learn.losses.photometric import photometric_error
 from learn.warping import (

@@ -15,8 +15,8 @@ from learning_check import FRAME, HELD_OUT_REL, LIDAR_REL, LOSS_RATIO, STEPS, ov
 from api.cli.main import main
 from api.service.client_demo import image_upload, lidar_uploads, serve_in_background
 from api.service.settings import Settings
-from geoservice.depth_png import decode_depth_png, read_depth_png
-from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.kitti.depth_png import decode_depth_png, read_depth_png
 from learn.networks.depth_net import ARCHS, LIDAR_ARCHS
 
 # The ONNX file against its checkpoint: relative depth difference at the 99th percentile (learn.export).

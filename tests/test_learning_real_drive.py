@@ -17,8 +17,8 @@ from learning_check import held_out_pixels, median_rel
 from api.cli.main import main
 from api.service.client_demo import image_upload, lidar_uploads, serve_in_background
 from api.service.settings import Settings
-from geoservice.depth_png import decode_depth_png
-from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.kitti.depth_png import decode_depth_png
 
 pytestmark = pytest.mark.learning
 
@@ -29,7 +29,8 @@ STEPS = 100
 # Bounds from the measured run (docs/testing.md: held-out 0.256, AbsRel 0.349, scale 1.38 on frames it
 # trained on). They show that 100 steps learn depth at roughly the LiDAR's scale (an untrained network
 # answers 3.2 m everywhere: AbsRel 0.73), not that the depth is good: it loses to interpolating the
-# 4-beam input (AbsRel 0.11-0.12), which is issue 24's work; 200 steps or lr 5e-4 measured worse.
+# 4-beam input (AbsRel 0.11-0.12), which is the prior's work (configs/cpu_recipe.yaml); 200 steps or
+# lr 5e-4 measured worse.
 HELD_OUT_REL = 0.30
 ABS_REL = 0.40
 SCALE = (0.7, 1.5)

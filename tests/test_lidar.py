@@ -5,19 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from geoservice.depth.lidar import motion_compensate, official_rings, select_rings, sweep_motion
 from geoservice.errors import DataError
-from geoservice.lidar import (
-    azimuth_deg,
-    load_scan,
-    motion_compensate,
-    official_rings,
-    parse_scan,
-    ring_ids,
-    select_rings,
-    sweep_motion,
-)
-from geoservice.projection import sparse_depth
-from geoservice.se3 import make_T, rot_z
+from geoservice.geometry.projection import sparse_depth
+from geoservice.geometry.se3 import make_T, rot_z
+from geoservice.kitti.scan import azimuth_deg, load_scan, parse_scan, ring_ids
 
 
 def test_all_real_scans_have_64_rings_and_4_beams_leave_3_in_image(real_drive):

@@ -8,23 +8,23 @@ import zlib
 import numpy as np
 import pytest
 
-from geoservice.depth_png import (
+from geoservice.errors import DataError
+from geoservice.fileio import encode_png
+from geoservice.geometry.se3 import invert
+from geoservice.kitti.depth_png import (
     decode_depth_png,
     depth_to_uint16,
     encode_depth_png,
     read_depth_png,
     write_depth_png,
 )
-from geoservice.errors import DataError
-from geoservice.fileio import encode_png
-from geoservice.oxts import (
+from geoservice.kitti.oxts import (
     OXTS_FIELDS,
     latlon_to_mercator,
     mercator_scale,
     mercator_to_latlon,
     read_oxts_file,
 )
-from geoservice.se3 import invert
 
 
 def test_real_oxts_fields_and_poses(real_drive):
@@ -36,7 +36,7 @@ def test_real_oxts_fields_and_poses(real_drive):
     steps = np.array([np.linalg.norm(poses[f + 1][:3, 3] - poses[f][:3, 3]) for f in range(50)])
     assert 1.0 < np.median(steps) < 1.15  # ~10.7 m/s at 10 Hz
     # forward velocity agrees with the displacement over the OXTS timestamps
-    from geoservice.drive import parse_kitti_timestamp
+    from geoservice.kitti.formats import parse_kitti_timestamp
     ts = [parse_kitti_timestamp(t) for t in (real_drive.path / "oxts" / "timestamps.txt").read_text().split("\n") if t]
     speed = steps / np.diff(ts)
     np.testing.assert_allclose(speed, ox.field("vf")[:-1], rtol=0.03)

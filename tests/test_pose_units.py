@@ -10,17 +10,18 @@ import pytest
 from threadpoolctl import threadpool_info, threadpool_limits
 
 from geoservice.errors import DataError
-from geoservice.features import FeatureParams, band_top_row, detect_sift
-from geoservice.matching import lidar_depth_at, match_descriptors
-from geoservice.pnp import PnPParams, solve_pnp
-from geoservice.posebuild import PoseBuildParams, one_library_thread
-from geoservice.projection import project
-from geoservice.rejection import RejectionParams, loop_residual, reject_by_translation_median, reject_outliers
-from geoservice.se3 import invert, make_T, relative, rotation_error_deg, rpy_to_R, transform_points
-from geoservice.smoothing import SmoothingParams, smooth
-from geoservice.splits import read_split
+from geoservice.geometry.projection import project
+from geoservice.geometry.se3 import invert, make_T, relative, rotation_error_deg, rpy_to_R, transform_points
+from geoservice.kitti.splits import read_split
+from geoservice.poses.compute import one_library_thread
+from geoservice.poses.estimate import PoseBuildParams
+from geoservice.poses.features import FeatureParams, band_top_row, detect_sift
+from geoservice.poses.matching import lidar_depth_at, match_descriptors
+from geoservice.poses.pnp import PnPParams, solve_pnp
+from geoservice.poses.rejection import RejectionParams, loop_residual, reject_by_translation_median, reject_outliers
+from geoservice.poses.smoothing import SmoothingParams, smooth
+from geoservice.poses.trajectory import chain_trajectory, format_kitti_trajectory, format_tum_trajectory
 from geoservice.synth.outliers import direction_outliers, turned
-from geoservice.trajectory import chain_trajectory, format_kitti_trajectory, format_tum_trajectory
 from geoservice.types import PoseStatus, RelativePose
 
 K = np.array([[721.5, 0.0, 609.6], [0.0, 721.5, 172.9], [0.0, 0.0, 1.0]])
@@ -100,7 +101,7 @@ def test_ratio_and_mutual_matching() -> None:
 
 
 def test_the_build_threads_run_one_opencv_and_one_blas_thread_each_and_match_the_same() -> None:
-    """Inside the pose build's threads (posebuild.one_library_thread) OpenCV and the BLAS run one thread
+    """Inside the pose build's threads (geoservice.poses.compute.one_library_thread) OpenCV and the BLAS run one thread
     each, the settings come back after, and the matches of a pair are the same as with more threads."""
     def blas_threads() -> set[int]:
         return {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}

@@ -17,10 +17,13 @@ import numpy as np
 import pytest
 
 from api.cli.main import main
-from geoservice.drive import open_drive
-from geoservice.posebuild import PoseBuildParams, build_poses, finalize_drive, plan_drive
-from geoservice.posecache import PoseCache
-from geoservice.se3 import relative, rotation_error_deg, translation_error
+from geoservice.geometry.se3 import relative, rotation_error_deg, translation_error
+from geoservice.kitti.drive import open_drive
+from geoservice.poses.build import build_poses
+from geoservice.poses.cache import PoseCache
+from geoservice.poses.estimate import PoseBuildParams
+from geoservice.poses.finalise import finalize_drive
+from geoservice.poses.plan import plan_drive
 from geoservice.synth.outliers import turned
 from geoservice.synth.writer import synthetic_ground_truth
 from geoservice.types import PoseStatus
@@ -127,7 +130,7 @@ def test_real_drive_every_pair_usable_and_accurate_against_oxts(real_cache, caps
     assert s["usable"] == 98
     assert s["t_median_m"] <= 0.08 and s["t_p90_m"] <= 0.20 and s["t_above_threshold"] == 0 and s["threshold_m"] == 0.5
     assert s["t_max_m"] < 0.5
-    # smoothing may not make it worse than raw PnP, and the official recipe (REFERENCE 3) is far behind
+    # smoothing may not make it worse than raw PnP, and the official recipe (docs/geometry.md) is far behind
     assert s["t_p90_m"] <= m["pnp"]["t_p90_m"] + 1e-9
     assert m["pnp"]["t_median_m"] < 0.15
     assert 0.95 < s["ratio_median"] < 1.1

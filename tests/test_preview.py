@@ -1,10 +1,10 @@
-"""geoservice.preview.depth_preview: the image, the LiDAR and the depth stacked, on one colour scale."""
+"""geoservice.depth.preview.depth_preview: the image, the LiDAR and the depth stacked, on one colour scale."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from geoservice.preview import colourise_depth, depth_preview
+from geoservice.depth.preview import colourise_depth, depth_preview
 
 
 def test_preview_stacks_image_lidar_and_depth_on_the_lidar_scale() -> None:

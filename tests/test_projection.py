@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from geoservice.projection import (
+from geoservice.geometry.projection import (
     backproject,
     project,
     sparse_depth_from_camera_points,

@@ -16,7 +16,7 @@ import pytest
 from conftest import README_POSE_BUILD
 
 from api.cli.main import COMMANDS, parse_args
-from geoservice.posecache import PoseCache
+from geoservice.poses.cache import PoseCache
 
 REPO = Path(__file__).resolve().parents[1]
 # README.md and every page it links to in docs/.

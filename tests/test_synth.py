@@ -6,11 +6,11 @@ import json
 
 import numpy as np
 
-from geoservice.depth_compare import compare_with_dense
-from geoservice.drive import open_drive
-from geoservice.lidar import azimuth_deg
-from geoservice.projection import sparse_depth
-from geoservice.se3 import invert, make_T, rotation_angle
+from geoservice.depth.compare import compare_with_dense
+from geoservice.geometry.projection import sparse_depth
+from geoservice.geometry.se3 import invert, make_T, rotation_angle
+from geoservice.kitti.drive import open_drive
+from geoservice.kitti.scan import azimuth_deg
 from geoservice.synth.writer import synthetic_ground_truth, write_synthetic_drive
 
 

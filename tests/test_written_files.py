@@ -16,9 +16,9 @@ from eigen_reference import frame_metrics, mean_metrics, velodyne_depth
 
 from api.cli.main import main
 from geoservice import jsonio
-from geoservice.depth_png import read_depth_png, write_depth_png
+from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.fileio import atomic_link, atomic_write_bytes, atomic_write_json, write_png
-from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.kitti.depth_png import read_depth_png, write_depth_png
 from geoservice.types import PoseStatus
 from learn.evaluation.cdr import plot_cdr, write_cdr_csv
 from learn.runlog import RunLogger

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 
 from api.cli.sparsify import add_job_arguments, run_job
-from geoservice.completion import METHODS
+from geoservice.depth.completion import METHODS
 
 
 def configure(p: argparse.ArgumentParser) -> None:

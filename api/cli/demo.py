@@ -12,15 +12,17 @@ from api.cli.common import print_table, progress_bar
 from api.cli.evaluate import print_depth_evaluation
 from api.cli.info import drive_info
 from api.cli.poses import print_build_reports, print_evaluation
-from geoservice.depth_compare import compare_with_dense
-from geoservice.depth_png import write_depth_png
-from geoservice.drive import open_drive
+from geoservice.depth.compare import compare_with_dense
+from geoservice.depth.preview import depth_preview
+from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth, run_sparsify
 from geoservice.fileio import write_png
-from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
-from geoservice.posecache import PoseCache
-from geoservice.poseeval import evaluate_cache
-from geoservice.preview import depth_preview
-from geoservice.sparsify import SparsifyParams, frame_sparse_depth, run_sparsify
+from geoservice.kitti.depth_png import write_depth_png
+from geoservice.kitti.drive import open_drive
+from geoservice.poses.build import build_poses
+from geoservice.poses.cache import PoseCache
+from geoservice.poses.estimate import PoseBuildParams
+from geoservice.poses.evaluation import evaluate_cache
+from geoservice.poses.plan import plan_drive
 from geoservice.synth.writer import drive_path, write_synthetic_drive
 from learn.config import load_config
 from learn.evaluate import evaluate_drive, predict_frame
@@ -175,16 +177,16 @@ def train_and_evaluate(drive, out: Path, poses: Path, steps: int, quiet: bool, a
 
     t0 = _step("7. evaluate against the exact ground truth (no rescaling), depth PNG and CDR plot")
     predictor = DepthPredictor.load(result.last)
-    frames = sorted(set(drive.image_frames) & set(drive.scan_frames))
+    frames = drive.paired_frames
     with progress_bar(len(frames), "evaluate", quiet) as advance:
         ev = evaluate_drive(predictor, drive, frames, progress=advance)
     print_depth_evaluation(ev)
     frame = frames[len(frames) // 2]
     depth = predict_frame(predictor, drive, frame)
     write_depth_png(out / f"depth_{frame:010d}.png", depth)
-    lidar = frame_sparse_depth(drive, frame, SparsifyParams(beams=predictor.spec.beams))[0].depth
+    lidar = predictor.drive_lidar(drive, frame)
     write_png(out / f"depth_{frame:010d}.preview.png",
-              depth_preview(drive.image(frame), depth, lidar if predictor.needs_lidar else None,
+              depth_preview(drive.image(frame), depth, None if lidar is None else lidar.depth,
                             predictor.spec.max_depth))
     write_cdr_csv(out / "cdr.csv", {name: ev.cdr})
     plot_cdr(out / "cdr.png", {name: ev.cdr})

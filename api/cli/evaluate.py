@@ -7,9 +7,9 @@ import sys
 from pathlib import Path
 
 from api.cli.common import CommandError, add_inference_options, announce, print_json, print_table, progress_bar
-from geoservice.completion import METHODS
-from geoservice.drive import open_drive
+from geoservice.depth.completion import METHODS
 from geoservice.errors import DataError
+from geoservice.kitti.drive import open_drive
 from learn.data.splits import samples_from_split
 from learn.evaluate import Evaluation, evaluate_each, write_per_frame_csv
 from learn.evaluation.cdr import plot_cdr, write_cdr_csv
@@ -78,7 +78,7 @@ def _evaluate(args, predictors: list) -> list[Evaluation]:
         if args.split:
             raise CommandError("--split goes with --kitti-root, not --drive")
         drive = open_drive(args.drive, args.gt_root)
-        items = [(drive, f) for f in sorted(set(drive.image_frames) & set(drive.scan_frames))]
+        items = [(drive, f) for f in drive.paired_frames]
         if not items:
             raise DataError(drive.path, "has no frame with both an image and a scan to evaluate")
     else:

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from api.cli.common import CommandError
-from geoservice.drive import open_drive
+from geoservice.kitti.drive import open_drive
 from learn.checkpoint import load_checkpoint
 from learn.export import OPSET, TOLERANCE, export_onnx
 from learn.inference import DepthPredictor

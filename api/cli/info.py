@@ -7,8 +7,8 @@ import sys
 from collections import Counter
 
 from api.cli.common import print_json, progress_bar
-from geoservice.drive import open_drive
 from geoservice.errors import DataError
+from geoservice.kitti.drive import open_drive
 
 
 def configure(p: argparse.ArgumentParser) -> None:

@@ -12,15 +12,18 @@ import numpy as np
 
 from api.cli.common import CommandError, int_list, print_json, print_table, progress_bar
 from geoservice import jsonio
-from geoservice.drive import open_drive
 from geoservice.errors import DataError
 from geoservice.fileio import atomic_write_text
-from geoservice.posebuild import SMOOTHERS, DriveReport, PoseBuildParams, build_poses, plan_drive
-from geoservice.posecache import PoseCache
-from geoservice.poseeval import CacheEvaluation, evaluate_cache
-from geoservice.se3 import invert
-from geoservice.splits import read_split
-from geoservice.trajectory import chain_trajectory, format_kitti_trajectory, format_tum_trajectory
+from geoservice.geometry.se3 import invert
+from geoservice.kitti.drive import open_drive
+from geoservice.kitti.splits import read_split
+from geoservice.poses.build import build_poses
+from geoservice.poses.cache import PoseCache
+from geoservice.poses.estimate import SMOOTHERS, PoseBuildParams
+from geoservice.poses.evaluation import CacheEvaluation, evaluate_cache
+from geoservice.poses.finalise import DriveReport
+from geoservice.poses.plan import plan_drive
+from geoservice.poses.trajectory import chain_trajectory, format_kitti_trajectory, format_tum_trajectory
 from geoservice.types import POSE_METHODS, PoseMethod
 
 
@@ -234,7 +237,7 @@ def run_export(args: argparse.Namespace) -> int:
 # --- eval --------------------------------------------------------------------------------------------
 
 def print_evaluation(ev: CacheEvaluation) -> None:
-    """The table of :func:`geoservice.poseeval.evaluate_cache`: one row per method."""
+    """The table of :func:`geoservice.poses.evaluation.evaluate_cache`: one row per method."""
     rows = []
     for method, s in ev.summaries.items():
         if not s.usable:

@@ -1,5 +1,5 @@
 """``lidartouch predict``: depth maps as KITTI depth PNGs, of one image, or of every frame of a drive, a
-folder of images or a video in one process (:mod:`geoservice.frame_runner`)."""
+folder of images or a video in one process (:mod:`api.frames.runner`)."""
 
 from __future__ import annotations
 
@@ -9,15 +9,15 @@ from pathlib import Path
 import numpy as np
 
 from api.cli.common import CommandError, add_inference_options, announce
-from geoservice.calibration import load_calibration
-from geoservice.depth_png import write_depth_png
-from geoservice.drive import open_drive
+from api.frames.runner import Inferred, run_frames
+from api.frames.source import DriveFrames, Frame, FrameSource, ImageFolder, VideoFrames
+from geoservice.depth.preview import depth_preview
+from geoservice.depth.sparsify import scan_sparse_depth
 from geoservice.fileio import read_image, write_png
-from geoservice.frame_runner import Inferred, run_frames
-from geoservice.frame_source import DriveFrames, Frame, FrameSource, ImageFolder, VideoFrames
-from geoservice.lidar import load_scan
-from geoservice.preview import depth_preview
-from geoservice.sparsify import scan_sparse_depth
+from geoservice.kitti.calibration import load_calibration
+from geoservice.kitti.depth_png import write_depth_png
+from geoservice.kitti.drive import open_drive
+from geoservice.kitti.scan import load_scan
 from geoservice.types import Calibration, SparseDepth
 from learn.inference import DepthPredictor
 
@@ -90,9 +90,8 @@ def frame_lidar(predictor: DepthPredictor, image: np.ndarray, scan_path: str | P
     """The sparse depth of a frame (None without a scan) and the K to give the predictor (None without a
     calibration); CommandError for what the checkpoint needs and does not have."""
     h, w = image.shape[:2]
-    if calib is not None and calib.image_size is not None and tuple(calib.image_size) != (w, h):
-        raise CommandError(f"the image is {w}x{h} but the calibration is for {calib.image_size[0]}x"
-                           f"{calib.image_size[1]}")
+    if calib is not None:
+        calib.check_image_size((w, h), "--image")
     if scan_path is None:
         if predictor.needs_lidar:
             raise CommandError(f"this {predictor.spec.arch} checkpoint needs the LiDAR: give the frames' scans and "

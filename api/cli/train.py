@@ -11,11 +11,13 @@ from pathlib import Path
 from api.cli.common import CommandError, print_table, progress_bar
 from api.cli.evaluate import print_classical, print_depth_evaluation
 from geoservice import jsonio
-from geoservice.completion import METHODS
-from geoservice.drive import Drive, open_drive
+from geoservice.depth.completion import METHODS
 from geoservice.fileio import atomic_write_text
-from geoservice.posebuild import PoseBuildParams, build_poses, plan_drive
-from geoservice.posecache import PoseCache
+from geoservice.kitti.drive import Drive, open_drive
+from geoservice.poses.build import build_poses
+from geoservice.poses.cache import PoseCache
+from geoservice.poses.estimate import PoseBuildParams
+from geoservice.poses.plan import plan_drive
 from learn.config import ConfigError, TrainConfig, load_config
 from learn.data.splits import samples_from_split
 from learn.evaluate import evaluate_each
@@ -136,7 +138,7 @@ def drive_targets(root: Path, cfg: TrainConfig, gt_root: str | None) -> Targets:
     validation = []
     for name in cfg.data.val_drives:
         drive = opened(name)
-        validation += [(drive, f) for f in sorted(set(drive.image_frames) & set(drive.scan_frames))]
+        validation += [(drive, f) for f in drive.paired_frames]
     return Targets(drives, None, validation)
 
 

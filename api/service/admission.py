@@ -7,7 +7,7 @@ on their way), it is refused at once (503 with ``Retry-After``, the seconds its 
 the measured service time): refusing after parsing 64 uploads of 1.3 MB took up to 0.9 s. One that
 waits past its deadline (``LIDARTOUCH_REQUEST_DEADLINE_S``, or a client's ``X-Request-Timeout`` when
 lower, counted from its arrival) leaves the queue with a 503 before its compute starts. Without bounds
-a burst of 200 clients held 200 requests and answered all of them late (issue 26).
+a burst of 200 clients held 200 requests and answered all of them late (docs/service.md).
 """
 
 from __future__ import annotations

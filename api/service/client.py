@@ -16,11 +16,11 @@ from typing import Any
 import httpx
 import numpy as np
 
+from api.frames.runner import Inferred, RunSummary, run_frames
+from api.frames.source import DriveFrames, Frame, FrameSource
 from api.service.admission import TIMEOUT_HEADER
-from geoservice.calibration import ODOMETRY_CALIB, RAW_CAM_TO_CAM, RAW_VELO_TO_CAM
-from geoservice.drive import Drive
-from geoservice.frame_runner import Inferred, RunSummary, run_frames
-from geoservice.frame_source import DriveFrames, Frame, FrameSource
+from geoservice.kitti.calibration import ODOMETRY_CALIB, RAW_CAM_TO_CAM, RAW_VELO_TO_CAM
+from geoservice.kitti.drive import Drive
 from learn.retry import RetryPolicy, gave_up
 
 Upload = tuple[str, bytes, str]  # (file name, content, media type), as httpx takes a file field
@@ -91,9 +91,9 @@ class ServiceClient:
 
     def depth_frames(self, source: FrameSource, out_dir: str | Path, calibration: dict[str, Upload] | None = None,
                      beams: int = 4, skip_existing: bool = False, progress: bool = True) -> RunSummary:
-        """The depth of every frame of ``source`` (:mod:`geoservice.frame_source`: a drive, a folder of
+        """The depth of every frame of ``source`` (:mod:`api.frames.source`: a drive, a folder of
         images, a video) from the service, written to ``out_dir`` as ``lidartouch predict`` writes them
-        (:func:`geoservice.frame_runner.run_frames`: one request at a time, the next frame read
+        (:func:`api.frames.runner.run_frames`: one request at a time, the next frame read
         meanwhile, a progress bar, the frames/s). ``calibration``: the calib file fields sent with each
         scan (a drive's own by default); ``beams``: the LiDAR beams the server keeps."""
         if calibration is None and isinstance(source, DriveFrames):

@@ -14,7 +14,7 @@ import uvicorn
 from api.service.app import create_app
 from api.service.client import Upload, calibration_uploads
 from api.service.settings import Settings
-from geoservice.drive import Drive
+from geoservice.kitti.drive import Drive
 
 
 def image_upload(drive: Drive, frame: int) -> Upload:

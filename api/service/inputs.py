@@ -12,12 +12,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geoservice.calibration import parse_kv, parse_odometry_calibration, parse_raw_calibration
-from geoservice.depth_png import decode_depth_png
+from geoservice.depth.sparsify import scan_sparse_depth
 from geoservice.errors import DataError
 from geoservice.fileio import PNG_SIGNATURE, decode_image, image_header_size
-from geoservice.lidar import parse_scan
-from geoservice.sparsify import scan_sparse_depth
+from geoservice.kitti.calibration import parse_kv, parse_odometry_calibration, parse_raw_calibration
+from geoservice.kitti.depth_png import decode_depth_png
+from geoservice.kitti.scan import parse_scan
 from geoservice.types import Calibration, Scan, SparseDepth
 
 
@@ -78,13 +78,6 @@ def intrinsics(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
 
 
-def check_image_size(calib: Calibration, size: tuple[int, int], field: str) -> None:
-    """DataError when the calibration is for another image size than the uploaded image's."""
-    if calib.image_size is not None and tuple(calib.image_size) != tuple(size):
-        cw, ch = calib.image_size
-        raise DataError(field, f"image is {size[0]}x{size[1]} but the calibration (S_rect_02) is for {cw}x{ch}")
-
-
 @dataclass(frozen=True)
 class LidarDepth:
     """The N-beam sparse depth of an uploaded scan and its counts (as ``lidartouch sparsify`` reports)."""
@@ -95,7 +88,7 @@ class LidarDepth:
 
 def lidar_depth(s: Scan, calib: Calibration, beams: int | None, size: tuple[int, int]) -> LidarDepth:
     """Keep ``beams`` beams of the scan (None: all) and project them into an image of ``size`` = (W, H),
-    as a frame of a drive is (:func:`geoservice.sparsify.scan_sparse_depth`)."""
+    as a frame of a drive is (:func:`geoservice.depth.sparsify.scan_sparse_depth`)."""
     return LidarDepth(*scan_sparse_depth(s, calib, size, beams))
 
 
@@ -151,7 +144,7 @@ def lidar_input(u: GeometryUploads, size: tuple[int, int], beams: int | None, ma
     """Sparse depth (metres, 0 = none) at ``size`` = (W, H) and K from the request's fields."""
     calib = None if u.calib is None else calibration(u.calib, u.calib_velo)
     if calib is not None:
-        check_image_size(calib, size, "image")
+        calib.check_image_size(size, "image")
     K = calib.K if calib is not None else (None if u.intrinsics is None else intrinsics(*u.intrinsics))
     if u.scan is not None:
         ld = lidar_depth(scan(u.scan), calib, beams, size)

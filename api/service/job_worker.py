@@ -18,10 +18,12 @@ from pathlib import Path
 
 from api.service.jobs import JobState, JobStore, job_params
 from api.service.security import PathError, confine
-from geoservice.drive import open_drive
 from geoservice.errors import DataError
-from geoservice.posebuild import DriveReport, build_poses, plan_drive
-from geoservice.posecache import PoseCache
+from geoservice.kitti.drive import open_drive
+from geoservice.poses.build import build_poses
+from geoservice.poses.cache import PoseCache
+from geoservice.poses.finalise import DriveReport
+from geoservice.poses.plan import plan_drive
 
 log = logging.getLogger("lidartouch.service.job_worker")
 

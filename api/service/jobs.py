@@ -1,6 +1,6 @@
 """Pose jobs: an SQLite job store that survives restarts, and the runner that executes the jobs.
 
-A job is a pose build (:func:`geoservice.posebuild.build_poses`) of one drive into the service's
+A job is a pose build (:func:`geoservice.poses.build.build_poses`) of one drive into the service's
 pose cache. The runner runs one job at a time in a child process (``python -m
 api.service.job_worker``, in its own process group), so a job can be stopped at once and a crash
 inside it cannot take the server down. The pose cache is written one transaction per chunk, so a
@@ -31,7 +31,7 @@ from enum import StrEnum
 from pathlib import Path
 
 from geoservice import jsonio
-from geoservice.posebuild import PoseBuildParams
+from geoservice.poses.estimate import PoseBuildParams
 
 # The CPU priority (nice) of a job worker and its pool, below the server's.
 JOB_NICENESS = 10

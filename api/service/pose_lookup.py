@@ -16,10 +16,11 @@ from pathlib import Path
 import numpy as np
 
 from api.service.security import PathError, confine
-from geoservice.drive import Drive, open_drive
 from geoservice.errors import DataError
-from geoservice.posebuild import PoseBuildParams, compute_chunk
-from geoservice.posecache import DriveRecord, PoseCache
+from geoservice.kitti.drive import Drive, open_drive
+from geoservice.poses.cache import DriveRecord, PoseCache
+from geoservice.poses.compute import compute_chunk
+from geoservice.poses.estimate import PoseBuildParams
 from geoservice.types import PoseMethod, PoseStatus, RelativePose
 
 

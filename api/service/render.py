@@ -7,8 +7,8 @@ import io
 import cv2
 import numpy as np
 
-from geoservice.depth_png import encode_depth_png
-from geoservice.preview import colourise_depth
+from geoservice.depth.preview import colourise_depth
+from geoservice.kitti.depth_png import encode_depth_png
 
 NPY_MEDIA_TYPE = "application/x-npy"
 
@@ -28,7 +28,7 @@ def npy(depth: np.ndarray) -> bytes:
 
 def preview_png(depth: np.ndarray, max_depth: float | None = None) -> bytes:
     """A colour PNG of the depth map, as ``lidartouch predict --preview`` writes it
-    (:func:`geoservice.preview.colourise_depth`); black = no depth."""
+    (:func:`geoservice.depth.preview.colourise_depth`); black = no depth."""
     ok, buf = cv2.imencode(".png", colourise_depth(depth, max_depth)[..., ::-1])
     if not ok:
         raise ValueError("PNG encoding failed")

@@ -123,7 +123,7 @@ class Settings(BaseModel):
     def _cache_readable(self) -> Settings:
         if self.pose_cache is not None and self.pose_cache.exists() and self.pose_cache.stat().st_size:
             from geoservice.errors import DataError
-            from geoservice.posecache import PoseCache
+            from geoservice.poses.cache import PoseCache
             try:
                 PoseCache(self.pose_cache).close()
             except DataError as exc:

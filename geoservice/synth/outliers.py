@@ -12,7 +12,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from geoservice.se3 import so3_exp
+from geoservice.geometry.se3 import so3_exp
 from geoservice.types import PoseStatus, RelativePose
 
 

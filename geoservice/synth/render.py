@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geoservice.se3 import invert
+from geoservice.geometry.se3 import invert
 from geoservice.synth import shading
 from geoservice.synth.raycast import cast, make_ray_grid
 from geoservice.synth.rig import (

@@ -13,9 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geoservice.calibration import format_odometry_calibration, format_raw_calibration
-from geoservice.oxts import OXTS_FIELDS, latlon_to_mercator, mercator_scale, mercator_to_latlon
-from geoservice.se3 import R_to_rpy, make_T, rot_x, rot_y, rot_z, rpy_to_R
+from geoservice.geometry.se3 import R_to_rpy, make_T, rot_x, rot_y, rot_z, rpy_to_R
+from geoservice.kitti.calibration import format_odometry_calibration, format_raw_calibration
+from geoservice.kitti.oxts import OXTS_FIELDS, latlon_to_mercator, mercator_scale, mercator_to_latlon
 from geoservice.types import Calibration
 
 KITTI_SIZE = (1242, 375)

@@ -11,14 +11,14 @@ from pathlib import Path
 
 import numpy as np
 
-from geoservice.calibration import ODOMETRY_CALIB, RAW_CAM_TO_CAM, RAW_IMU_TO_VELO, RAW_VELO_TO_CAM
-from geoservice.depth_png import write_depth_png
-from geoservice.drive import format_kitti_timestamp, format_poses
 from geoservice.errors import DataError
 from geoservice.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text, write_png
-from geoservice.oxts import format_oxts_record
+from geoservice.geometry.se3 import invert
+from geoservice.kitti.calibration import ODOMETRY_CALIB, RAW_CAM_TO_CAM, RAW_IMU_TO_VELO, RAW_VELO_TO_CAM
+from geoservice.kitti.depth_png import write_depth_png
+from geoservice.kitti.formats import format_kitti_timestamp, format_poses
+from geoservice.kitti.oxts import format_oxts_record
 from geoservice.parallel import run_tasks
-from geoservice.se3 import invert
 from geoservice.synth.render import lidar_directions, render_frame
 from geoservice.synth.rig import FRAME_PERIOD_S, kitti_like_rig, oxts_origin, oxts_record, trajectory_for
 from geoservice.synth.scene import build_street

@@ -23,13 +23,13 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from geoservice.completion import METHODS
-from geoservice.drive import Drive, open_drive
+from geoservice.depth.completion import METHODS
+from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.errors import DataError
-from geoservice.posecache import PoseCache
-from geoservice.projection import scale_intrinsics
-from geoservice.se3 import relative
-from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.geometry.projection import scale_intrinsics
+from geoservice.geometry.se3 import relative
+from geoservice.kitti.drive import Drive, open_drive
+from geoservice.poses.cache import PoseCache
 from geoservice.types import POSE_METHODS, PoseMethod
 from learn.data.augment import (
     Jitter,
@@ -53,7 +53,7 @@ class DatasetConfig:
     evaluation ("auto", "improved", "velodyne"; None for none). ``cache_images``: keep the resized
     images in this process's memory; ``cache_dir``: keep them and the LiDAR returns on disk, for every
     worker and epoch (:class:`learn.data.frame_cache.FrameCache`). ``prior``: the classical completion
-    (:data:`geoservice.completion.METHODS`) of the LiDAR input given with each sample (None: none);
+    (:data:`geoservice.depth.completion.METHODS`) of the LiDAR input given with each sample (None: none);
     ``holdout_ring_prob``: in training, the chance that one ring of the input is held out of it (and
     of the prior) and only supervises, so a network learns how depth goes on between and beyond rings.
     ``graph_strides``, ``graph_k``: the point graphs (k nearest neighbours) of the LiDAR input at these
@@ -282,8 +282,7 @@ class DepthDataset(Dataset):
         resized = [self._resized_image(di, f) for f in [t] + [t + o for o in cfg.source_offsets]]
         h0, w0 = resized[0][1]
         calib = drive.calibration
-        if calib.image_size != (w0, h0):
-            raise DataError(drive.image_path(t), f"image is {w0}x{h0} but the calibration says {calib.image_size}")
+        calib.check_image_size((w0, h0), drive.image_path(t))
         K = scale_intrinsics(calib.K, (w0, h0), size)
         images = _to_tensor([im for im, _ in resized])
         depth, target, prior = self._lidar(di, t, (w0, h0), aug)

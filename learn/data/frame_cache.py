@@ -21,10 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from geoservice.drive import Drive
-from geoservice.errors import DataError
+from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.fileio import atomic_write_bytes
-from geoservice.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.kitti.drive import Drive
 from learn.data.resize import resize_image
 
 
@@ -73,9 +72,7 @@ class FrameCache:
             pass
         raw = drive.image(frame)
         h0, w0 = raw.shape[:2]
-        if drive.calibration.image_size != (w0, h0):
-            raise DataError(drive.image_path(frame), f"image is {w0}x{h0} but the calibration says "
-                                                     f"{drive.calibration.image_size}")
+        drive.calibration.check_image_size((w0, h0), drive.image_path(frame))
         out = resize_image(raw, self.size)
         atomic_write_bytes(path, _npy_bytes(out), durable=False)
         return out
@@ -83,7 +80,7 @@ class FrameCache:
     def lidar(self, drive: Drive, frame: int, imu_poses: dict[int, np.ndarray] | None = None
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(M, 2) float64 sub-pixel coordinates in the full-size image, (M,) float32 metres and (M,)
-        ring ids of the frame's kept N-beam returns (as :func:`geoservice.sparsify.frame_sparse_depth`
+        ring ids of the frame's kept N-beam returns (as :func:`geoservice.depth.sparsify.frame_sparse_depth`
         gives them). An entry of an older cache, without the rings, is made again."""
         path = self.lidar_path(drive, frame)
         try:

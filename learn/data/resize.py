@@ -1,8 +1,8 @@
 """Resizing to the network resolution: images and sparse depth, consistently with the intrinsics.
 
 The pixel-centre convention and the intrinsics of a resized image are those of
-:mod:`geoservice.projection` (:func:`~geoservice.projection.resize_pixels`,
-:func:`~geoservice.projection.scale_intrinsics`).
+:mod:`geoservice.geometry.projection` (:func:`~geoservice.geometry.projection.resize_pixels`,
+:func:`~geoservice.geometry.projection.scale_intrinsics`).
 """
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from geoservice.completion import complete_points
-from geoservice.projection import resize_pixels, zbuffer
+from geoservice.depth.completion import complete_points
+from geoservice.geometry.projection import resize_pixels, zbuffer
 from geoservice.types import SparseDepth
 
 
@@ -43,7 +43,7 @@ def resize_returns(uv: np.ndarray, z: np.ndarray, size: tuple[int, int], new_siz
 
 def prior_map(uv: np.ndarray, z: np.ndarray, rings: np.ndarray | None, size: tuple[int, int], new_size: tuple[int, int],
               method: str) -> np.ndarray:
-    """(H', W') float32 metres: the classical completion ``method`` (:mod:`geoservice.completion`) of the
+    """(H', W') float32 metres: the classical completion ``method`` (:mod:`geoservice.depth.completion`) of the
     returns of an image of ``size`` moved to ``new_size``, holding each return's own depth at the pixel
     the returns give the network (so the prior is exact where the LiDAR is, and the LiDAR loss there
     asks no correction of it)."""

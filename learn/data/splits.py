@@ -7,8 +7,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from geoservice.drive import Drive, open_drive
-from geoservice.splits import read_split
+from geoservice.kitti.drive import Drive, open_drive
+from geoservice.kitti.splits import read_split
 from learn.data.dataset import valid_targets
 
 

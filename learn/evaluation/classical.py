@@ -1,4 +1,4 @@
-"""Classical completion of the N-beam input (:mod:`geoservice.completion`) as a depth model: the free
+"""Classical completion of the N-beam input (:mod:`geoservice.depth.completion`) as a depth model: the free
 baseline that :func:`learn.evaluate.evaluate_drive` scores beside every network."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geoservice.completion import Method, complete
+from geoservice.depth.completion import Method, complete
 from geoservice.types import SparseDepth
 
 LABELS = {"rings": "ring interpolation of the {beams} beams", "nearest": "nearest-neighbour fill of the {beams} beams",

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from geoservice.drive import Drive
 from geoservice.errors import DataError
-from geoservice.projection import sparse_depth
+from geoservice.geometry.projection import sparse_depth
+from geoservice.kitti.drive import Drive
 
 # auto: the improved ground truth where the frame has it, else the projected scan.
 GT_SOURCES = ("auto", "improved", "velodyne")

@@ -1,7 +1,7 @@
-"""A LiDAR network that starts from what interpolation knows (issue 24).
+"""A LiDAR network that starts from what interpolation knows (docs/training.md).
 
 The network is fed, beside the image, its LiDAR as two channels: the returns (metres, 0 = none) and
-their classical completion, the prior (:mod:`geoservice.completion`, dense metres). With a bound
+their classical completion, the prior (:mod:`geoservice.depth.completion`, dense metres). With a bound
 b > 0 its sigmoid output d in [0, 1] is a correction of the prior in log depth:
 
     depth = prior * exp(b * (2 d - 1)),    |log(depth / prior)| <= b,

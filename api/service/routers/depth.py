@@ -17,7 +17,7 @@ from api.service.inputs import GeometryUploads
 from api.service.schemas import NO_MODEL_ERROR, UPLOAD_ERRORS, DepthStats, ModelOut, ModelsOut
 from api.service.state import ServiceState, State, add_queue_time
 from api.service.uploads import require_multipart
-from geoservice.completion import complete
+from geoservice.depth.completion import complete
 from geoservice.types import SparseDepth
 
 router = APIRouter(prefix="/v1", tags=["depth"])

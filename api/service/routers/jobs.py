@@ -20,8 +20,8 @@ from api.service.schemas import (
     utc,
 )
 from api.service.state import ServiceState, State
-from geoservice.posebuild import plan_drive
-from geoservice.posecache import settings_difference
+from geoservice.poses.cache import settings_difference
+from geoservice.poses.plan import plan_drive
 
 router = APIRouter(prefix="/v1/pose-jobs", tags=["pose jobs"])
 

@@ -26,7 +26,7 @@ from api.service.schemas import (
 from api.service.state import ServiceState, State
 from api.service.uploads import require_multipart
 from geoservice.errors import DataError
-from geoservice.posebuild import PoseBuildParams, estimate_pose
+from geoservice.poses.estimate import PoseBuildParams, estimate_pose
 from geoservice.types import PoseMethod, RelativePose
 
 router = APIRouter(prefix="/v1", tags=["poses"])

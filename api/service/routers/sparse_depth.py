@@ -33,7 +33,7 @@ def _sparse(state: ServiceState, scan: bytes, calib: bytes, calib_velo: bytes | 
     if size is None:
         raise DataError("calib", "gives no image size (no S_rect_02): send width and height")
     if width is not None:
-        inputs.check_image_size(cal, size, "width/height")
+        cal.check_image_size(size, "width/height")
     inputs.check_pixels(size, "width/height" if width is not None else "calib", state.settings.max_image_pixels)
     ld = inputs.lidar_depth(inputs.scan(scan), cal, beams, size)
     return ld, size, time.perf_counter() - t0

@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geoservice.drive import format_poses
-from geoservice.se3 import R_to_quat, invert
+from geoservice.geometry.se3 import R_to_quat, invert
+from geoservice.kitti.formats import format_poses
 from geoservice.types import RelativePose
 
 

@@ -13,10 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
-from geoservice.drive import Drive, open_drive, read_poses_file
 from geoservice.errors import DataError
-from geoservice.posecache import PoseCache
-from geoservice.se3 import invert, rotation_error_deg, translation_error
+from geoservice.geometry.se3 import invert, rotation_error_deg, translation_error
+from geoservice.kitti.drive import Drive, open_drive
+from geoservice.kitti.formats import read_poses_file
+from geoservice.poses.cache import PoseCache
 from geoservice.types import POSE_METHODS, PoseMethod, PoseStatus, RelativePose
 
 # Named references; anything else given as a reference is a KITTI poses file.

@@ -15,9 +15,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from geoservice.drive import Drive
 from geoservice.errors import DataError
 from geoservice.fileio import read_image
+from geoservice.kitti.drive import Drive
 from geoservice.types import Calibration
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")

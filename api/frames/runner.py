@@ -1,4 +1,4 @@
-"""Depth of every frame of a :class:`~geoservice.frame_source.FrameSource` in one process, written as
+"""Depth of every frame of a :class:`~api.frames.source.FrameSource` in one process, written as
 each finishes.
 
 Three stages overlap: a loader thread decodes the next frame and prepares its inputs (``prepare``:
@@ -24,11 +24,11 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from api.frames.source import Frame, FrameSource
 from geoservice import jsonio
-from geoservice.depth_png import write_depth_png
+from geoservice.depth.preview import depth_preview
 from geoservice.fileio import atomic_write_bytes, write_png
-from geoservice.frame_source import Frame, FrameSource
-from geoservice.preview import depth_preview
+from geoservice.kitti.depth_png import write_depth_png
 
 # Frames decoded ahead of the one being computed: enough to hide a slow decode, little memory.
 PREFETCH = 2

@@ -7,8 +7,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from geoservice.projection import project
-from geoservice.se3 import make_T, transform_points
+from geoservice.geometry.projection import project
+from geoservice.geometry.se3 import make_T, transform_points
 from geoservice.types import PoseStatus, RelativePose
 
 SOLVERS = {"epnp": cv2.SOLVEPNP_EPNP, "p3p": cv2.SOLVEPNP_P3P, "ap3p": cv2.SOLVEPNP_AP3P,

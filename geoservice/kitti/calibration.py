@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from geoservice.errors import DataError
-from geoservice.se3 import is_rotation, make_T
+from geoservice.geometry.se3 import is_rotation, make_T
 from geoservice.types import Calibration
 
 RAW_CAM_TO_CAM = "calib_cam_to_cam.txt"

@@ -21,14 +21,14 @@ import numpy as np
 
 from geoservice import jsonio
 from geoservice.allocator import retain_freed_memory
-from geoservice.completion import METHODS, complete
-from geoservice.depth_png import encode_depth_png
-from geoservice.drive import Drive, open_drive
+from geoservice.depth.completion import METHODS, complete
+from geoservice.depth.lidar import motion_compensate, select_rings, sweep_motion
 from geoservice.errors import DataError
 from geoservice.fileio import atomic_write_bytes, atomic_write_json
-from geoservice.lidar import motion_compensate, select_rings, sweep_motion
+from geoservice.geometry.projection import sparse_depth
+from geoservice.kitti.depth_png import encode_depth_png
+from geoservice.kitti.drive import Drive, open_drive
 from geoservice.parallel import auto_workers, run_tasks
-from geoservice.projection import sparse_depth
 from geoservice.types import Calibration, Scan, SparseDepth
 
 JOURNAL = ".summary.jsonl"
@@ -40,7 +40,7 @@ PARAMS = "params.json"
 class SparsifyParams:
     """Which beams to keep (``beams`` by the official choice, or explicit ``rings``), whether to
     undo the ego motion within the sweep (needs OXTS), and whether to write the sparse points
-    (``completion`` None) or their classical completion (:data:`geoservice.completion.METHODS`)."""
+    (``completion`` None) or their classical completion (:data:`geoservice.depth.completion.METHODS`)."""
 
     beams: int | None = 4
     rings: tuple[int, ...] | None = None
@@ -64,8 +64,8 @@ def scan_sparse_depth(scan: Scan, calib: Calibration, size: tuple[int, int], bea
                       ) -> tuple[SparseDepth, dict]:
     """The kept beams of one scan projected into an image of ``size`` = (W, H), and their counts.
 
-    beams / rings: as :func:`geoservice.lidar.select_rings` (neither: every point); motion: (4, 4)
-    T_0_1 of :func:`geoservice.lidar.motion_compensate` to undo the ego motion within the sweep
+    beams / rings: as :func:`geoservice.depth.lidar.select_rings` (neither: every point); motion: (4, 4)
+    T_0_1 of :func:`geoservice.depth.lidar.motion_compensate` to undo the ego motion within the sweep
     (None: points as measured). Counts: rings, points, points_kept, points_in_image, pixels,
     beams_in_image, dropped_nonfinite.
     """

@@ -40,8 +40,16 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from geoservice.se3 import relative, rotation_angle, rotation_error_deg, translation_error
+from geoservice.geometry.se3 import relative, rotation_angle, rotation_error_deg, translation_error
 from geoservice.types import PoseStatus, RelativePose
+
+# Not in RejectionParams, whose every field is recorded in a pose cache (a new field would make every
+# existing cache refuse the build's parameters): the direction rule's rounds (each rejects the worst
+# of a neighbourhood: a bound on the loop, not a tuned value) and the direction difference under which two
+# contradicting poses are told apart by their inliers instead (the spread of good poses' directions
+# at 10 Hz is below a degree).
+DIRECTION_ROUNDS = 10
+TIE_DEG = 1.0
 
 
 @dataclass(frozen=True)
@@ -124,7 +132,7 @@ def _direction_rule(out: list[RelativePose], params: RejectionParams) -> dict[in
     """Rejects in rounds: each round the poses beyond the limits that deviate most among the poses of
     their offset within ``direction_window`` targets, so that two outliers side by side do not make
     their good neighbours look wrong. Returns the deviations of the poses it kept."""
-    for _ in range(10):
+    for _ in range(DIRECTION_ROUNDS):
         dev = direction_deviations(out, params)
         beyond = {}
         for i, angle in dev.items():
@@ -153,10 +161,10 @@ def loop_residual(T_ts: np.ndarray, T_st: np.ndarray) -> tuple[float, float]:
 
 def _worse(out: list[RelativePose], i: int, j: int, dev: dict[int, float]) -> int:
     """The worse of two poses that contradict each other: the one whose direction departs more from its
-    neighbours' where that differs by over a degree (the spread of good poses at 10 Hz is below it),
-    otherwise the one with fewer inliers, then the larger reprojection RMSE."""
+    neighbours' where that differs by over :data:`TIE_DEG`, otherwise the one with fewer inliers, then
+    the larger reprojection RMSE."""
     a, b = dev.get(i), dev.get(j)
-    if a is not None and b is not None and abs(a - b) > 1.0:
+    if a is not None and b is not None and abs(a - b) > TIE_DEG:
         return i if a > b else j
     return min((i, j), key=lambda k: (out[k].inliers, -out[k].rmse_px))
 

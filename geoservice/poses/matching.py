@@ -7,15 +7,16 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from geoservice.features import Features
-from geoservice.projection import backproject
+from geoservice.geometry.projection import backproject
+from geoservice.poses.features import Features
 
 
 @dataclass(frozen=True)
 class MatchParams:
     """ratio: Lowe's ratio; mutual: keep a match only if it is also the best the other way;
     window: radius in px of the square searched around a keypoint for the nearest LiDAR return
-    (2 ~ the official 4x4 dilation); max_depth_spread: refuse a keypoint whose window holds returns
+    (3: a 7x7 square; the official code dilates the returns by 4x4, about a radius of 2);
+    max_depth_spread: refuse a keypoint whose window holds returns
     differing by more than this fraction of their depth (a depth edge), 0 = keep all."""
 
     ratio: float = 0.8
@@ -24,7 +25,7 @@ class MatchParams:
     max_depth_spread: float = 0.05
 
 
-def lidar_depth_at(uv: np.ndarray, depth: np.ndarray, window: int = 2,
+def lidar_depth_at(uv: np.ndarray, depth: np.ndarray, window: int = MatchParams.window,
                    max_spread: float = 0.0) -> np.ndarray:
     """(N,) depth (metres) of the LiDAR return nearest to each (N, 2) sub-pixel position within a
     (2 window + 1)^2 pixel square; 0 where there is none (or the square spans a depth edge)."""

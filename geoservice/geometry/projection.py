@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from geoservice.se3 import transform_points
+from geoservice.geometry.se3 import transform_points
 from geoservice.types import SparseDepth
 
 

@@ -24,8 +24,8 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from geoservice.se3 import invert
-from geoservice.trajectory import chain_poses
+from geoservice.geometry.se3 import invert
+from geoservice.poses.trajectory import chain_poses
 from geoservice.types import RelativePose
 
 

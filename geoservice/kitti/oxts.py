@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from geoservice.errors import DataError
-from geoservice.se3 import invert, make_T, rpy_to_R
+from geoservice.geometry.se3 import invert, make_T, rpy_to_R
 
 EARTH_RADIUS_M = 6378137.0
 

@@ -56,7 +56,7 @@ def depth_preview(image: np.ndarray, depth: np.ndarray, sparse: np.ndarray | Non
 
     image: (H, W, 3) uint8 RGB; depth: (H, W) metres; sparse: (H, W) metres, 0 = no return (None for
     a camera-only model: no LiDAR row); classical: (H, W) metres, the completion of ``sparse``
-    (:mod:`geoservice.completion`; None: neither it nor the difference row). Every depth row shares one
+    (:mod:`geoservice.depth.completion`; None: neither it nor the difference row). Every depth row shares one
     colour scale (that of the LiDAR, the measurement, when there is one), so a person sees at a glance
     what the network added to its LiDAR and where it disagrees; each return is drawn 3x3 pixels large to
     be visible. The difference row is :func:`difference_colour` of the prediction to the completion.

@@ -1,5 +1,5 @@
 """Classical completion of sparse LiDAR depth: dense depth from the projected beams alone, with no
-learning; the free baseline every learned model is judged beside (issue 24).
+learning; the free baseline every learned model is judged beside (docs/training.md).
 
 - ``nearest``: every pixel takes the depth of the nearest LiDAR pixel (OpenCV's 5x5 distance mask: the
   chosen pixel is at most a few per cent farther than the Euclidean nearest).
@@ -17,7 +17,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from geoservice.projection import zbuffer
+from geoservice.geometry.projection import zbuffer
 from geoservice.types import SparseDepth
 
 Method = Literal["ground", "rings", "nearest"]
@@ -39,6 +39,23 @@ def nearest_fill(depth: np.ndarray) -> np.ndarray:
     return lut[labels]
 
 
+def ring_profiles(uv: np.ndarray, z: np.ndarray, rings: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each ring along the image: (R, W) float64 image row and inverse depth (1/m) of every ring in
+    every column, interpolated between its points and held at its ends, top ring first in every
+    column. uv: (M, 2) sub-pixel image coordinates; z: (M,) metres (> 0, finite); rings: (M,) ring ids."""
+    cols = np.arange(width, dtype=np.float64)
+    rows_of, inv_of = [], []
+    for ring in np.unique(rings):
+        sel = rings == ring
+        order = np.argsort(uv[sel, 0], kind="stable")
+        u, v, inv = uv[sel, 0][order], uv[sel, 1][order], 1.0 / z[sel][order]
+        rows_of.append(np.interp(cols, u, v))
+        inv_of.append(np.interp(cols, u, inv))
+    rows, invs = np.stack(rows_of), np.stack(inv_of)
+    order = np.argsort(rows, axis=0, kind="stable")
+    return np.take_along_axis(rows, order, 0), np.take_along_axis(invs, order, 0)
+
+
 def ring_interpolation(uv: np.ndarray, z: np.ndarray, rings: np.ndarray, size: tuple[int, int],
                        ground: bool = False) -> np.ndarray:
     """Dense depth from the points of a few rings.
@@ -56,35 +73,44 @@ def ring_interpolation(uv: np.ndarray, z: np.ndarray, rings: np.ndarray, size: t
     out = np.zeros((h, w), dtype=np.float32)
     if not len(z):
         return out
-    cols = np.arange(w, dtype=np.float64)
-    rows_of, inv_of = [], []
-    for ring in np.unique(rings):
-        sel = rings == ring
-        order = np.argsort(uv[sel, 0], kind="stable")
-        u, v, inv = uv[sel, 0][order], uv[sel, 1][order], 1.0 / z[sel][order]
-        # Along its row, a ring's row and inverse depth interpolated between its points, held at its ends.
-        rows_of.append(np.interp(cols, u, v))
-        inv_of.append(np.interp(cols, u, inv))
-    rows, invs = np.stack(rows_of), np.stack(inv_of)          # (R, W)
-    order = np.argsort(rows, axis=0, kind="stable")           # top ring first in every column
-    rows, invs = np.take_along_axis(rows, order, 0), np.take_along_axis(invs, order, 0)
+    rows, invs = ring_profiles(uv, z, rings, w)               # (R, W), top ring first in every column
     y = np.arange(h, dtype=np.float64)
-    for c in range(w):
-        inv = np.interp(y, rows[:, c], invs[:, c])
-        if ground and len(rows) > 1:
-            dv = rows[-1, c] - rows[-2, c]
-            slope = (invs[-1, c] - invs[-2, c]) / dv if dv > 1e-6 else 0.0
-            if slope > 0:
-                below = y > rows[-1, c]
-                inv[below] = invs[-1, c] + slope * (y[below] - rows[-1, c])
-        out[:, c] = 1.0 / inv
+    inv = column_interp(y, rows, invs)
+    if ground and len(rows) > 1:
+        dv = rows[-1] - rows[-2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            slope = np.where(dv > 1e-6, (invs[-1] - invs[-2]) / dv, 0.0)            # (W,)
+        below = (slope > 0) & (y[:, None] > rows[-1])
+        inv = np.where(below, invs[-1] + slope * (y[:, None] - rows[-1]), inv)
+    out[:] = 1.0 / inv
+    return out
+
+
+def column_interp(y: np.ndarray, rows: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """``np.interp(y, rows[:, c], values[:, c])`` for every column c at once, to the bit (the same
+    segment, the same arithmetic): (H,) increasing positions, (R, W) increasing knots per column and
+    their values -> (H, W) float64. Each segment between two knots is computed on the band of
+    positions it spans in some column only (a few rings span a band of the image)."""
+    out = np.empty((len(y), rows.shape[1]), dtype=np.float64)
+    out[:] = values[0]                                                    # above the first knot
+    with np.errstate(divide="ignore", invalid="ignore"):  # a segment of zero length is never selected
+        for r in range(len(rows) - 1):
+            x0, x1, v0, v1 = rows[r], rows[r + 1], values[r], values[r + 1]
+            band = slice(*np.searchsorted(y, [x0.min(), x1.max()], side="left"))
+            Y = y[band, None]
+            slope = (v1 - v0) / (x1 - x0)
+            # np.interp's arithmetic: the knot's value on the knot, slope * (y - x0) + v0 after it.
+            inside = np.where(x0 == Y, v0, slope * (Y - x0) + v0)
+            out[band] = np.where((x0 <= Y) & (x1 > Y), inside, out[band])
+    last = slice(np.searchsorted(y, rows[-1].min(), side="left"), len(y))
+    out[last] = np.where(y[last, None] >= rows[-1], values[-1], out[last])
     return out
 
 
 def complete(sd: SparseDepth, method: Method) -> np.ndarray:
     """The completion ``method`` of the sparse depth ``sd``: (H, W) float32 metres. ``rings`` and
     ``ground`` need the ring id of each point (``sd.rings``, set by
-    :func:`geoservice.sparsify.scan_sparse_depth`)."""
+    :func:`geoservice.depth.sparsify.scan_sparse_depth`)."""
     if method == "nearest":
         return nearest_fill(sd.depth)
     h, w = sd.depth.shape

@@ -15,26 +15,25 @@ masks, poses) is found in the same places for both layouts:
 
 from __future__ import annotations
 
-import datetime as dt
 import functools
-import math
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from geoservice.calibration import (
+from geoservice.errors import DataError
+from geoservice.fileio import image_header_size, read_image
+from geoservice.geometry.se3 import invert
+from geoservice.kitti.calibration import (
     ODOMETRY_CALIB,
     RAW_CAM_TO_CAM,
     load_odometry_calibration,
     load_raw_calibration,
 )
-from geoservice.depth_png import read_depth_png
-from geoservice.errors import DataError
-from geoservice.fileio import image_header_size, read_file_bytes, read_image
-from geoservice.lidar import load_scan
-from geoservice.oxts import OxtsSequence, read_oxts_folder
-from geoservice.se3 import invert
+from geoservice.kitti.depth_png import read_depth_png
+from geoservice.kitti.formats import parse_kitti_timestamp, read_poses_file, read_timestamp_lines
+from geoservice.kitti.oxts import OxtsSequence, read_oxts_folder
+from geoservice.kitti.scan import load_scan
 from geoservice.types import Calibration, Scan
 
 
@@ -42,52 +41,6 @@ def _frames_in(folder: Path, suffix: str) -> list[int]:
     if not folder.is_dir():
         return []
     return sorted(int(p.stem) for p in folder.iterdir() if p.suffix == suffix and p.stem.isdigit())
-
-
-def parse_kitti_timestamp(text: str) -> float:
-    """Seconds since the epoch (UTC) of ``YYYY-MM-DD HH:MM:SS.fffffffff``, nanoseconds kept to ~0.1 us."""
-    date_part, _, frac = text.strip().partition(".")
-    base = dt.datetime.strptime(date_part, "%Y-%m-%d %H:%M:%S").replace(tzinfo=dt.UTC)
-    return base.timestamp() + (float("0." + frac) if frac else 0.0)
-
-
-def format_kitti_timestamp(seconds: float) -> str:
-    whole = math.floor(seconds)
-    nanos = round((seconds - whole) * 1e9)
-    if nanos == 1_000_000_000:
-        whole, nanos = whole + 1, 0
-    base = dt.datetime.fromtimestamp(whole, tz=dt.UTC)
-    return base.strftime("%Y-%m-%d %H:%M:%S") + f".{nanos:09d}"
-
-
-def read_poses_file(path: str | Path) -> np.ndarray:
-    """(N, 4, 4) float64 poses from a KITTI poses file (12 numbers per line, row-major 3x4)."""
-    path = Path(path)
-    try:
-        text = read_file_bytes(path, "poses").decode("utf-8")
-    except UnicodeDecodeError:
-        raise DataError(path, "poses file is not text") from None
-    rows = []
-    for lineno, line in enumerate(text.splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            v = np.array([float(x) for x in line.split()], dtype=np.float64)
-        except ValueError:
-            raise DataError(path, f"line {lineno} holds a value that is not a number") from None
-        if v.size != 12 or not np.all(np.isfinite(v)):
-            raise DataError(path, f"line {lineno} has {v.size} values, expected 12 finite numbers")
-        T = np.eye(4)
-        T[:3, :] = v.reshape(3, 4)
-        rows.append(T)
-    if not rows:
-        raise DataError(path, "poses file is empty")
-    return np.stack(rows)
-
-
-def format_poses(poses: np.ndarray) -> str:
-    """KITTI poses text of (N, 4, 4) poses."""
-    return "".join(" ".join(f"{v:.9e}" for v in T[:3, :].ravel()) + "\n" for T in poses)
 
 
 def _image_size(path: Path) -> tuple[int, int] | None:
@@ -149,6 +102,12 @@ class Drive:
     def frames(self) -> list[int]:
         """Frames with an image or a scan on disk, increasing."""
         return sorted(set(self.image_frames) | set(self.scan_frames))
+
+    @property
+    def paired_frames(self) -> list[int]:
+        """Frames with both an image and a scan on disk, increasing (what depth from the LiDAR and its
+        evaluation against the scan need)."""
+        return sorted(set(self.image_frames) & set(self.scan_frames))
 
     def image(self, frame: int, grey: bool = False) -> np.ndarray:
         """(H, W, 3) uint8 RGB rectified colour image, or its (H, W) grey version."""
@@ -249,7 +208,7 @@ class RawDrive(Drive):
         for sub in ("image_02", "velodyne_points", "oxts"):
             p = self.path / sub / "timestamps.txt"
             if p.exists():
-                return _read_timestamp_lines(p, parse_kitti_timestamp)
+                return read_timestamp_lines(p, parse_kitti_timestamp)
         return None
 
     @functools.cache  # noqa: B019 - a drive lives as long as the process and holds few records
@@ -278,21 +237,10 @@ class OdometryDrive(Drive):
 
     def timestamps(self) -> dict[int, float] | None:
         p = self.path / "times.txt"
-        return _read_timestamp_lines(p, float) if p.exists() else None
+        return read_timestamp_lines(p, float) if p.exists() else None
 
     def _poses_path(self) -> Path:
         return self.path.parent.parent / "poses" / f"{self.path.name}.txt"
-
-
-def _read_timestamp_lines(path: Path, parse) -> dict[int, float]:
-    out = {}
-    for i, line in enumerate(path.read_text().splitlines()):
-        if line.strip():
-            try:
-                out[i] = parse(line)
-            except ValueError:
-                raise DataError(path, f"line {i + 1} is not a timestamp") from None
-    return out
 
 
 def _is_raw(p: Path) -> bool:
