@@ -230,11 +230,13 @@ def quantize_int8(fp32_path: str | Path, out: str | Path, predictor, drive: Driv
                                     target=target, weight_bits=7 if reduce_range(target) else 8,
                                     made_on=cpu.describe())
         if not p99 <= tolerance:
+            hint = "" if target != "vnni" or cpu.vnni else (
+                "; this CPU has no VNNI, where 8-bit weights saturate: --int8-target portable (auto does so here)")
             raise ValueError(f"the int8 depth differs from fp32 by {100 * p99:.1f} % at p99 on {len(compare_frames)} "
                              f"frames of {drive.name} (median {100 * median:.2f} %; {len(measured)} more layers "
                              f"kept in fp32 as measured; target {target}, on {cpu.describe()}), more than "
                              f"{100 * tolerance:g} %: not written (keep the fp32 export, or allow more with "
-                             "--int8-tolerance)")
+                             f"--int8-tolerance{hint})")
         model = onnx.load(str(quantized))
         props = {p.key: p.value for p in onnx.load(str(fp32_path), load_external_data=False).metadata_props}
         props[QUANTIZATION_KEY] = jsonio.dumps(asdict(report))

@@ -92,6 +92,12 @@ def test_an_int8_file_for_vnni_cpus_is_warned_of_once_on_a_cpu_without(exported,
     report = quantize_int8(fp32_file, made, DepthPredictor.load(fp32_file), real_drive, 2, tolerance=1.0, rounds=0,
                            target="vnni")
     assert report.target == "vnni" and report.weight_bits == 8
+    # Refused on a CPU without VNNI, the refusal says what to ask for instead.
+    with pytest.raises(ValueError, match=r"target vnni, on AMD EPYC \(x86_64, no VNNI\)\).*not written.*this CPU has "
+                                         r"no VNNI, where 8-bit weights saturate: --int8-target portable"):
+        quantize_int8(fp32_file, tmp_path / "refused.onnx", DepthPredictor.load(fp32_file), real_drive, 1,
+                      tolerance=1e-9, rounds=0, target="vnni", cpu=parse_cpuinfo(EPYC_AVX2, "x86_64"))
+    assert not (tmp_path / "refused.onnx").exists()
     cpuinfo = tmp_path / "cpuinfo"
     monkeypatch.setattr(int8_cpu, "CPU_INFO", cpuinfo)
     monkeypatch.setattr(int8_cpu, "MACHINE", "x86_64")
