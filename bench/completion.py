@@ -15,8 +15,8 @@ from common import data_root
 from api.cli.common import print_table
 from geoservice.depth.completion import METHODS
 from geoservice.kitti.drive import open_drive
-from learn.evaluate import evaluate_drive
 from learn.evaluation.classical import ClassicalPredictor
+from learn.evaluation.evaluate import evaluate_drive
 
 
 def main() -> None:

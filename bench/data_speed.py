@@ -28,7 +28,7 @@ import learn.data.augment as augment
 from geoservice.kitti.drive import open_drive
 from learn.config import load_config
 from learn.data.batch import collate
-from learn.trainer import build_dataset, with_resolution
+from learn.training.trainer import build_dataset, with_resolution
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "lidartouch_monodepth2l.yaml"
 

@@ -31,11 +31,11 @@ from common import median_ms_in_rounds, real_drive_path, untrained
 from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.kitti.drive import open_drive
 from learn.checkpoint import load_checkpoint
-from learn.export import export_onnx
-from learn.inference import DepthPredictor, use_available_cpus
+from learn.deploy.export import export_onnx
+from learn.deploy.inference import DepthPredictor, use_available_cpus
+from learn.deploy.quantize import quantize_int8
 from learn.networks.depth_net import ARCHS, DISPLAY_NAMES
 from learn.precision import autocast
-from learn.quantize import quantize_int8
 
 # The frame of the shared drive every path predicts.
 FRAME = 10

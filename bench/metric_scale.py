@@ -45,10 +45,10 @@ from geoservice.kitti.drive import open_drive
 from geoservice.synth.writer import write_synthetic_drive
 from learn.config import load_config
 from learn.data.dataset import DepthDataset, valid_targets
-from learn.evaluate import Evaluation, evaluate_drive
+from learn.deploy.inference import DepthPredictor
 from learn.evaluation.classical import ClassicalPredictor
-from learn.inference import DepthPredictor
-from learn.trainer import Training, dataset_config, with_resolution
+from learn.evaluation.evaluate import Evaluation, evaluate_drive
+from learn.training.trainer import Training, dataset_config, with_resolution
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 BASELINE = "baseline"

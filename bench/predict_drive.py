@@ -24,7 +24,7 @@ import torch
 from common import real_drive_path, untrained_checkpoint
 
 from geoservice.kitti.drive import open_drive
-from learn.inference import DepthPredictor
+from learn.deploy.inference import DepthPredictor
 from learn.precision import autocast
 
 

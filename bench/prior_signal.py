@@ -25,7 +25,7 @@ from common import build_pose_cache, data_root
 from api.cli.common import print_table
 from geoservice.kitti.drive import open_drive
 from learn.data import DatasetConfig, DepthDataset, collate
-from learn.objective import NO_SOURCE, PoseInputs, warped_errors
+from learn.training.objective import NO_SOURCE, PoseInputs, warped_errors
 
 TRAIN_DRIVES = ["kitti_raw/2011_09_26/2011_09_26_drive_0009_sync"] + [f"kitti_odometry/sequences/0{s}"
                                                                       for s in range(5, 10)]

@@ -28,10 +28,11 @@ from geoservice.kitti.drive import open_drive
 from learn.checkpoint import Checkpoint, save_checkpoint
 from learn.config import load_config
 from learn.data.batch import collate
-from learn.evaluate import predict_frame
-from learn.inference import DepthPredictor
+from learn.deploy.inference import DepthPredictor
+from learn.evaluation.evaluate import predict_frame
 from learn.precision import autocast, autocast_dtype, precision_name
-from learn.trainer import Training, build_dataset, run_network, with_resolution
+from learn.training.step import run_network
+from learn.training.trainer import Training, build_dataset, with_resolution
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "lidartouch_monodepth2l.yaml"
 
@@ -80,7 +81,7 @@ def measure(device: str, precision: str, args, dataset, batches, tmp: Path) -> t
     training = Training.create(cfg, dataset, tmp / f"run-{device}-{precision}")
     dev = training.device
     training.train_step(batches[0].to(dev))   # warm-up (allocations, kernels)
-    whole_ms = timed(lambda b: training.train_step(b, diagnostics=False), batches[1:], dev)
+    whole_ms = timed(lambda b: training.train_step(b, with_signs=False), batches[1:], dev)
     bare_step(training, batches[0].to(dev))
     bare_ms = timed(lambda b: bare_step(training, b), batches[1:], dev)
     parts = profile(training, batches[1:3], dev)

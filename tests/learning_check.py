@@ -78,10 +78,10 @@ def overfit_one_frame(arch: str, drive: Drive, pose_cache: Path, out: Path, seed
                       steps: int = STEPS) -> Overfit:
     """Train ``arch`` on frame :data:`FRAME` of ``drive`` (its poses from ``pose_cache``) into ``out``."""
     from learn.config import load_config
+    from learn.deploy.inference import DepthPredictor
     from learn.evaluation.ground_truth import ground_truth_depth
-    from learn.inference import DepthPredictor
-    from learn.runlog import read_metrics
-    from learn.trainer import Training, build_dataset, with_resolution
+    from learn.training.runlog import read_metrics
+    from learn.training.trainer import Training, build_dataset, with_resolution
 
     cfg = with_resolution(load_config(config_path(arch), [
         # The smallest ResNet body (ACMNet has none).

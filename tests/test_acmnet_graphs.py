@@ -20,7 +20,7 @@ from learn.data.point_graphs import nearest_neighbours, pooled_points
 from learn.networks.acmnet import K_NEIGHBOURS, STRIDES
 from learn.networks.depth_net import NETWORKS, build_depth_net
 from learn.networks.graph import point_graph
-from learn.trainer import dataset_config
+from learn.training.trainer import dataset_config
 
 SIZE = (96, 320)
 

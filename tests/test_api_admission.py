@@ -16,13 +16,13 @@ import anyio
 import httpx
 import pytest
 
+from api.client.poses import HttpPoseSource
+from api.client.retry import RetryPolicy
+from api.client.service import ServiceBusy, ServiceClient
 from api.service.admission import Gate, Overloaded
-from api.service.client import ServiceBusy, ServiceClient
 from api.service.client_demo import image_upload, lidar_uploads, serve_in_background
 from api.service.settings import Settings
 from geoservice.errors import DataError
-from learn.pose_client import HttpPoseSource
-from learn.retry import RetryPolicy
 
 FAST = RetryPolicy(retries=2, max_wait_s=0.05, jitter=0.5)
 
@@ -82,7 +82,7 @@ def _posting(client: httpx.Client, n: int, files: dict, **kwargs):
 
 def test_a_full_depth_queue_answers_503_with_retry_after_and_other_kinds_still_compute(
         trained_checkpoint: Path, frame: dict, monkeypatch) -> None:
-    from learn.inference import DepthPredictor
+    from learn.deploy.inference import DepthPredictor
 
     model = Held(monkeypatch, DepthPredictor, "predict")
     settings = Settings(checkpoint=trained_checkpoint, depth_concurrency=1, depth_queue=1, compute_threads=1)
@@ -110,7 +110,7 @@ def test_a_full_depth_queue_answers_503_with_retry_after_and_other_kinds_still_c
 
 def test_a_request_past_its_deadline_leaves_the_queue_uncomputed(trained_checkpoint: Path, frame: dict,
                                                                   monkeypatch) -> None:
-    from learn.inference import DepthPredictor
+    from learn.deploy.inference import DepthPredictor
 
     model = Held(monkeypatch, DepthPredictor, "predict")
     with serve_in_background(Settings(checkpoint=trained_checkpoint, depth_concurrency=1)) as url, \
@@ -138,7 +138,7 @@ def test_a_model_that_needs_lidar_refuses_an_image_alone_before_decoding_it(trai
 def test_the_client_retries_503_then_gives_up_in_one_line_and_the_pose_source_too(
         trained_checkpoint: Path, frame: dict, real_pose_cache: Path, data_root: Path, monkeypatch) -> None:
     from api.service.pose_lookup import PoseLookup
-    from learn.inference import DepthPredictor
+    from learn.deploy.inference import DepthPredictor
 
     model = Held(monkeypatch, DepthPredictor, "predict")
     lookup = Held(monkeypatch, PoseLookup, "lookup")

@@ -38,7 +38,7 @@ def lidar(real_drive) -> np.ndarray:
 
 
 def test_the_service_answers_what_the_predictor_computes(client, frame, lidar, real_drive, trained_checkpoint) -> None:
-    from learn.inference import DepthPredictor
+    from learn.deploy.inference import DepthPredictor
 
     scan_lidar = frame_sparse_depth(real_drive, 10, SparsifyParams(beams=4))[0]   # the returns, sub-pixel
     # The service's default precision is the predictor's "auto" (bf16 where the CPU has it).
@@ -130,7 +130,7 @@ def test_models_readiness_and_bad_depth_requests(client, frame) -> None:
 def test_concurrent_depth_requests_are_served_off_the_event_loop(client, frame, monkeypatch) -> None:
     """While the model is held busy (its prediction waits on a gate the test opens), the server still
     answers: the depth requests queue for the model, health checks do not."""
-    from learn.inference import DepthPredictor
+    from learn.deploy.inference import DepthPredictor
 
     busy, release = threading.Event(), threading.Event()
     predict = DepthPredictor.predict
@@ -164,7 +164,7 @@ def test_concurrent_depth_requests_are_served_off_the_event_loop(client, frame, 
 
 
 def test_auto_precision_is_bf16_only_where_the_cpu_computes_it(trained_checkpoint) -> None:
-    from learn.inference import DepthPredictor
+    from learn.deploy.inference import DepthPredictor
     from learn.precision import cpu_has_bf16
 
     auto = DepthPredictor.load(trained_checkpoint, "cpu", "auto")
@@ -176,8 +176,8 @@ def test_the_bf16_fast_path_stays_within_a_percent_of_fp32(real_drive, trained_c
     """bf16 (channels-last, weights cast once, fp32 disparity heads) against fp32 on the trained
     checkpoint; asked for by name, so it runs in bf16 on every CPU (emulated, slower, where the CPU
     lacks native bf16)."""
-    from learn.evaluate import predict_frame
-    from learn.inference import DepthPredictor
+    from learn.deploy.inference import DepthPredictor
+    from learn.evaluation.evaluate import predict_frame
 
     fp32 = DepthPredictor.load(trained_checkpoint, "cpu", "fp32")
     bf16 = DepthPredictor.load(trained_checkpoint, "cpu", "bf16")

@@ -36,7 +36,7 @@ HELD_OUT_REL = 0.30
 
 def train_short(arch: str, drive, poses: Path, out: Path) -> Path:
     from learn.config import load_config
-    from learn.trainer import Training, build_dataset, with_resolution
+    from learn.training.trainer import Training, build_dataset, with_resolution
 
     cfg = with_resolution(load_config(REPO / "configs" / f"lidartouch_{arch}.yaml",
                                       [f"optim.max_steps={STEPS}", f"optim.lr={LR}",

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from api.cli.main import main
+from api.client.poses import HttpPoseSource
 from api.service.client_demo import serve_in_background
 from api.service.jobs import JobState, JobStore
 from api.service.settings import Settings
@@ -26,7 +27,6 @@ from geoservice.poses.cache import PoseCache
 from geoservice.poses.compute import compute_chunk
 from geoservice.poses.estimate import PoseBuildParams
 from geoservice.synth.writer import drive_path
-from learn.pose_client import HttpPoseSource
 
 REAL = "kitti_raw/2011_09_26/2011_09_26_drive_0009_sync"
 NAME = "2011_09_26/2011_09_26_drive_0009_sync"

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from api.client.poses import HttpPoseSource, pose_from_json
 from api.service.inputs import field_problem
 from api.service.jobs import JobState, JobStore, job_params
 from api.service.security import PathError, confine, key_problem
@@ -17,7 +18,6 @@ from api.service.settings import Settings, SettingsError, load_settings
 from geoservice.errors import DataError
 from geoservice.fileio import image_header_size
 from geoservice.poses.estimate import PoseBuildParams
-from learn.pose_client import HttpPoseSource, pose_from_json
 
 
 def _png_header(w: int, h: int) -> bytes:

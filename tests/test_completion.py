@@ -151,8 +151,8 @@ def test_the_classical_predictor_scores_like_a_model_in_evaluate_drive(real_driv
     64-beam scan, averaged like a network's (and better than the nearest fill on these frames)."""
     from geoservice.depth.completion import complete
     from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
-    from learn.evaluate import evaluate_drive
     from learn.evaluation.classical import ClassicalPredictor
+    from learn.evaluation.evaluate import evaluate_drive
     from learn.evaluation.ground_truth import ground_truth_depth
     from learn.evaluation.metrics import compute_depth_metrics
 
@@ -173,8 +173,8 @@ def test_evaluate_prints_the_classical_completions_beside_the_model(real_excerpt
     from geoservice.kitti.drive import open_drive
     from learn.checkpoint import Checkpoint, ModelSpec, save_checkpoint
     from learn.config import load_config
-    from learn.evaluate import evaluate_drive
     from learn.evaluation.classical import ClassicalPredictor
+    from learn.evaluation.evaluate import evaluate_drive
 
     cfg = load_config(None, ["data.height=64", "data.width=192"])
     spec = ModelSpec.of(cfg)

@@ -84,8 +84,8 @@ def test_the_container_answers_depth_as_the_host_predicts_it(container, real_dri
     import httpx
 
     from api.service.client_demo import image_upload, lidar_uploads
-    from learn.evaluate import predict_frame
-    from learn.inference import DepthPredictor
+    from learn.deploy.inference import DepthPredictor
+    from learn.evaluation.evaluate import predict_frame
 
     _, _, url = container
     assert httpx.get(f"{url}/readyz", timeout=10).status_code == 200

@@ -20,12 +20,12 @@ from api.service.settings import Settings
 from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.errors import DataError
 from geoservice.kitti.depth_png import decode_depth_png, read_depth_png
-from learn import int8_cpu
 from learn.checkpoint import ModelSpec, load_checkpoint, save_checkpoint
-from learn.inference import DepthPredictor
+from learn.deploy import int8_cpu
+from learn.deploy.inference import DepthPredictor
+from learn.deploy.onnx_network import QUANTIZATION_KEY, SPEC_KEY
+from learn.deploy.quantize import INT8_TOLERANCE, quantize_int8
 from learn.networks.depth_net import ARCHS
-from learn.onnx_network import QUANTIZATION_KEY, SPEC_KEY
-from learn.quantize import INT8_TOLERANCE, quantize_int8
 
 # The depth of an export against its checkpoint's, relative (the goal of the export).
 TOLERANCE = 1e-3
@@ -66,13 +66,13 @@ def test_every_network_exports_a_checked_file_that_predicts_the_checkpoints_dept
     assert got.shape == (375, 1242)
     rel = relative(got, want)
     assert np.percentile(rel, 99) <= TOLERANCE
-    # Elsewhere only float32 rounding: at most a few 1e-3 where the depth nears 100 m (learn.export).
+    # Elsewhere only float32 rounding: at most a few 1e-3 where the depth nears 100 m (learn.deploy.export).
     assert np.all(rel <= 10 * TOLERANCE * np.maximum(want / 10, 1))
 
 
 def test_an_exported_model_takes_any_batch(trained, exported) -> None:
-    from learn.export import example_inputs
-    from learn.onnx_network import OnnxNetwork
+    from learn.deploy.export import example_inputs
+    from learn.deploy.onnx_network import OnnxNetwork
 
     ckpt = load_checkpoint(trained("monodepth2l").checkpoint)
     net = OnnxNetwork.load(exported("monodepth2l").path)

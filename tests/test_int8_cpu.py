@@ -1,4 +1,4 @@
-"""The int8 target chosen by the CPU's own flags (learn.int8_cpu): 8-bit weights only where x86 int8
+"""The int8 target chosen by the CPU's own flags (learn.deploy.int8_cpu): 8-bit weights only where x86 int8
 sums are int32 (VNNI, AMX), 7-bit elsewhere; and the warning of an 8-bit file on a CPU without VNNI,
 from predict and the service (the CPU's flags read from a cpuinfo file the test writes). The export's
 choice on this CPU and the accuracy it reaches: tests/test_export.py."""
@@ -10,10 +10,10 @@ import pytest
 from api.cli.main import main
 from api.service.settings import Settings
 from api.service.state import ServiceState
-from learn import int8_cpu
-from learn.inference import DepthPredictor
-from learn.int8_cpu import choose_target, mismatch_warning, parse_cpuinfo, reduce_range
-from learn.quantize import quantize_int8
+from learn.deploy import int8_cpu
+from learn.deploy.inference import DepthPredictor
+from learn.deploy.int8_cpu import choose_target, mismatch_warning, parse_cpuinfo, reduce_range
+from learn.deploy.quantize import quantize_int8
 
 # The first processor of /proc/cpuinfo of two 2-core machines this project runs on (flags shortened to the
 # int8-relevant ones and their neighbours, as the kernel writes them).

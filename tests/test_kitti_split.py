@@ -20,8 +20,8 @@ from geoservice.kitti.drive import open_drive
 from geoservice.poses.cache import PoseCache
 from learn.checkpoint import Checkpoint, ModelSpec, load_checkpoint, save_checkpoint
 from learn.config import load_config
-from learn.inference import DepthPredictor
-from learn.runlog import read_metrics
+from learn.deploy.inference import DepthPredictor
+from learn.training.runlog import read_metrics
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = ["--height", "64", "--width", "192", "--set", "data.batch_size=2", "--set", "run.log_every=1",

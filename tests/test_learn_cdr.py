@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import cv2
 import numpy as np
@@ -109,7 +110,8 @@ def test_accumulator_over_frames():
     assert (acc.stats.masks, acc.stats.kept, acc.stats.no_gt) == (16, 6, 2)
     assert acc.curve()[0.5] == pytest.approx(2 / 3)
     assert all(math.isnan(v) for v in CDRAccumulator().curve().values())
-    with pytest.raises(ValueError):
+    wrong = re.escape(f"prediction {pred.shape}, ground truth {gt.shape} and instances {inst[:10].shape} must be")
+    with pytest.raises(ValueError, match=wrong):
         acc.add(pred, gt, inst[:10])
 
 

@@ -17,7 +17,7 @@ from learn.networks import ARCHS, LIDAR_ARCHS, NETWORKS, SAN, build_depth_net
 from learn.networks.graph import knn, pooled_points
 from learn.networks.nlspn import BASE_OFFSETS, NLSPN, normalise_affinity, propagate, sample_neighbours, sampling_grid
 from learn.networks.sparse_conv import MaskedBatchNorm2d, MaskedConv2d, SparseEncoder
-from learn.objective import Objective, PoseInputs, scale_of
+from learn.training.objective import Objective, PoseInputs, scale_of
 
 
 def _inputs(b: int, h: int, w: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:

@@ -35,7 +35,7 @@ from learn.data import (
     samples_from_split,
 )
 from learn.data.augment import MIRROR, Jitter, hsv_to_rgb, rgb_to_hsv, shift_hue, shift_hue_torch
-from learn.inference import DepthPredictor
+from learn.deploy.inference import DepthPredictor
 
 SIZE = (160, 48)  # training (width, height): half of the synthetic drive
 CFG = DatasetConfig(height=SIZE[1], width=SIZE[0])

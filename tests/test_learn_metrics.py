@@ -58,7 +58,7 @@ def test_garg_crop_bounds_and_effect():
     pred[0, 5] = 20.0  # above the crop: only seen without it
     assert compute_depth_metrics(pred, gt).abs_rel == 0.0
     assert compute_depth_metrics(pred, gt, crop="none").abs_rel == pytest.approx(1.0 / 200)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"crop must be one of \('garg', 'none'\), not 'eigen'"):
         crop_mask((10, 20), "eigen")
 
 
@@ -76,11 +76,11 @@ def test_rescaling():
 
 
 def test_bad_inputs():
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"prediction \(2, 2\) and ground truth \(2, 3\) must be the same"):
         compute_depth_metrics(np.ones((2, 2)), np.ones((2, 3)))
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="prediction holds 4 NaN values on valid pixels"):
         compute_depth_metrics(np.full((2, 2), np.nan), np.ones((2, 2)), crop="none")
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"cannot rescale: median prediction is 0\.0"):
         compute_depth_metrics(np.zeros((2, 2)), np.ones((2, 2)), crop="none", rescale=True)
 
 
@@ -111,7 +111,7 @@ def test_ground_truth_sources(small_drive):
     both = (scan_gt > 0) & (gt > 0) & (gt < 80)
     assert both.sum() > 50
     assert np.median(np.abs(scan_gt[both] - gt[both]) / gt[both]) < 0.02
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"source must be one of .*, not 'lidar'"):
         ground_truth_depth(small_drive, 1, "lidar")
 
 
@@ -119,5 +119,5 @@ def test_real_drive_falls_back_to_scan(real_drive):
     gt, src = ground_truth_depth(real_drive, 0)
     assert src == "velodyne" and gt.shape == (375, 1242)
     assert (gt > 0).sum() > 10000
-    with pytest.raises(DataError):
+    with pytest.raises(DataError, match="no improved ground-truth depth PNG for this frame"):
         ground_truth_depth(real_drive, 0, "improved")

@@ -10,7 +10,7 @@ import torch
 from learn.config import LossConfig
 from learn.data.batch import Batch
 from learn.networks.base import disp_to_depth
-from learn.objective import (
+from learn.training.objective import (
     Objective,
     ObjectiveResult,
     PoseInputs,
@@ -116,7 +116,7 @@ def test_photometric_objective_is_lowest_at_the_true_depth_with_cached_pnp_poses
     """The whole chain (synthetic drive, PnP pose cache, dataset, warping, loss) rewards the true depth."""
     from learn.config import load_config
     from learn.data.batch import collate
-    from learn.trainer import build_dataset, with_resolution
+    from learn.training.trainer import build_dataset, with_resolution
 
     root = synthetic_drive(frames=4, seed=5, width=320, height=96, lead_vehicles=0)
     cfg = with_resolution(load_config(None), 96, 320)

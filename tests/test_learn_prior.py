@@ -18,11 +18,11 @@ from learn.config import ConfigError, LossConfig, load_config
 from learn.data import DatasetConfig, DepthDataset, collate
 from learn.data.dataset import holdout_mask
 from learn.data.resize import prior_map
+from learn.deploy.inference import DepthPredictor
 from learn.evaluation.metrics import MetricsAccumulator
-from learn.inference import DepthPredictor
 from learn.networks.depth_net import PRIOR_ARCHS, build_depth_net
 from learn.networks.prior import prior_at
-from learn.objective import Objective, PoseInputs
+from learn.training.objective import Objective, PoseInputs
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -21,11 +21,11 @@ from geoservice.kitti.depth_png import read_depth_png
 from geoservice.kitti.drive import open_drive
 from learn.checkpoint import ModelSpec, load_checkpoint
 from learn.config import ConfigError, load_config
-from learn.inference import DepthPredictor
+from learn.deploy.inference import DepthPredictor
 from learn.networks import NETWORKS
-from learn.objective import Objective, lidar_term, photometric_term, smoothness_term, supervised_term
-from learn.runlog import read_metrics
-from learn.trainer import lr_factor
+from learn.training.objective import Objective, lidar_term, photometric_term, smoothness_term, supervised_term
+from learn.training.runlog import read_metrics
+from learn.training.schedule import lr_factor
 
 REPO = Path(__file__).resolve().parents[1]
 # Where the network does not matter (resume, DDP): the smallest one, the camera-only Monodepth2 (half the
@@ -186,7 +186,11 @@ def test_predict_and_evaluate_cli(tiny_drive, tmp_path, capsys) -> None:
     assert main(["predict", "--checkpoint", str(ckpt), "--image", str(image), "--scan", str(scan), "--calib",
                  str(calib), "--out", str(depth_png), "--preview"]) == 0
     depth = read_depth_png(depth_png)
-    assert depth.shape == (64, 192) and (depth > 0).all()
+    drive = open_drive(tiny_drive)
+    predictor = DepthPredictor.load(ckpt, "cpu", "auto")   # predict's default precision
+    want = predictor.predict(drive.image(2), predictor.drive_lidar(drive, 2), drive.calibration.K)
+    # The PNG holds the predictor's depth at the image's size, to its 1/256 m.
+    assert depth.shape == want.shape == (64, 192) and np.abs(depth - want).max() <= 0.5 / 256 + 1e-6
     assert (tmp_path / "d.preview.png").exists()
     capsys.readouterr()
     assert main(["predict", "--checkpoint", str(ckpt), "--image", str(image), "--out", str(depth_png)]) == 2

@@ -19,7 +19,7 @@ from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.kitti.depth_png import decode_depth_png, read_depth_png
 from learn.networks.depth_net import ARCHS, LIDAR_ARCHS
 
-# The ONNX file against its checkpoint: relative depth difference at the 99th percentile (learn.export).
+# The ONNX file against its checkpoint: relative depth difference at the 99th percentile (learn.deploy.export).
 ONNX_TOLERANCE = 1e-3
 # A KITTI depth PNG holds metres x 256, rounded.
 PNG_STEP = 1 / 256
@@ -54,7 +54,7 @@ def test_the_overfit_check_holds_for_other_seeds(arch: str, seed: int, real_driv
 @pytest.mark.parametrize("arch", ARCHS)
 def test_a_checkpoint_gives_one_depth_through_predict_the_service_and_onnx(arch: str, trained, exported, real_drive,
                                                                             tmp_path: Path) -> None:
-    from learn.inference import DepthPredictor
+    from learn.deploy.inference import DepthPredictor
 
     checkpoint = trained(arch).checkpoint
     lidar = frame_sparse_depth(real_drive, FRAME, SparsifyParams(beams=4))[0]

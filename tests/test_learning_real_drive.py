@@ -39,7 +39,7 @@ SCALE = (0.7, 1.5)
 @pytest.fixture(scope="module")
 def checkpoint(real_drive, real_pose_cache: Path, tmp_path_factory) -> Path:
     from learn.config import load_config
-    from learn.trainer import Training, build_dataset, with_resolution
+    from learn.training.trainer import Training, build_dataset, with_resolution
 
     cfg = with_resolution(load_config(REPO / "configs" / "lidartouch_monodepth2l.yaml",
                                       [f"optim.max_steps={STEPS}", "optim.lr=2e-4", "data.batch_size=4",

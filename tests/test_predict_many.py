@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 
 from api.cli.main import main
+from api.client.service import ServiceClient
 from api.frames.source import DriveFrames
-from api.service.client import ServiceClient
 from api.service.client_demo import BackgroundServer
 from api.service.settings import Settings
 from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.kitti.depth_png import read_depth_png
-from learn.inference import DepthPredictor
+from learn.deploy.inference import DepthPredictor
 
 FRAMES = [0, 1, 2, 3]
 

@@ -13,7 +13,7 @@ from api.cli.main import main
 from api.service.client_demo import BackgroundServer
 from api.service.settings import Settings
 from learn.checkpoint import load_checkpoint
-from learn.runlog import read_metrics
+from learn.training.runlog import read_metrics
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = str(REPO / "configs" / "lidartouch_monodepth2l.yaml")

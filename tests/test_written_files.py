@@ -21,7 +21,7 @@ from geoservice.fileio import atomic_link, atomic_write_bytes, atomic_write_json
 from geoservice.kitti.depth_png import read_depth_png, write_depth_png
 from geoservice.types import PoseStatus
 from learn.evaluation.cdr import plot_cdr, write_cdr_csv
-from learn.runlog import RunLogger
+from learn.training.runlog import RunLogger
 
 
 def strict_loads(text: str):
@@ -42,13 +42,13 @@ def test_jsonio_writes_null_for_absent_numbers() -> None:
     back = strict_loads(jsonio.dumps(obj))
     assert back == {"nan": None, "inf": [None, None, 1.5], "np": None, "arr": [1.0, None], "int": 3, "bool": True,
                     "tuple": [1, 2], "status": "smoothed", "0.5": "key"}
-    with pytest.raises(TypeError):
+    with pytest.raises(TypeError, match="object is not JSON serialisable"):
         jsonio.dumps({"x": object()})
 
 
 def test_evaluate_json_of_frames_without_masks_is_json(trained_checkpoint, real_drive, data_root, tmp_path,
                                                        capsys) -> None:
-    from learn.inference import DepthPredictor
+    from learn.deploy.inference import DepthPredictor
 
     frames = (0, 16, 32, 48)   # Eigen test frames of the drive
     split = tmp_path / "test.txt"

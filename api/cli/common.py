@@ -28,7 +28,7 @@ def progress_bar(total: int, desc: str, quiet: bool = False) -> Iterator[Callabl
 
 
 def announce(predictor, prefix: str = "") -> None:
-    """What runs the network (:meth:`learn.inference.DepthPredictor.describe`) on standard error at
+    """What runs the network (:meth:`learn.deploy.inference.DepthPredictor.describe`) on standard error at
     start-up, and on a line of its own the warning of a model this CPU may compute wrong, if any."""
     print(f"{prefix}{predictor.describe()}", file=sys.stderr)
     if predictor.warning:

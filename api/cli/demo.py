@@ -25,11 +25,11 @@ from geoservice.poses.evaluation import evaluate_cache
 from geoservice.poses.plan import plan_drive
 from geoservice.synth.writer import drive_path, write_synthetic_drive
 from learn.config import load_config
-from learn.evaluate import evaluate_drive, predict_frame
+from learn.deploy.inference import DepthPredictor
 from learn.evaluation.cdr import plot_cdr, write_cdr_csv
-from learn.inference import DepthPredictor
+from learn.evaluation.evaluate import evaluate_drive, predict_frame
 from learn.networks.depth_net import ARCHS, DISPLAY_NAMES
-from learn.trainer import Training, build_dataset, with_resolution
+from learn.training.trainer import Training, build_dataset, with_resolution
 
 
 def configure(p: argparse.ArgumentParser) -> None:

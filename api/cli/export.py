@@ -11,12 +11,12 @@ from pathlib import Path
 from api.cli.common import CommandError
 from geoservice.kitti.drive import open_drive
 from learn.checkpoint import load_checkpoint
-from learn.export import OPSET, TOLERANCE, export_onnx
-from learn.inference import DepthPredictor
-from learn.int8_cpu import TARGETS
+from learn.deploy.export import OPSET, TOLERANCE, export_onnx
+from learn.deploy.inference import DepthPredictor
+from learn.deploy.int8_cpu import TARGETS
+from learn.deploy.onnx_network import input_names, is_onnx_path
+from learn.deploy.quantize import DEFAULT_FRAMES, INT8_TOLERANCE, check_calibration_drive, quantize_int8
 from learn.networks.depth_net import DISPLAY_NAMES
-from learn.onnx_network import input_names, is_onnx_path
-from learn.quantize import DEFAULT_FRAMES, INT8_TOLERANCE, check_calibration_drive, quantize_int8
 
 
 def configure(p: argparse.ArgumentParser) -> None:

@@ -19,7 +19,7 @@ from geoservice.kitti.depth_png import write_depth_png
 from geoservice.kitti.drive import open_drive
 from geoservice.kitti.scan import load_scan
 from geoservice.types import Calibration, SparseDepth
-from learn.inference import DepthPredictor
+from learn.deploy.inference import DepthPredictor
 
 
 def configure(p: argparse.ArgumentParser) -> None:

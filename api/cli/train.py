@@ -20,10 +20,10 @@ from geoservice.poses.estimate import PoseBuildParams
 from geoservice.poses.plan import plan_drive
 from learn.config import ConfigError, TrainConfig, load_config
 from learn.data.splits import samples_from_split
-from learn.evaluate import evaluate_each
+from learn.deploy.inference import DepthPredictor
 from learn.evaluation.classical import ClassicalPredictor
-from learn.inference import DepthPredictor
-from learn.trainer import Training, build_dataset, with_resolution
+from learn.evaluation.evaluate import evaluate_each
+from learn.training.trainer import Training, build_dataset, with_resolution
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -82,7 +82,7 @@ def pose_source_for(cfg: TrainConfig, drives: list, out: Path, pose_cache: str |
     if cfg.pose.source in ("posenet", "none"):
         return None
     if cfg.pose.source == "service":
-        from learn.pose_client import HttpPoseSource
+        from api.client.poses import HttpPoseSource
 
         return HttpPoseSource(cfg.pose.service_url, cfg.pose.service_api_key, cfg.pose.method,
                               retries=cfg.pose.service_retries, block=cfg.pose.service_batch)
@@ -199,7 +199,7 @@ def run(args: argparse.Namespace) -> int:
         print_table([["targets", len(dataset)], ["steps", f"{result.steps} (from {start})"],
                      ["last loss", f"{result.loss:.4f}"], ["samples / s", f"{result.samples_per_second:.2f}"],
                      ["time", f"{result.seconds:.1f} s"], ["last checkpoint", result.last],
-                     ["best checkpoint", f"{result.best or '-'} (by {training.best_by})"]], ["train", ""])
+                     ["best checkpoint", f"{result.best or '-'} (by {training.checkpoints.best_by})"]], ["train", ""])
         if targets.validation and result.best is not None:
             validation_table(result.best, targets.validation, out, args.quiet)
     return 0

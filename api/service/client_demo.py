@@ -11,8 +11,8 @@ from collections.abc import Iterator
 
 import uvicorn
 
+from api.client.service import Upload, calibration_uploads
 from api.service.app import create_app
-from api.service.client import Upload, calibration_uploads
 from api.service.settings import Settings
 from geoservice.kitti.drive import Drive
 

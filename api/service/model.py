@@ -1,6 +1,6 @@
 """The depth network behind ``/v1/depth``: loaded once, run by one thread of its own.
 
-``learn.inference`` (and with it torch) is imported only here and only when a checkpoint is
+``learn.deploy.inference`` (and with it torch) is imported only here and only when a checkpoint is
 configured, so a server without a model starts fast and serves the geometry endpoints.
 
 One thread loads the network and runs every prediction, whichever request thread asks. torch's
@@ -23,7 +23,7 @@ from geoservice.types import SparseDepth
 
 
 def _load_predictor(checkpoint: Path, device: str, precision: str, compile: bool):
-    from learn.inference import DepthPredictor
+    from learn.deploy.inference import DepthPredictor
 
     predictor = DepthPredictor.load(checkpoint, device=device, precision=precision, compile=compile)
     if compile:
@@ -32,7 +32,7 @@ def _load_predictor(checkpoint: Path, device: str, precision: str, compile: bool
 
 
 class DepthModel:
-    """A loaded :class:`learn.inference.DepthPredictor` and the one thread that runs it (its queue
+    """A loaded :class:`learn.deploy.inference.DepthPredictor` and the one thread that runs it (its queue
     serialises the requests)."""
 
     def __init__(self, predictor, checkpoint: Path, thread: ThreadPoolExecutor) -> None:
@@ -75,7 +75,7 @@ class DepthModel:
     def predict(self, image: np.ndarray, sparse: SparseDepth | np.ndarray | None, K: np.ndarray | None = None
                 ) -> tuple[np.ndarray, float, float]:
         """(H, W) float32 depth in metres at the image's size (``sparse``: the image's LiDAR, ``K`` its
-        camera's intrinsics, see :meth:`learn.inference.DepthPredictor.predict`), the seconds the network
+        camera's intrinsics, see :meth:`learn.deploy.inference.DepthPredictor.predict`), the seconds the network
         took, and the seconds spent waiting for it (another request had it)."""
         asked = time.perf_counter()
         try:

@@ -199,6 +199,10 @@ class PoseCache:
         return RelativePose(int(t), int(s), _dec(T, (4, 4)), PoseStatus(status), method, int(inl), float(ratio),
                             float("nan") if rmse is None else float(rmse), int(n), _dec(cov, (6, 6)), reason)
 
+    def expect(self, drive: str, pairs: list[tuple[int, int]]) -> None:
+        """Nothing to do: a cache holds every pose it has (the pose-source interface of the trainer,
+        whose server source fetches announced pairs in blocks)."""
+
     def get(self, drive: str, target: int, source: int, method: PoseMethod = "smoothed") -> RelativePose | None:
         r = self.db.execute("SELECT target, source, method, status, T, inliers, inlier_ratio, rmse_px, "
                             "correspondences, covariance, reason FROM poses WHERE drive = ? AND target = ? AND "

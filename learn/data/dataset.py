@@ -42,6 +42,7 @@ from learn.data.augment import (
 from learn.data.batch import Batch
 from learn.data.frame_cache import FrameCache
 from learn.data.point_graphs import sample_graphs
+from learn.data.pose_source import PoseSource
 from learn.data.resize import prior_map, resize_image, resize_returns
 from learn.evaluation.ground_truth import GT_SOURCES, ground_truth_depth
 
@@ -137,20 +138,21 @@ class DepthDataset(Dataset):
     """Samples (drive index, target frame) over ``drives`` (paths or opened drives).
 
     ``samples`` defaults to every valid target of every drive. ``pose_cache``: a pose cache file
-    (opened read-only, once per process) or None. ``train``: augmentation on, no ground truth;
-    otherwise no augmentation and "gt_depth" per ``config.gt_source``.
+    (opened read-only, once per process), a :class:`learn.data.pose_source.PoseSource`, or None.
+    ``train``: augmentation on, no ground truth; otherwise no augmentation and "gt_depth" per
+    ``config.gt_source``.
     """
 
     def __init__(self, drives: Sequence[str | Path | Drive], config: DatasetConfig | None = None,
                  samples: Sequence[tuple[int, int]] | None = None,
-                 pose_cache: str | Path | PoseCache | None = None, train: bool = True) -> None:
+                 pose_cache: str | Path | PoseSource | None = None, train: bool = True) -> None:
         self.config = config or DatasetConfig()
         self.drives = [d if isinstance(d, Drive) else open_drive(d) for d in drives]
         self.train = train
         self.epoch = 0
-        # A cache file is reopened in each worker process; another pose source (an object with the cache's
-        # ``get(drive, target, source, method)``, e.g. learn.pose_client.HttpPoseSource) is used as it is.
-        self.pose_source = None
+        # A cache file is reopened in each worker process; another pose source (a PoseSource: an open
+        # cache, or a server's) is used as it is.
+        self.pose_source: PoseSource | None = None
         if pose_cache is None or isinstance(pose_cache, (str, Path, PoseCache)):
             self.pose_cache_path = pose_cache.path if isinstance(pose_cache, PoseCache) else (
                 None if pose_cache is None else Path(pose_cache))
@@ -168,8 +170,8 @@ class DepthDataset(Dataset):
             if t not in valid[i]:
                 raise DataError(self.drives[i].path, f"frame {t} lacks its image, scan or a source frame "
                                                      f"(offsets {self.config.source_offsets})")
-        # A remote pose source fetches the pairs it is told of in blocks (learn.pose_client.HttpPoseSource).
-        if self.pose_source is not None and hasattr(self.pose_source, "expect"):
+        # Told of its pairs, a server's pose source fetches them in blocks.
+        if self.pose_source is not None:
             pairs: list[list[tuple[int, int]]] = [[] for _ in self.drives]
             for di, t in self.samples:
                 pairs[di] += [(t, t + o) for o in self.config.source_offsets]
@@ -221,7 +223,7 @@ class DepthDataset(Dataset):
         return Augmentation(flip, jitter, holdout)
 
     # --- per-drive data ----------------------------------------------------------------------------
-    def _pose_cache(self) -> PoseCache | None:
+    def _pose_cache(self) -> PoseSource | None:
         if self.pose_source is not None:
             return self.pose_source
         if self.pose_cache_path is None:

@@ -1,5 +1,5 @@
 """Classical completion of the N-beam input (:mod:`geoservice.depth.completion`) as a depth model: the free
-baseline that :func:`learn.evaluate.evaluate_drive` scores beside every network."""
+baseline that :func:`learn.evaluation.evaluate.evaluate_drive` scores beside every network."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ class _Spec:
 
 
 class ClassicalPredictor:
-    """What ``evaluate_drive`` asks of a :class:`learn.inference.DepthPredictor`, with no network."""
+    """What ``evaluate_drive`` asks of a :class:`learn.deploy.inference.DepthPredictor`, with no network."""
 
     needs_lidar = True
 

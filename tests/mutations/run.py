@@ -26,7 +26,7 @@ FAST = ["tests/" + f for f in ("test_lidar.py", "test_projection.py", "test_pose
 MUTATIONS = [
     ("the sign of the LiDAR loss flipped", "learn/losses/lidar.py",
      "    loss = lidar_weight * lidar + photo\n", "    loss = -lidar_weight * lidar + photo\n"),
-    ("the pose inverted (target->source used as source->target)", "learn/objective.py",
+    ("the pose inverted (target->source used as source->target)", "learn/training/objective.py",
      "        warped, _ = warp(batch.sources[:, j], depth, poses.T[:, j], batch.K)\n",
      "        warped, _ = warp(batch.sources[:, j], depth, torch.linalg.inv(poses.T[:, j]), batch.K)\n"),
     ("K not scaled when the image is resized", "learn/data/dataset.py",

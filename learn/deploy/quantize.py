@@ -2,7 +2,7 @@
 
 ONNX Runtime's static quantiser (QDQ, int8 weights per output channel, uint8 activations) reads the
 activation ranges of the fp32 network on ``frames`` frames spread over a calibration drive, made
-into the network's inputs exactly as predict makes them (:meth:`learn.inference.DepthPredictor.inputs`:
+into the network's inputs exactly as predict makes them (:meth:`learn.deploy.inference.DepthPredictor.inputs`:
 resize, sparse depth, prior, K). Kept in fp32, always: the convolutions that feed a disparity head's
 sigmoid (an int8 logit moves a far depth by a few per cent, as bf16 logits did: learn.networks.base)
 and the first convolution of each input (the LiDAR's inverse depth spans 0 to 1 / min_depth, one
@@ -13,7 +13,7 @@ the file's metadata beside the spec.
 
 The weights are 8-bit for CPUs with VNNI or AMX, 7-bit (ONNX Runtime's ``reduce_range``) for the
 others, whose int8 sums can saturate with 8 bits: the target is chosen by the CPU the export runs on,
-or asked for (:mod:`learn.int8_cpu`).
+or asked for (:mod:`learn.deploy.int8_cpu`).
 """
 
 from __future__ import annotations
@@ -28,9 +28,9 @@ from geoservice import jsonio
 from geoservice.errors import DataError
 from geoservice.fileio import atomic_write_bytes
 from geoservice.kitti.drive import Drive
-from learn.int8_cpu import CpuInfo, Target, choose_target, reduce_range, this_cpu
+from learn.deploy.int8_cpu import CpuInfo, Target, choose_target, reduce_range, this_cpu
+from learn.deploy.onnx_network import QUANTIZATION_KEY, input_names
 from learn.networks.base import disp_to_depth
-from learn.onnx_network import QUANTIZATION_KEY, input_names
 
 DEFAULT_FRAMES = 16
 # The int8 depth may differ from the fp32 file's by at most this (relative, 99th percentile of the pixels
@@ -48,7 +48,7 @@ class QuantizationReport:
     layer of each input, the disparity heads); measured: those kept in fp32 because they measured too
     lossy; compared: the frames the int8 depth was compared on; depth_rel_median / _p99: relative to
     the fp32 file's (as computed on the CPU it was made on); target: "vnni" (8-bit weights) or
-    "portable" (7-bit), weight_bits; made_on: that CPU (:meth:`learn.int8_cpu.CpuInfo.describe`)."""
+    "portable" (7-bit), weight_bits; made_on: that CPU (:meth:`learn.deploy.int8_cpu.CpuInfo.describe`)."""
 
     drive: str
     frames: list[int]

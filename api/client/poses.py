@@ -1,28 +1,28 @@
 """Poses from the lidartouch HTTP service instead of a pose cache file.
 
-:class:`HttpPoseSource` has the ``get`` of :class:`geoservice.poses.cache.PoseCache`, so the trainer
-reads poses from a running ``lidartouch serve`` exactly as it reads them from a file. A dataset that
-announces its pairs (:meth:`HttpPoseSource.expect`) has them fetched in blocks through ``POST
-/v1/poses/batch`` on first use and kept for the process; other pairs go through ``GET /v1/poses``.
-Plain ``urllib``: the learning module does not depend on the web stack.
+:class:`HttpPoseSource` is a :class:`learn.data.pose_source.PoseSource`, as
+:class:`geoservice.poses.cache.PoseCache` is, so the trainer reads poses from a running ``lidartouch
+serve`` exactly as it reads them from a file. A dataset announces its pairs (:meth:`HttpPoseSource.expect`):
+they are fetched in blocks through ``POST /v1/poses/batch`` on first use and kept for the process;
+other pairs go through ``GET /v1/poses``. Requests go through :class:`api.client.service.ServiceClient`
+(httpx, the overload policy of :mod:`api.client.retry`), one client per process: the source is
+pickled into the data loader's workers without its connection.
 """
 
 from __future__ import annotations
 
 import bisect
-import json
 import math
+import os
 import time
-import urllib.error
-import urllib.parse
-import urllib.request
 
+import httpx
 import numpy as np
 
-from geoservice import jsonio
+from api.client.retry import RetryPolicy, gave_up
+from api.client.service import ServiceBusy, ServiceClient, answer_detail
 from geoservice.errors import DataError
 from geoservice.types import POSE_METHODS, PoseMethod, PoseStatus, RelativePose
-from learn.retry import RetryPolicy, gave_up
 
 
 class HttpPoseSource:
@@ -31,8 +31,9 @@ class HttpPoseSource:
     ``get`` returns None when the service has no such pose (404: unknown frames; a pair the cache lacks);
     an unknown drive of announced pairs, an unreachable server, a refused key or a server error raise
     DataError naming the URL. A connection error is retried ``retries`` times, ``backoff_s`` apart,
-    doubling; an overloaded server (503) as ``overload`` says (:class:`learn.retry.RetryPolicy`: its
-    Retry-After, with jitter, a bounded number of times). ``block``: announced pairs fetched per request.
+    doubling; an overloaded server (503) as ``overload`` says (:class:`api.client.retry.RetryPolicy`: its
+    Retry-After, with jitter, a bounded number of times: :meth:`ServiceClient.request`). ``block``:
+    announced pairs fetched per request.
     """
 
     def __init__(self, base_url: str, api_key: str | None = None, method: str = "smoothed", timeout_s: float = 120.0,
@@ -52,6 +53,8 @@ class HttpPoseSource:
         # per (drive, t, s, method).
         self._pairs: dict[str, list[tuple[int, int]]] = {}
         self._memo: dict[tuple[str, int, int, str], RelativePose | None] = {}
+        self._http: ServiceClient | None = None
+        self._http_pid: int | None = None
 
     def expect(self, drive: str, pairs: list[tuple[int, int]]) -> None:
         """Announce the (target, source) pairs of ``drive`` that will be asked for: each is then fetched
@@ -68,7 +71,10 @@ class HttpPoseSource:
         return f"HttpPoseSource({self.base_url!r}, method={self.method!r})"
 
     def close(self) -> None:
-        """Nothing to release (one connection per request); there for the PoseCache interface."""
+        """Close this process's connection (a later request opens another)."""
+        if self._http is not None:
+            self._http.close()
+            self._http = None
 
     def __enter__(self) -> HttpPoseSource:
         return self
@@ -76,49 +82,39 @@ class HttpPoseSource:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _url(self, drive: str, target: int, source: int, method: str) -> str:
-        query = urllib.parse.urlencode({"drive": drive, "target": int(target), "source": int(source),
-                                        "method": method})
-        return f"{self.base_url}/v1/poses?{query}"
+    def _client(self) -> ServiceClient:
+        """This process's client (made on first use: a data loader's worker makes its own)."""
+        if self._http is None or self._http_pid != os.getpid():
+            self._http = ServiceClient(self.base_url, self.api_key, self.timeout_s, self.overload)
+            self._http_pid = os.getpid()
+        return self._http
 
-    def _fetch(self, url: str, body: dict | None = None) -> dict | None:
-        headers = {"Accept": "application/json"}
-        if self.api_key:
-            headers["X-API-Key"] = self.api_key
-        data = None
-        if body is not None:
-            data = jsonio.dumps(body).encode("utf-8")
-            headers["Content-Type"] = "application/json"
-        request = urllib.request.Request(url, data=data, headers=headers)
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_http": None, "_http_pid": None}
+
+    def _fetch(self, path: str, params: dict | None = None, body: dict | None = None) -> dict | None:
+        """The JSON answer of ``GET path?params`` (or ``POST path`` of ``body``); None for a 404."""
+        url = f"{self.base_url}{path}"
         delay = self.backoff_s
-        lost = busy = 0
-        while True:
+        for lost in range(self.retries + 1):
             try:
-                with urllib.request.urlopen(request, timeout=self.timeout_s) as r:
-                    return json.loads(r.read().decode("utf-8"))
-            except urllib.error.HTTPError as exc:
-                if exc.code == 404:
-                    return None
-                busy = self._wait_or_raise(url, exc, busy)
-            except (urllib.error.URLError, TimeoutError, ConnectionError) as exc:
+                r = self._client().request("GET" if body is None else "POST", path, params=params, json=body)
+                break
+            except ServiceBusy as exc:
+                raise DataError(url, gave_up("the pose service", exc.retries, exc.detail)) from None
+            except httpx.TransportError as exc:
                 if lost == self.retries:
-                    reason = getattr(exc, "reason", exc)
-                    raise DataError(url, f"the pose service cannot be reached ({reason})") from None
-                lost += 1
+                    raise DataError(url, f"the pose service cannot be reached ({exc})") from None
                 time.sleep(delay)
                 delay *= 2
-            except (ValueError, UnicodeDecodeError):
-                raise DataError(url, "the pose service did not answer JSON") from None
-
-    def _wait_or_raise(self, url: str, exc: urllib.error.HTTPError, busy: int) -> int:
-        """After a 503, wait as the overload policy says and return the retries made; DataError for any
-        other error answer, or a 503 past the policy's retries."""
-        if exc.code != 503:
-            raise DataError(url, f"the pose service answered {exc.code}: {_detail(exc)}") from None
-        if busy >= self.overload.retries:
-            raise DataError(url, gave_up("the pose service", busy, _detail(exc))) from None
-        time.sleep(self.overload.wait_s(exc.headers.get("Retry-After")))
-        return busy + 1
+        if r.status_code == 404:
+            return None
+        if r.status_code != 200:
+            raise DataError(url, f"the pose service answered {r.status_code}: {answer_detail(r)}")
+        try:
+            return r.json()
+        except ValueError:
+            raise DataError(url, "the pose service did not answer JSON") from None
 
     def get(self, drive: str, target: int, source: int, method: str | None = None) -> RelativePose | None:
         """The pose T (target camera -> source camera) of a pair, or None when the service has none."""
@@ -128,7 +124,8 @@ class HttpPoseSource:
             return self._memo[key]
         block = self._block_of(drive, (int(target), int(source)))
         if block is None:
-            body = self._fetch(self._url(drive, target, source, method))
+            body = self._fetch("/v1/poses", {"drive": drive, "target": int(target), "source": int(source),
+                                             "method": method})
             return None if body is None else pose_from_json(body, int(target), int(source))
         self._fetch_block(drive, block, method)
         return self._memo[key]
@@ -136,7 +133,8 @@ class HttpPoseSource:
     def _fetch_block(self, drive: str, block: int, method: str) -> None:
         pairs = self._pairs[drive][block * self.block:(block + 1) * self.block]
         url = f"{self.base_url}/v1/poses/batch"
-        body = self._fetch(url, {"drive": drive, "pairs": [list(p) for p in pairs], "method": method})
+        body = self._fetch("/v1/poses/batch", body={"drive": drive, "pairs": [list(p) for p in pairs],
+                                                     "method": method})
         if body is None:
             raise DataError(url, f"the pose service does not know the drive {drive!r}")
         poses = body.get("poses")
@@ -144,13 +142,6 @@ class HttpPoseSource:
             raise DataError(url, "the pose service answered a batch that does not match the pairs asked")
         for (t, s), p in zip(pairs, poses, strict=True):
             self._memo[(drive, t, s, method)] = None if p is None else pose_from_json(p, t, s)
-
-
-def _detail(exc: urllib.error.HTTPError) -> str:
-    try:
-        return str(json.loads(exc.read().decode("utf-8")).get("detail", exc.reason))
-    except (ValueError, UnicodeDecodeError, AttributeError):
-        return str(exc.reason)
 
 
 def _method(value) -> PoseMethod:

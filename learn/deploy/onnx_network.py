@@ -5,7 +5,7 @@ The ONNX file holds the network of one checkpoint in fp32: inputs ``image`` (B, 
 channels with a prior) and, for a network that back-projects it, ``intrinsics`` (B, 3, 3) float32 px,
 at the checkpoint's training size with any batch; output ``disparity`` (B, 1, H, W), the network's first
 (prediction) disparity. The checkpoint's :class:`~learn.checkpoint.ModelSpec` and step are metadata
-of the file, so the file alone is enough to predict with it (:class:`learn.inference.DepthPredictor`).
+of the file, so the file alone is enough to predict with it (:class:`learn.deploy.inference.DepthPredictor`).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ FORMAT = "lidartouch-onnx/1"
 FORMAT_KEY = "lidartouch.format"
 SPEC_KEY = "lidartouch.spec"
 STEP_KEY = "lidartouch.step"
-# An int8 file's calibration summary (learn.quantize), JSON.
+# An int8 file's calibration summary (learn.deploy.quantize), JSON.
 QUANTIZATION_KEY = "lidartouch.quantization"
 IMAGE_INPUT = "image"
 SPARSE_INPUT = "sparse_depth"
@@ -67,7 +67,7 @@ class OnnxNetwork:
         self.session = session
         self.spec = spec
         self.step = step
-        # The calibration summary of an int8 file (learn.quantize.QuantizationReport), None for fp32.
+        # The calibration summary of an int8 file (learn.deploy.quantize.QuantizationReport), None for fp32.
         self.quantization = quantization
         self.inputs = [i.name for i in session.get_inputs()]
         expected = input_names(spec)
@@ -106,7 +106,7 @@ class OnnxNetwork:
 
     @property
     def precision(self) -> str:
-        """"int8" for a file quantised by learn.quantize, else "fp32"."""
+        """"int8" for a file quantised by learn.deploy.quantize, else "fp32"."""
         return "fp32" if self.quantization is None else "int8"
 
     def __call__(self, image: Tensor, sparse_depth: Tensor | None = None, K: Tensor | None = None) -> list[Tensor]:

@@ -7,7 +7,7 @@ unless the depths agree to ``tolerance`` (relative, at the 99th percentile of th
 bench/inference.py compares every inference path with fp32). The largest difference is reported
 beside it: float32 rounding in another order changes a disparity by ~1e-6, which at the far end of
 the range (depth = 1 / (0.01 + 9.99 disp) m) is up to 1e-3 x depth / 1 m relative, a few 1e-3 at
-100 m. What the file holds is described in :mod:`learn.onnx_network`, which runs it.
+100 m. What the file holds is described in :mod:`learn.deploy.onnx_network`, which runs it.
 """
 
 from __future__ import annotations
@@ -25,8 +25,7 @@ from torch import Tensor, nn
 from geoservice import jsonio
 from geoservice.fileio import atomic_write_bytes
 from learn.checkpoint import Checkpoint, ModelSpec
-from learn.networks.base import DepthNet
-from learn.onnx_network import (
+from learn.deploy.onnx_network import (
     FORMAT,
     FORMAT_KEY,
     OUTPUT,
@@ -35,6 +34,7 @@ from learn.onnx_network import (
     OnnxNetwork,
     input_names,
 )
+from learn.networks.base import DepthNet
 
 OPSET = 18
 # Relative depth difference to the checkpoint (99th percentile of the pixels) above which an export is refused.

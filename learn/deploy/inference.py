@@ -5,7 +5,7 @@ resized image without inventing points (as the training data are: see
 :func:`learn.data.resize.resize_sparse_depth`), the disparity of scale 0 is upsampled to the input
 size (bilinear, as in Monodepth2's evaluation) and turned into metres. The network is a PyTorch
 checkpoint's or an exported ONNX file's (``lidartouch export``, run by ONNX Runtime:
-:mod:`learn.onnx_network`); the rest of the path is the same for both.
+:mod:`learn.deploy.onnx_network`); the rest of the path is the same for both.
 """
 
 from __future__ import annotations
@@ -24,14 +24,14 @@ from geoservice.errors import DataError
 from geoservice.geometry.projection import scale_intrinsics
 from geoservice.kitti.drive import Drive
 from geoservice.types import SparseDepth
-from learn import int8_cpu
 from learn.checkpoint import Checkpoint, ModelSpec, load_checkpoint
 from learn.config import Precision
 from learn.data.resize import prior_map, resize_image, resize_sparse_depth, sparse_map_to_points
+from learn.deploy import int8_cpu
+from learn.deploy.onnx_network import OnnxNetwork, is_onnx_path
 from learn.networks.base import DepthNet, cast_weights_for_autocast, disp_to_depth
 from learn.networks.depth_decoder import DepthDecoder
 from learn.networks.depth_net import DISPLAY_NAMES
-from learn.onnx_network import OnnxNetwork, is_onnx_path
 from learn.precision import autocast, autocast_dtype, precision_name
 
 
@@ -110,7 +110,7 @@ class DepthPredictor:
     @classmethod
     def load(cls, checkpoint_path: str | Path, device: str = "cpu", precision: Precision = "fp32",
              compile: bool = False) -> DepthPredictor:
-        """A checkpoint, or an exported ``.onnx`` file (:mod:`learn.onnx_network`); DataError naming
+        """A checkpoint, or an exported ``.onnx`` file (:mod:`learn.deploy.onnx_network`); DataError naming
         the file when it is neither."""
         if is_onnx_path(checkpoint_path):
             threads = use_available_cpus()
@@ -135,7 +135,7 @@ class DepthPredictor:
     @property
     def warning(self) -> str | None:
         """One line where this model may compute wrong depth on this CPU (an int8 file made for CPUs
-        with VNNI on an x86 CPU without: :func:`learn.int8_cpu.mismatch_warning`), else None."""
+        with VNNI on an x86 CPU without: :func:`learn.deploy.int8_cpu.mismatch_warning`), else None."""
         if not isinstance(self.model, OnnxNetwork) or self.model.quantization is None:
             return None
         return int8_cpu.mismatch_warning(self.model.quantization, int8_cpu.this_cpu(),

@@ -1,4 +1,4 @@
-"""The Python client of a lidartouch service: httpx, with the overload policy of :mod:`learn.retry`.
+"""The Python client of a lidartouch service: httpx, with the overload policy of :mod:`api.client.retry`.
 
 A 503 with ``Retry-After`` (a full queue, a deadline passed) is retried after that many seconds with
 jitter, a bounded number of times; then :class:`ServiceBusy` says so in one line. Any other answer is
@@ -16,12 +16,12 @@ from typing import Any
 import httpx
 import numpy as np
 
+from api.client.retry import RetryPolicy, gave_up
 from api.frames.runner import Inferred, RunSummary, run_frames
 from api.frames.source import DriveFrames, Frame, FrameSource
 from api.service.admission import TIMEOUT_HEADER
 from geoservice.kitti.calibration import ODOMETRY_CALIB, RAW_CAM_TO_CAM, RAW_VELO_TO_CAM
 from geoservice.kitti.drive import Drive
-from learn.retry import RetryPolicy, gave_up
 
 Upload = tuple[str, bytes, str]  # (file name, content, media type), as httpx takes a file field
 
@@ -43,7 +43,13 @@ def npy_upload(name: str, image: np.ndarray) -> Upload:
 
 
 class ServiceBusy(RuntimeError):
-    """The service stayed overloaded for every retry of the policy."""
+    """The service stayed overloaded for every retry of the policy: ``retries`` made, the server's
+    last ``detail``."""
+
+    def __init__(self, message: str, retries: int, detail: str) -> None:
+        super().__init__(message)
+        self.retries = retries
+        self.detail = detail
 
 
 class ServiceClient:
@@ -80,7 +86,8 @@ class ServiceClient:
                 break
             self.retried += 1
             time.sleep(self.policy.wait_s(r.headers.get("Retry-After"), self.rng))
-        raise ServiceBusy(gave_up(f"{method} {path}", self.policy.retries, _detail(r)))
+        detail = answer_detail(r)
+        raise ServiceBusy(gave_up(f"{method} {path}", self.policy.retries, detail), self.policy.retries, detail)
 
     def depth(self, files: dict, **params: Any) -> np.ndarray:
         """(H, W) float32 depth in metres of a frame (``files``: the multipart fields of ``/v1/depth``:
@@ -113,7 +120,8 @@ class ServiceClient:
                           info={"service": str(self.http.base_url)})
 
 
-def _detail(r: httpx.Response) -> str:
+def answer_detail(r: httpx.Response) -> str:
+    """The ``detail`` of an error answer's JSON body, else its reason phrase."""
     try:
         return str(r.json().get("detail", r.reason_phrase))
     except ValueError:

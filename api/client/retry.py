@@ -1,7 +1,7 @@
 """How a client of the lidartouch service waits on an overloaded server (503 with ``Retry-After``).
 
-One policy for every client: the trainer's pose source (:mod:`learn.pose_client`, urllib) and the
-Python client of the service (:mod:`api.service.client`, httpx). A 503 is retried at most ``retries``
+One policy for every client: the Python client of the service (:mod:`api.client.service`) and the
+trainer's pose source on it (:mod:`api.client.poses`). A 503 is retried at most ``retries``
 times, each after the server's ``Retry-After`` (capped at ``max_wait_s``) stretched by a random
 ``jitter`` so that clients refused together do not come back together; then the 503 is the answer.
 """

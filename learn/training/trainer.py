@@ -1,0 +1,254 @@
+"""Training: the loop, its schedule, checkpoints with exact resume, and DDP.
+
+Exact resume rests on three things: the order of the samples of an epoch is a permutation drawn from
+(seed, epoch) alone, the augmentation of a sample from (seed, epoch, index) alone (see the dataset),
+and the checkpoint holds the model, optimizer and scheduler states and the step. A run resumed at
+step N therefore takes the same batches and the same updates as one that never stopped.
+
+DDP (``torchrun --nproc-per-node K lidartouch train ...``): ``data.batch_size`` is the global batch;
+each process takes its share of every global batch, gradients are averaged by DDP, the logged loss is
+averaged over processes, and only rank 0 writes.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from torch.profiler import record_function
+from torch.utils.data import DataLoader
+
+from geoservice.depth.sparsify import SparsifyParams
+from geoservice.fileio import atomic_write_text
+from geoservice.kitti.drive import Drive
+from learn.checkpoint import Checkpoint, ModelSpec, load_checkpoint
+from learn.config import TrainConfig
+from learn.data.augment import JitterParams
+from learn.data.batch import Batch, collate
+from learn.data.dataset import DatasetConfig, DepthDataset
+from learn.data.pose_source import PoseSource
+from learn.deploy.inference import DepthPredictor
+from learn.networks.depth_net import network_class
+from learn.networks.pose_net import PoseNet
+from learn.precision import autocast, autocast_dtype
+from learn.training.checkpointer import Checkpointer
+from learn.training.distributed import DistEnv, max_over_processes, mean_over_processes, setup_distributed, wrap_ddp
+from learn.training.objective import Objective, read_values
+from learn.training.runlog import RunLogger
+from learn.training.schedule import Batches, EpochIndexed, lr_factor
+from learn.training.step import StepResult, diagnostics, recalibrate_batchnorm, run_network, warp_poses
+from learn.training.validator import Validator
+
+
+def dataset_config(cfg: TrainConfig, train: bool = True) -> DatasetConfig:
+    network = network_class(cfg.model.arch)
+    return DatasetConfig(height=cfg.data.height, width=cfg.data.width, source_offsets=tuple(cfg.data.source_offsets),
+                         sparsify=SparsifyParams(beams=cfg.data.beams), pose_method=cfg.pose.method,
+                         flip_prob=cfg.data.flip_prob if train else 0.0,
+                         jitter=JitterParams() if cfg.data.jitter and train else None,
+                         gt_source="auto", seed=cfg.run.seed, train_gt=cfg.loss.supervised_gt and train,
+                         cache_images=cfg.data.cache_images, cache_dir=cfg.data.cache_dir,
+                         prior=None if cfg.model.prior == "none" else cfg.model.prior,
+                         holdout_ring_prob=cfg.data.holdout_ring_prob if train else 0.0,
+                         # Graphs for the batches the network is fed; evaluation predicts frame by frame.
+                         graph_strides=network.graph_strides if train else (), graph_k=network.graph_k)
+
+
+@dataclass
+class TrainResult:
+    steps: int
+    loss: float
+    last: Path
+    best: Path | None
+    seconds: float
+    samples_per_second: float
+
+
+def seed_everything(seed: int) -> None:
+    """Seed torch and NumPy: the initial weights of a run depend on its seed alone."""
+    torch.manual_seed(seed)
+    np.random.seed(seed % (2 ** 32))
+
+
+class Training:
+    """One training run: ``Training.create(cfg, dataset, out).run()``, which resumes from
+    ``out/checkpoints/last.pt`` when there is one.
+
+    The constructor takes its parts ready-made (the process's :class:`DistEnv`, the initialised
+    networks, the checkpoint to resume from) and builds the optimiser and the schedule around them;
+    :meth:`create` makes those parts.
+    """
+
+    def __init__(self, cfg: TrainConfig, dataset: DepthDataset, out: str | Path, env: DistEnv, model: nn.Module,
+                 pose_net: nn.Module | None = None, resume: Checkpoint | None = None,
+                 progress: Callable[[int, int], None] | None = None,
+                 validation: Sequence[tuple[Drive, int]] | None = None) -> None:
+        if cfg.data.batch_size % env.world:
+            raise ValueError(f"data.batch_size {cfg.data.batch_size} is not divisible by {env.world} processes")
+        n = len(dataset)
+        if n < cfg.data.batch_size:
+            raise ValueError(f"{n} training samples, fewer than data.batch_size {cfg.data.batch_size}")
+        self.cfg, self.dataset, self.out, self.env = cfg, dataset, Path(out), env
+        self.progress = progress
+        self.device = env.device
+        self.steps_per_epoch = n // cfg.data.batch_size
+        self.total_steps = cfg.optim.max_steps or cfg.optim.epochs * self.steps_per_epoch
+        self.spec = ModelSpec.of(cfg)
+        memory_format = torch.channels_last if cfg.run.channels_last else torch.contiguous_format
+        self.model = model.to(self.device, memory_format=memory_format)
+        self.pose_net = None if pose_net is None else pose_net.to(self.device, memory_format=memory_format)
+        params = list(self.model.parameters()) + ([] if self.pose_net is None else list(self.pose_net.parameters()))
+        # The fused kernel: one pass over the parameters instead of a dozen ops per tensor (Monodepth2-L's
+        # 27.5 M parameters on 2 AVX2 cores: 19 against 85 ms a step).
+        self.optimizer = torch.optim.Adam(params, lr=cfg.optim.lr, betas=(0.9, 0.999),
+                                          weight_decay=cfg.optim.weight_decay, fused=True)
+        self._time_fraction = 0.0  # of run.time_budget_s, the same on every process (see max_over_processes)
+        self._last_loss = math.nan   # the loss of the last step before the last checkpoint
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, lambda s: lr_factor(cfg, s, self.total_steps, self.steps_per_epoch, self._time_fraction))
+        self.step = 0
+        # With validation frames, best.pt is the checkpoint of the lowest validation AbsRel (no
+        # rescaling); without, of the lowest mean training loss of a checkpoint interval.
+        self.validator = Validator(validation, self.spec, self.out, env.is_main) if validation else None
+        self.checkpoints = Checkpointer(self.out, cfg, self.spec, self.model, self.pose_net, self.optimizer,
+                                        self.scheduler, "val_abs_rel" if validation else "train_loss", env.is_main)
+        if resume is not None:
+            self.step = self.checkpoints.restore(resume, self.checkpoints.last)
+        self.train_model = wrap_ddp(self.model, env)
+        self.train_pose = None if self.pose_net is None else wrap_ddp(self.pose_net, env)
+        self.objective = Objective(cfg.loss)
+        self.autocast_dtype = autocast_dtype(cfg.run.precision, self.device)
+        # Loss scaling is for fp16 only: bf16 has the exponent range of fp32.
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.autocast_dtype == torch.float16)
+
+    @classmethod
+    def create(cls, cfg: TrainConfig, dataset: DepthDataset, out: str | Path, env: DistEnv | None = None,
+               progress: Callable[[int, int], None] | None = None,
+               validation: Sequence[tuple[Drive, int]] | None = None) -> Training:
+        """A run of ``cfg`` on ``dataset`` into ``out``: this process's place in a ``torchrun`` launch
+        (:func:`learn.training.distributed.setup_distributed`, unless ``env`` is given), networks initialised
+        from ``run.seed``, and the run's last checkpoint to resume from, if any. ``validation``:
+        (drive, frame) evaluated at every checkpoint (Eigen metrics, no rescaling), which then picks
+        best.pt."""
+        env = env if env is not None else setup_distributed(cfg.run.device)
+        seed_everything(cfg.run.seed)
+        model = ModelSpec.of(cfg).build()
+        pose_net = PoseNet(18, cfg.pose.output_scale) if cfg.pose.source == "posenet" else None
+        last = Path(out) / "checkpoints" / "last.pt"
+        resume = load_checkpoint(last, map_location=env.device) if last.exists() else None
+        return cls(cfg, dataset, out, env, model, pose_net, resume, progress, validation)
+
+    # --- one step -----------------------------------------------------------------------------------
+    def train_step(self, batch: Batch, with_signs: bool = True) -> StepResult:
+        """One optimisation step on ``batch`` (already on :attr:`device`); the caller counts steps and
+        reads the values (:func:`learn.training.objective.read_values`) when it logs them; ``with_signs``: add
+        the overfitting signs of :func:`learn.training.step.diagnostics` (a median over the batch, only
+        worth it then)."""
+        self.train_model.train()
+        if self.train_pose is not None:
+            self.train_pose.train()
+        # The named ranges are what bench/train_speed.py's profile sorts the step's time into.
+        with record_function("step/network"), autocast(self.device, self.autocast_dtype):
+            disps = run_network(self.train_model, batch.image_aug, batch, self.spec)
+            poses = warp_poses(batch, self.train_pose, self.cfg.pose.translation_scale)
+        with record_function("step/objective"):
+            disps = [d.float() for d in disps]
+            if poses.T is not None:
+                poses = replace(poses, T=poses.T.float())
+            result = self.objective(disps, self.model.depth, batch, poses, self.model.output_weights)
+        with record_function("step/backward"):
+            self.optimizer.zero_grad(set_to_none=True)
+            self.scaler.scale(result.loss).backward()
+        with record_function("step/optimizer"):
+            self.scaler.step(self.optimizer)
+            self.scaler.update()
+            self.scheduler.step()
+        values = dict(result.parts)
+        if with_signs:
+            values.update(diagnostics(disps[0], batch.sparse_depth, poses.T, poses.valid))
+        values["lr"] = self.optimizer.param_groups[0]["lr"]
+        return StepResult(values, result.depth)
+
+    # --- the loop --------------------------------------------------------------------------------------
+    def run(self) -> TrainResult:
+        cfg = self.cfg
+        if self.env.is_main:
+            self.out.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(self.out / "config.yaml", cfg.to_yaml())
+        logger = RunLogger(self.out, enabled=self.env.is_main)
+        sampler = Batches(len(self.dataset), cfg.data.batch_size, cfg.run.seed, self.step, self.total_steps,
+                           self.env.rank, self.env.world)
+        loader = DataLoader(EpochIndexed(self.dataset), batch_sampler=sampler, collate_fn=collate,
+                            num_workers=cfg.data.num_workers, persistent_workers=False,
+                            pin_memory=self.device.type == "cuda")
+        t0 = time.perf_counter()
+        first_step = self.step
+        # The losses of this checkpoint interval, left on the device until the checkpoint reads them.
+        window: list[torch.Tensor] = []
+        try:
+            for batch in loader:
+                logs = (self.step + 1) % cfg.run.log_every == 0 or self.step + 1 == self.total_steps
+                step = self.train_step(batch.to(self.device), with_signs=logs)
+                self.step += 1
+                window.append(step.values["loss"])
+                if self.progress:
+                    self.progress(self.step, self.total_steps)
+                if logs:
+                    values = {k: v for k, v in read_values(step.values).items() if math.isfinite(v)}
+                    values = mean_over_processes(values, self.env)
+                    logger.scalars(self.step, {f"train/{k}" if "/" not in k else k: v for k, v in values.items()})
+                if self.step % cfg.run.image_every == 0 and step.depth is not None:
+                    logger.depth_image(self.step, "train/depth", step.depth[0, 0], cfg.model.max_depth)
+                if cfg.run.time_budget_s is not None:
+                    self._time_fraction = max_over_processes((time.perf_counter() - t0) / cfg.run.time_budget_s,
+                                                             self.env)
+                out_of_time = self._time_fraction >= 1.0
+                if self.step % cfg.run.checkpoint_every == 0 or self.step == self.total_steps or out_of_time:
+                    window = self._checkpoint(window, logger)
+                if out_of_time:
+                    break
+        finally:
+            logger.close()
+        seconds = time.perf_counter() - t0
+        done = self.step - first_step
+        best = self.checkpoints.best
+        return TrainResult(self.step, self._last_loss, self.checkpoints.last, best if best.exists() else None,
+                           seconds,
+                           done * cfg.data.batch_size / seconds if seconds > 0 and done else 0.0)
+
+    def _checkpoint(self, window: list[torch.Tensor], logger: RunLogger) -> list[torch.Tensor]:
+        """Score this checkpoint (every process, so that all agree on best.pt) and write it; a new window."""
+        losses = list(read_values(dict(enumerate(window))).values())
+        read = mean_over_processes({"mean": float(np.mean(losses)), "last": losses[-1]}, self.env)
+        self._last_loss = read["last"]
+        recalibrate_batchnorm(self.model, self.dataset, self.cfg.run.bn_recalibration_batches,
+                              self.cfg.data.batch_size, self.spec, self.device)
+        if self.validator is None:
+            score = read["mean"] if math.isfinite(read["mean"]) else math.inf
+        else:
+            score = self.validator.score(DepthPredictor(self.model, self.spec, self.device, self.step), self.step,
+                                         logger)
+            self.model.train()
+        self.checkpoints.commit(self.step, score, self._last_loss)
+        return []
+
+
+def build_dataset(cfg: TrainConfig, drives: Sequence[str | Path | Drive],
+                  pose_source: str | Path | PoseSource | None = None, train: bool = True,
+                  samples: Sequence[tuple[int, int]] | None = None) -> DepthDataset:
+    """The training dataset of ``drives`` (``samples``: its (drive index, target) pairs, default every
+    valid target); ``pose_source``: a pose cache path or a :class:`learn.data.pose_source.PoseSource`
+    (an open cache, the HTTP pose client)."""
+    return DepthDataset(drives, dataset_config(cfg, train), samples, pose_cache=pose_source, train=train)
+
+
+def with_resolution(cfg: TrainConfig, height: int | None, width: int | None) -> TrainConfig:
+    """``cfg`` with the training resolution replaced where given (validated again)."""
+    data = {**cfg.data.model_dump(), **{k: v for k, v in (("height", height), ("width", width)) if v}}
+    return TrainConfig.model_validate({**cfg.model_dump(), "data": data})
