@@ -5,7 +5,7 @@
    brute-force kNN with Lowe's ratio 0.8, keypoints truncated to int, target depth dilated 4x4,
    back-projection with K, solvePnPRansac (100 iterations, 2 px, EPnP), success also needs
    |t| > 0.15 m. Against lidartouch (SIFT once per frame, sub-pixel keypoints, nearest return,
-   mutual check, LM refinement; then translation-median rejection and GTSAM smoothing) with its default
+   mutual check, LM refinement; then the rejection rules and GTSAM smoothing) with its default
    settings, in process and as the whole `lidartouch poses build` command (start-up included).
 2. GTSAM smoothing of a 4,541-pose trajectory (KITTI odometry 00 ground truth) from +-1 and +-2
    relative poses with noise added.

@@ -143,7 +143,8 @@ class PoseStatus(StrEnum):
         return self.value.startswith("rejected_by_")
 
 
-# Which pose of a pair: raw RANSAC PnP, after translation-median rejection, or from the GTSAM pose graph.
+# Which pose of a pair: raw RANSAC PnP, after the rejection rules (geoservice.poses.rejection), or from the
+# GTSAM pose graph.
 PoseMethod = Literal["pnp", "filtered", "smoothed"]
 POSE_METHODS: tuple[PoseMethod, ...] = get_args(PoseMethod)
 
@@ -154,8 +155,9 @@ class RelativePose:
 
     T:            (4, 4) float64, maps points of the TARGET camera frame into the SOURCE camera frame
                   (metres); None when no pose could be computed.
-    method:       :data:`PoseMethod`: "pnp" (raw RANSAC PnP), "filtered" (after translation-median
-                  rejection) or "smoothed" (GTSAM pose graph).
+    method:       :data:`PoseMethod`: "pnp" (raw RANSAC PnP), "filtered" (after the rejection rules:
+                  length, direction, forward-backward, OXTS; :mod:`geoservice.poses.rejection`) or
+                  "smoothed" (GTSAM pose graph).
     status:       :class:`PoseStatus`.
     inliers, inlier_ratio, rmse_px, correspondences: RANSAC quality (PnP); carried along by filtering.
     covariance:   (6, 6) marginal covariance in the GTSAM Pose3 tangent (rotation rad, translation m),
