@@ -12,19 +12,14 @@ from torch import nn
 from learn.checkpoint import ModelSpec
 from learn.data.batch import Batch, collate
 from learn.data.dataset import DepthDataset
+from learn.deploy.inputs import lidar_channels
 from learn.training.objective import PoseInputs
 
 
 def network_lidar(batch: Batch, spec: ModelSpec) -> torch.Tensor | None:
-    """What the network of ``spec`` is fed beside the image: None (camera only), the (B, 1, H, W)
-    sparse depth, or that and its classical completion, (B, 2, H, W) (:mod:`learn.networks.prior`)."""
-    if not spec.needs_lidar:
-        return None
-    if not spec.needs_prior:
-        return batch.sparse_depth
-    if batch.prior is None:
-        raise ValueError(f"this network takes the {spec.prior} completion of its LiDAR, and the batch has none")
-    return torch.cat([batch.sparse_depth, batch.prior], dim=1)
+    """What the network of ``spec`` is fed beside the image of ``batch``
+    (:func:`learn.deploy.inputs.lidar_channels`: as predict feeds it)."""
+    return lidar_channels(spec, batch.sparse_depth, batch.prior)
 
 
 def run_network(model: torch.nn.Module, image: torch.Tensor, batch: Batch, spec: ModelSpec) -> list[torch.Tensor]:
