@@ -30,7 +30,8 @@ import numpy as np
 from common import REPO, best_of, real_drive_path
 
 from geoservice.depth.lidar import sweep_motion
-from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth, run_sparsify
+from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.depth.sparsify_job import run_sparsify
 from geoservice.kitti.depth_png import depth_to_uint16
 from geoservice.kitti.drive import open_drive
 

@@ -19,7 +19,7 @@ import pytest
 from api.cli.main import main
 from api.client.poses import HttpPoseSource
 from api.service.client_demo import serve_in_background
-from api.service.jobs import JobState, JobStore
+from api.service.jobs.store import JobState, JobStore
 from api.service.settings import Settings
 from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.kitti.depth_png import decode_depth_png, depth_to_uint16, encode_depth_png

@@ -12,7 +12,7 @@ import pytest
 
 from api.client.poses import HttpPoseSource, pose_from_json
 from api.service.inputs import field_problem
-from api.service.jobs import JobState, JobStore, job_params
+from api.service.jobs.store import JobState, JobStore, job_params
 from api.service.security import PathError, confine, key_problem
 from api.service.settings import Settings, SettingsError, load_settings
 from geoservice.errors import DataError
@@ -233,7 +233,7 @@ def test_pose_client_reports_an_unreachable_server() -> None:
 
 def test_the_job_worker_module_runs(tmp_path: Path) -> None:
     """A job whose drive is gone fails with the reason, written by the job worker itself."""
-    from api.service.job_worker import run_job
+    from api.service.jobs.worker import run_job
 
     store = JobStore(tmp_path / "jobs.sqlite")
     job = store.create(_request(), "date/drive", "missing/drive", 2)

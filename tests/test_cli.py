@@ -66,7 +66,9 @@ def test_sparsify_real_drive_and_resume(real_drive_path, tmp_path, capsys):
     mtime = pngs[5].stat().st_mtime_ns
     capsys.readouterr()
     assert main(["sparsify", "--drive", str(real_drive_path), "--out", str(out), "-q"]) == 0
-    assert "51" in capsys.readouterr().out  # skipped
+    table = capsys.readouterr().out.splitlines()[2:]   # below the header and its rule
+    rerun = {line.rsplit(None, 1)[0].strip(): line.rsplit(None, 1)[1] for line in table}
+    assert (rerun["frames written"], rerun["frames skipped (already done)"], rerun["frames failed"]) == ("0", "51", "0")
     assert pngs[5].stat().st_mtime_ns == mtime
     # other settings into the same folder are refused, not mixed
     assert main(["sparsify", "--drive", str(real_drive_path), "--beams", "8", "--out", str(out), "-q"]) == 2

@@ -134,10 +134,20 @@ def test_geoservice_rooms_import_downwards_only() -> None:
     assert not bad, "\n".join(bad)
 
 
-def test_geoservice_modules_are_small() -> None:
-    long = [f"{path.relative_to(REPO)}: {n} lines" for name, (path, _) in SOURCES.items()
-            if name.startswith("geoservice") and (n := len(path.read_text().splitlines())) > 300]
-    assert not long, long
+# Small modules with one job each, and classes that do one thing (docs/ARCHITECTURE.md).
+MAX_MODULE_LINES = 300
+MAX_CLASS_LINES = 150
+
+
+def test_modules_and_classes_are_small() -> None:
+    long = []
+    for path, tree in SOURCES.values():
+        if (n := len(path.read_text().splitlines())) > MAX_MODULE_LINES:
+            long.append(f"{path.relative_to(REPO)}: {n} lines")
+        long += [f"{path.relative_to(REPO)}:{c.lineno} class {c.name}: {c.end_lineno - c.lineno + 1} lines"
+                 for c in ast.walk(tree)
+                 if isinstance(c, ast.ClassDef) and c.end_lineno - c.lineno + 1 > MAX_CLASS_LINES]
+    assert not long, "\n".join(long)
 
 
 def test_no_private_name_is_used_across_modules() -> None:

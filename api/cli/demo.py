@@ -14,7 +14,8 @@ from api.cli.info import drive_info
 from api.cli.poses import print_build_reports, print_evaluation
 from geoservice.depth.compare import compare_with_dense
 from geoservice.depth.preview import depth_preview
-from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth, run_sparsify
+from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.depth.sparsify_job import run_sparsify
 from geoservice.fileio import write_png
 from geoservice.kitti.depth_png import write_depth_png
 from geoservice.kitti.drive import open_drive

@@ -7,7 +7,8 @@ import argparse
 import sys
 
 from api.cli.common import CommandError, int_list, print_table, progress_bar
-from geoservice.depth.sparsify import SparsifyParams, run_sparsify
+from geoservice.depth.sparsify import SparsifyParams
+from geoservice.depth.sparsify_job import run_sparsify
 from geoservice.kitti.drive import open_drive
 
 

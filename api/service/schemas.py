@@ -8,7 +8,7 @@ from typing import Annotated
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictBool, field_validator
 
-from api.service.jobs import JobState
+from api.service.jobs.store import JobState
 from geoservice.poses.estimate import Smoother
 from geoservice.types import PoseMethod, PoseStatus, RelativePose
 

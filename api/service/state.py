@@ -13,7 +13,8 @@ from anyio import to_thread
 from fastapi import Depends, Request
 
 from api.service.admission import ADMITTED, Gate, Kind, deadline_of, make_gates
-from api.service.jobs import JobRunner, JobStore, RunnerConfig
+from api.service.jobs.runner import JobRunner, RunnerConfig
+from api.service.jobs.store import JobStore
 from api.service.metrics import Metrics
 from api.service.model import DepthModel
 from api.service.pose_lookup import PoseLookup

@@ -13,7 +13,6 @@ whatever the number of DataLoader workers; call :meth:`DepthDataset.set_epoch` e
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,12 +23,10 @@ import torch
 from torch.utils.data import Dataset
 
 from geoservice.depth.completion import METHODS
-from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.depth.sparsify import SparsifyParams
 from geoservice.errors import DataError
 from geoservice.geometry.projection import scale_intrinsics
-from geoservice.geometry.se3 import relative
 from geoservice.kitti.drive import Drive, open_drive
-from geoservice.poses.cache import PoseCache
 from geoservice.types import POSE_METHODS, PoseMethod
 from learn.data.augment import (
     Jitter,
@@ -40,11 +37,11 @@ from learn.data.augment import (
     sample_jitter,
 )
 from learn.data.batch import Batch
-from learn.data.frame_cache import FrameCache
+from learn.data.drive_reads import DriveReads
 from learn.data.point_graphs import sample_graphs
 from learn.data.pose_source import PoseSource
-from learn.data.resize import prior_map, resize_image, resize_returns
-from learn.evaluation.ground_truth import GT_SOURCES, ground_truth_depth
+from learn.data.resize import prior_map, resize_returns
+from learn.evaluation.ground_truth import GT_SOURCES
 
 
 @dataclass(frozen=True)
@@ -150,15 +147,7 @@ class DepthDataset(Dataset):
         self.drives = [d if isinstance(d, Drive) else open_drive(d) for d in drives]
         self.train = train
         self.epoch = 0
-        # A cache file is reopened in each worker process; another pose source (a PoseSource: an open
-        # cache, or a server's) is used as it is.
-        self.pose_source: PoseSource | None = None
-        if pose_cache is None or isinstance(pose_cache, (str, Path, PoseCache)):
-            self.pose_cache_path = pose_cache.path if isinstance(pose_cache, PoseCache) else (
-                None if pose_cache is None else Path(pose_cache))
-        else:
-            self.pose_cache_path = None
-            self.pose_source = pose_cache
+        self.reads = DriveReads(self.drives, self.config, pose_cache)
         valid = [set(valid_targets(d, self.config.source_offsets)) for d in self.drives]
         if samples is None:
             samples = [(i, t) for i, ok in enumerate(valid) for t in sorted(ok)]
@@ -171,34 +160,12 @@ class DepthDataset(Dataset):
                 raise DataError(self.drives[i].path, f"frame {t} lacks its image, scan or a source frame "
                                                      f"(offsets {self.config.source_offsets})")
         # Told of its pairs, a server's pose source fetches them in blocks.
-        if self.pose_source is not None:
+        if self.reads.pose_source is not None:
             pairs: list[list[tuple[int, int]]] = [[] for _ in self.drives]
             for di, t in self.samples:
                 pairs[di] += [(t, t + o) for o in self.config.source_offsets]
             for drive, wanted in zip(self.drives, pairs, strict=True):
-                self.pose_source.expect(drive.name, wanted)
-        self._reset_caches()
-
-    def _reset_caches(self) -> None:
-        self._cache: PoseCache | None = None
-        self._cache_pid: int | None = None
-        self._camera_poses: dict[int, dict[int, np.ndarray] | None] = {}
-        self._imu_poses: dict[int, dict[int, np.ndarray] | None] = {}
-        self._images: dict[tuple[int, int], tuple[np.ndarray, tuple[int, int]]] = {}
-        cfg = self.config
-        self._frames = None if cfg.cache_dir is None else FrameCache(cfg.cache_dir, (cfg.width, cfg.height),
-                                                                       cfg.sparsify)
-
-    def __getstate__(self) -> dict:
-        # The SQLite connection cannot cross processes; workers reopen the cache.
-        state = self.__dict__.copy()
-        for k in ("_cache", "_cache_pid", "_camera_poses", "_imu_poses", "_images"):
-            state.pop(k, None)
-        return state
-
-    def __setstate__(self, state: dict) -> None:
-        self.__dict__.update(state)
-        self._reset_caches()
+                self.reads.pose_source.expect(drive.name, wanted)
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -222,57 +189,6 @@ class DepthDataset(Dataset):
             holdout = pick if held < self.config.holdout_ring_prob else None
         return Augmentation(flip, jitter, holdout)
 
-    # --- per-drive data ----------------------------------------------------------------------------
-    def _pose_cache(self) -> PoseSource | None:
-        if self.pose_source is not None:
-            return self.pose_source
-        if self.pose_cache_path is None:
-            return None
-        if self._cache is None or self._cache_pid != os.getpid():
-            self._cache = PoseCache(self.pose_cache_path)
-            self._cache_pid = os.getpid()
-        return self._cache
-
-    def _oxts_camera_poses(self, di: int) -> dict[int, np.ndarray] | None:
-        if di not in self._camera_poses:
-            self._camera_poses[di] = self.drives[di].oxts_camera_poses()
-        return self._camera_poses[di]
-
-    def _motion_poses(self, di: int) -> dict[int, np.ndarray] | None:
-        if not self.config.sparsify.motion_compensation:
-            return None
-        if di not in self._imu_poses:
-            ox = self.drives[di].oxts()
-            self._imu_poses[di] = None if ox is None else ox.imu_poses()
-        return self._imu_poses[di]
-
-    def poses(self, di: int, target: int) -> tuple[np.ndarray, np.ndarray]:
-        """(S, 4, 4) float64 target -> source poses (identity where missing) and (S,) bool usable."""
-        offsets = self.config.source_offsets
-        T = np.tile(np.eye(4), (len(offsets), 1, 1))
-        ok = np.zeros(len(offsets), dtype=bool)
-        cache = self._pose_cache()
-        if cache is not None:
-            name = self.drives[di].name
-            for k, o in enumerate(offsets):
-                p = cache.get(name, target, target + o, self.config.pose_method)
-                if p is not None and p.usable and np.all(np.isfinite(p.T)):
-                    T[k], ok[k] = p.T, True
-        return T, ok
-
-    def imu_translations(self, di: int, target: int) -> tuple[np.ndarray, np.ndarray]:
-        """(S,) float64 OXTS camera translation magnitude target -> source, metres, and (S,) bool valid."""
-        offsets = self.config.source_offsets
-        out = np.zeros(len(offsets))
-        ok = np.zeros(len(offsets), dtype=bool)
-        cams = self._oxts_camera_poses(di)
-        if cams is not None and target in cams:
-            for k, o in enumerate(offsets):
-                if target + o in cams:
-                    out[k] = np.linalg.norm(relative(cams[target], cams[target + o])[:3, 3])
-                    ok[k] = True
-        return out, ok
-
     # --- samples -----------------------------------------------------------------------------------
     def __getitem__(self, index: int) -> Batch:
         di, t = self.samples[index]
@@ -281,15 +197,15 @@ class DepthDataset(Dataset):
         size = (cfg.width, cfg.height)
         aug = self.augmentation(index)
 
-        resized = [self._resized_image(di, f) for f in [t] + [t + o for o in cfg.source_offsets]]
+        resized = [self.reads.resized_image(di, f) for f in [t] + [t + o for o in cfg.source_offsets]]
         h0, w0 = resized[0][1]
         calib = drive.calibration
         calib.check_image_size((w0, h0), drive.image_path(t))
         K = scale_intrinsics(calib.K, (w0, h0), size)
         images = _to_tensor([im for im, _ in resized])
         depth, target, prior = self._lidar(di, t, (w0, h0), aug)
-        T, pose_ok = self.poses(di, t)
-        imu, imu_ok = self.imu_translations(di, t)
+        T, pose_ok = self.reads.poses(di, t)
+        imu, imu_ok = self.reads.imu_translations(di, t)
 
         if aug.flip:
             images = images.flip(-1)
@@ -311,41 +227,15 @@ class DepthDataset(Dataset):
             sample.lidar_target = _map_tensor(target)
         if cfg.graph_strides:
             sample.graphs = sample_graphs(np.ascontiguousarray(depth), K, cfg.graph_strides, cfg.graph_k)
-        if self.pose_cache_path is not None or self.pose_source is not None:
+        if self.reads.has_poses:
             sample.T = torch.from_numpy(T.astype(np.float32))
         if self.train and cfg.train_gt:
-            gt = self._ground_truth(drive, t, (h0, w0))
+            gt = self.reads.ground_truth(drive, t, (h0, w0))
             gt = cv2.resize(gt, size, interpolation=cv2.INTER_NEAREST)  # nearest: no invented depths
             sample.gt_train = torch.from_numpy(np.ascontiguousarray(gt[:, ::-1] if aug.flip else gt))[None]
         if not self.train and cfg.gt_source is not None:
-            sample.gt_depth = torch.from_numpy(self._ground_truth(drive, t, (h0, w0)))[None]
+            sample.gt_depth = torch.from_numpy(self.reads.ground_truth(drive, t, (h0, w0)))[None]
         return sample
-
-    def _resized_image(self, di: int, frame: int) -> tuple[np.ndarray, tuple[int, int]]:
-        """A frame at the training resolution and its original (height, width); kept in memory with
-        ``config.cache_images`` (decoding a KITTI PNG costs more than a small training step), on disk
-        with ``config.cache_dir``."""
-        key = (di, frame)
-        if key in self._images:
-            return self._images[key]
-        drive = self.drives[di]
-        if self._frames is not None:
-            w0, h0 = drive.calibration.image_size
-            out = (self._frames.image(drive, frame), (h0, w0))
-        else:
-            raw = drive.image(frame)
-            out = (resize_image(raw, (self.config.width, self.config.height)), raw.shape[:2])
-        if self.config.cache_images:
-            self._images[key] = out
-        return out
-
-    def _returns(self, di: int, frame: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(M, 2) sub-pixel coordinates in the full-size image, (M,) metres and (M,) ring ids of the
-        frame's N-beam LiDAR."""
-        if self._frames is not None:
-            return self._frames.lidar(self.drives[di], frame, self._motion_poses(di))
-        sd, _ = frame_sparse_depth(self.drives[di], frame, self.config.sparsify, self._motion_poses(di))
-        return sd.uv, sd.z, sd.rings
 
     def _lidar(self, di: int, frame: int, size: tuple[int, int], aug: Augmentation
                ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
@@ -354,7 +244,7 @@ class DepthDataset(Dataset):
         classical completion of the input when the config asks for one (else None)."""
         cfg = self.config
         new_size = (cfg.width, cfg.height)
-        uv, z, rings = self._returns(di, frame)
+        uv, z, rings = self.reads.returns(di, frame)
         depth = resize_returns(uv, z, size, new_size)
         # Every sample of a run that holds rings out has a supervision map, so that batches stack.
         target = depth if self.train and cfg.holdout_ring_prob > 0 else None
@@ -365,11 +255,3 @@ class DepthDataset(Dataset):
         prior = None if cfg.prior is None else prior_map(uv, z, rings, size, new_size, cfg.prior)
         return depth, target, prior
 
-    def _ground_truth(self, drive: Drive, frame: int, shape: tuple[int, int]) -> np.ndarray:
-        """(H, W) float32 metres; zeros where the requested source has nothing for this frame, so
-        the metrics count the frame as without ground truth instead of failing the run."""
-        try:
-            gt, _ = ground_truth_depth(drive, frame, self.config.gt_source)
-        except DataError:
-            return np.zeros(shape, dtype=np.float32)
-        return np.ascontiguousarray(gt, dtype=np.float32)

@@ -1,16 +1,18 @@
 """What each step of a run sees, drawn from the seed alone so that a resumed run takes the same steps:
 the samples of every batch (an epoch's permutation from (seed, epoch), cut into the processes'
-shares) and the learning rate."""
+shares), the optimiser and the learning rate."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import torch
-from torch.utils.data import Dataset
+from torch.utils.data import DataLoader, Dataset
 
 from learn.config import TrainConfig
+from learn.data.batch import collate
 from learn.data.dataset import DepthDataset
+from learn.training.distributed import DistEnv
 
 
 def lr_factor(cfg: TrainConfig, step: int, total_steps: int, steps_per_epoch: int,
@@ -26,6 +28,19 @@ def lr_factor(cfg: TrainConfig, step: int, total_steps: int, steps_per_epoch: in
     epoch_steps = 15 * steps_per_epoch
     stages = max(step // epoch_steps, int(time_fraction * cfg.optim.epochs // 15))
     return 0.1 ** stages
+
+
+def optimiser_and_schedule(cfg: TrainConfig, params: list[torch.nn.Parameter], total_steps: int, steps_per_epoch: int,
+                           time_fraction: Callable[[], float]):
+    """Adam over ``params`` and its learning-rate schedule (:func:`lr_factor`); ``time_fraction``: the
+    part of the run's time budget spent, read at every step."""
+    # The fused kernel: one pass over the parameters instead of a dozen ops per tensor (Monodepth2-L's
+    # 27.5 M parameters on 2 AVX2 cores: 19 against 85 ms a step).
+    optimizer = torch.optim.Adam(params, lr=cfg.optim.lr, betas=(0.9, 0.999), weight_decay=cfg.optim.weight_decay,
+                                 fused=True)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda s: lr_factor(cfg, s, total_steps, steps_per_epoch, time_fraction()))
+    return optimizer, scheduler
 
 
 class Batches(torch.utils.data.Sampler):
@@ -65,3 +80,10 @@ class EpochIndexed(Dataset):
         if self.ds.epoch != epoch:
             self.ds.set_epoch(epoch)
         return self.ds[index]
+
+
+def batch_loader(dataset: DepthDataset, cfg: TrainConfig, start: int, stop: int, env: DistEnv) -> DataLoader:
+    """The batches of this process for steps ``start``..``stop`` (:class:`Batches`), collated."""
+    sampler = Batches(len(dataset), cfg.data.batch_size, cfg.run.seed, start, stop, env.rank, env.world)
+    return DataLoader(EpochIndexed(dataset), batch_sampler=sampler, collate_fn=collate,
+                      num_workers=cfg.data.num_workers, persistent_workers=False, pin_memory=env.device.type == "cuda")

@@ -22,7 +22,6 @@ import numpy as np
 import torch
 from torch import nn
 from torch.profiler import record_function
-from torch.utils.data import DataLoader
 
 from geoservice.depth.sparsify import SparsifyParams
 from geoservice.fileio import atomic_write_text
@@ -30,7 +29,7 @@ from geoservice.kitti.drive import Drive
 from learn.checkpoint import Checkpoint, ModelSpec, load_checkpoint
 from learn.config import TrainConfig
 from learn.data.augment import JitterParams
-from learn.data.batch import Batch, collate
+from learn.data.batch import Batch
 from learn.data.dataset import DatasetConfig, DepthDataset
 from learn.data.pose_source import PoseSource
 from learn.deploy.inference import DepthPredictor
@@ -41,7 +40,7 @@ from learn.training.checkpointer import Checkpointer
 from learn.training.distributed import DistEnv, max_over_processes, mean_over_processes, setup_distributed, wrap_ddp
 from learn.training.objective import Objective, read_values
 from learn.training.runlog import RunLogger
-from learn.training.schedule import Batches, EpochIndexed, lr_factor
+from learn.training.schedule import batch_loader, optimiser_and_schedule
 from learn.training.step import StepResult, diagnostics, recalibrate_batchnorm, run_network, warp_poses
 from learn.training.validator import Validator
 
@@ -104,14 +103,10 @@ class Training:
         self.model = model.to(self.device, memory_format=memory_format)
         self.pose_net = None if pose_net is None else pose_net.to(self.device, memory_format=memory_format)
         params = list(self.model.parameters()) + ([] if self.pose_net is None else list(self.pose_net.parameters()))
-        # The fused kernel: one pass over the parameters instead of a dozen ops per tensor (Monodepth2-L's
-        # 27.5 M parameters on 2 AVX2 cores: 19 against 85 ms a step).
-        self.optimizer = torch.optim.Adam(params, lr=cfg.optim.lr, betas=(0.9, 0.999),
-                                          weight_decay=cfg.optim.weight_decay, fused=True)
         self._time_fraction = 0.0  # of run.time_budget_s, the same on every process (see max_over_processes)
         self._last_loss = math.nan   # the loss of the last step before the last checkpoint
-        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
-            self.optimizer, lambda s: lr_factor(cfg, s, self.total_steps, self.steps_per_epoch, self._time_fraction))
+        self.optimizer, self.scheduler = optimiser_and_schedule(
+            cfg, params, self.total_steps, self.steps_per_epoch, lambda: self._time_fraction)
         self.step = 0
         # With validation frames, best.pt is the checkpoint of the lowest validation AbsRel (no
         # rescaling); without, of the lowest mean training loss of a checkpoint interval.
@@ -182,11 +177,7 @@ class Training:
             self.out.mkdir(parents=True, exist_ok=True)
             atomic_write_text(self.out / "config.yaml", cfg.to_yaml())
         logger = RunLogger(self.out, enabled=self.env.is_main)
-        sampler = Batches(len(self.dataset), cfg.data.batch_size, cfg.run.seed, self.step, self.total_steps,
-                           self.env.rank, self.env.world)
-        loader = DataLoader(EpochIndexed(self.dataset), batch_sampler=sampler, collate_fn=collate,
-                            num_workers=cfg.data.num_workers, persistent_workers=False,
-                            pin_memory=self.device.type == "cuda")
+        loader = batch_loader(self.dataset, cfg, self.step, self.total_steps, self.env)
         t0 = time.perf_counter()
         first_step = self.step
         # The losses of this checkpoint interval, left on the device until the checkpoint reads them.
@@ -215,11 +206,8 @@ class Training:
                     break
         finally:
             logger.close()
-        seconds = time.perf_counter() - t0
-        done = self.step - first_step
-        best = self.checkpoints.best
-        return TrainResult(self.step, self._last_loss, self.checkpoints.last, best if best.exists() else None,
-                           seconds,
+        seconds, done, best = time.perf_counter() - t0, self.step - first_step, self.checkpoints.best
+        return TrainResult(self.step, self._last_loss, self.checkpoints.last, best if best.exists() else None, seconds,
                            done * cfg.data.batch_size / seconds if seconds > 0 and done else 0.0)
 
     def _checkpoint(self, window: list[torch.Tensor], logger: RunLogger) -> list[torch.Tensor]:

@@ -7,7 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, Response
 
 from api.service.admission import request_timeout
-from api.service.jobs import Job, job_params
+from api.service.jobs.store import Job, job_params
 from api.service.pose_lookup import resolve_under_root
 from api.service.schemas import (
     OVERLOADED,

@@ -1,8 +1,9 @@
-"""Pose jobs: an SQLite job store that survives restarts, and the runner that executes the jobs.
+"""Pose jobs: an SQLite job store that survives restarts (the runner that executes the jobs:
+:mod:`api.service.jobs.runner`).
 
 A job is a pose build (:func:`geoservice.poses.build.build_poses`) of one drive into the service's
 pose cache. The runner runs one job at a time in a child process (``python -m
-api.service.job_worker``, in its own process group), so a job can be stopped at once and a crash
+api.service.jobs.worker``, in its own process group), so a job can be stopped at once and a crash
 inside it cannot take the server down. The pose cache is written one transaction per chunk, so a
 stopped build resumes where it was.
 
@@ -15,14 +16,9 @@ go silent and the next runner to look resumes them (queued again), or marks them
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
-import os
-import signal
 import sqlite3
-import subprocess
-import sys
 import threading
 import time
 import uuid
@@ -33,8 +29,6 @@ from pathlib import Path
 from geoservice import jsonio
 from geoservice.poses.estimate import PoseBuildParams
 
-# The CPU priority (nice) of a job worker and its pool, below the server's.
-JOB_NICENESS = 10
 log = logging.getLogger("lidartouch.service.jobs")
 
 
@@ -213,122 +207,3 @@ class JobStore:
                 self.db.execute("ROLLBACK")
                 raise
         return resumed, failed
-
-
-@dataclass(frozen=True)
-class RunnerConfig:
-    """What a job worker needs: where things are and how much of the machine it may use."""
-
-    jobs_db: Path
-    pose_cache: Path
-    data_root: Path
-    workers: int
-    chunk_size: int
-    stale_s: float = 10.0
-    max_interruptions: int = 3
-    heartbeat_s: float = 1.0
-
-
-class JobRunner:
-    """A thread that claims queued jobs one at a time and runs each in a job-worker process."""
-
-    def __init__(self, store: JobStore, config: RunnerConfig) -> None:
-        self.store, self.config = store, config
-        self.owner = f"{os.uname().nodename}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
-        self._stop = threading.Event()
-        self._wake = threading.Event()
-        self._thread: threading.Thread | None = None
-        self.current: str | None = None
-
-    @property
-    def alive(self) -> bool:
-        return self._thread is not None and self._thread.is_alive()
-
-    def start(self) -> None:
-        resumed, failed = self.store.recover(self.config.stale_s, self.config.max_interruptions)
-        for job_id in resumed:
-            log.warning("pose job %s was running when its server stopped: resumed", job_id)
-        for job_id in failed:
-            log.error("pose job %s was interrupted too often: marked failed", job_id)
-        self._thread = threading.Thread(target=self._loop, name="lidartouch-job-runner", daemon=True)
-        self._thread.start()
-
-    def wake(self) -> None:
-        self._wake.set()
-
-    def stop(self, timeout: float = 15.0) -> None:
-        self._stop.set()
-        self._wake.set()
-        if self._thread is not None:
-            self._thread.join(timeout)
-
-    def _loop(self) -> None:
-        last_recovery = time.monotonic()
-        while not self._stop.is_set():
-            try:
-                if time.monotonic() - last_recovery > self.config.stale_s:
-                    self.store.recover(self.config.stale_s, self.config.max_interruptions)
-                    last_recovery = time.monotonic()
-                job = self.store.claim(self.owner)
-                if job is None:
-                    self._wake.wait(1.0)
-                    self._wake.clear()
-                    continue
-                self._run(job)
-            except Exception:  # the runner must outlive any one failure (a locked database, a full disk)
-                log.exception("pose job runner: unexpected error; continuing")
-                self._stop.wait(1.0)
-
-    def _command(self, job: Job) -> list[str]:
-        c = self.config
-        workers = min(int(job.request.get("workers") or c.workers), c.workers)
-        return [sys.executable, "-m", "api.service.job_worker", "--jobs-db", str(c.jobs_db), "--job", job.id,
-                "--owner", self.owner, "--cache", str(c.pose_cache), "--data-root", str(c.data_root),
-                "--workers", str(workers), "--chunk-size", str(c.chunk_size), "--parent-pid", str(os.getpid())]
-
-    def _run(self, job: Job) -> None:
-        log.info("pose job %s: %s started (%d pairs)", job.id, job.drive, job.total)
-        self.current = job.id
-        proc = subprocess.Popen(self._command(job), stdin=subprocess.DEVNULL, start_new_session=True)
-        # Below the requests' priority: a pose build is hours of CPU, a request waits for its answer. Set
-        # from here, not in the child before exec (unsafe in a threaded server); its pool inherits it.
-        with contextlib.suppress(OSError):
-            os.setpriority(os.PRIO_PROCESS, proc.pid, JOB_NICENESS)
-        try:
-            while True:
-                try:
-                    rc = proc.wait(timeout=self.config.heartbeat_s)
-                    break
-                except subprocess.TimeoutExpired:
-                    self.store.heartbeat(job.id, self.owner)
-                if self._stop.is_set():
-                    _stop_group(proc)
-                    self.store.requeue(job.id, self.owner, "interrupted by a server shutdown; resumes when a "
-                                                           "server runs again")
-                    log.warning("pose job %s: stopped by the shutdown, back in the queue", job.id)
-                    return
-        finally:
-            self.current = None
-        if rc != 0:  # pool workers of a worker that died would go on computing for nobody
-            with contextlib.suppress(ProcessLookupError, PermissionError):
-                os.killpg(proc.pid, signal.SIGKILL)
-        after = self.store.get(job.id)
-        if after is not None and after.state == JobState.RUNNING and after.owner == self.owner:
-            how = f"signal {-rc}" if rc < 0 else f"exit code {rc}"
-            self.store.finish(job.id, self.owner, JobState.FAILED, error=f"the job worker died ({how})")
-            after = self.store.get(job.id)
-        log.info("pose job %s: %s", job.id, after.state if after is not None else "gone")
-
-
-def _stop_group(proc: subprocess.Popen, grace_s: float = 5.0) -> None:
-    """SIGTERM to the job worker's process group (it and its pool workers), SIGKILL after ``grace_s``."""
-    for sig in (signal.SIGTERM, signal.SIGKILL):
-        try:
-            os.killpg(proc.pid, sig)
-        except ProcessLookupError:
-            return
-        try:
-            proc.wait(timeout=grace_s)
-            return
-        except subprocess.TimeoutExpired:
-            continue

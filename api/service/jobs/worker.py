@@ -1,4 +1,4 @@
-"""The process that runs one pose job: ``python -m api.service.job_worker --jobs-db ... --job ID ...``.
+"""The process that runs one pose job: ``python -m api.service.jobs.worker --jobs-db ... --job ID ...``.
 
 Started by :class:`api.service.jobs.JobRunner` in its own process group. It builds the job's drive
 into the pose cache, writes its progress and its result (or a one-line error) into the job store,
@@ -16,7 +16,7 @@ import threading
 import time
 from pathlib import Path
 
-from api.service.jobs import JobState, JobStore, job_params
+from api.service.jobs.store import JobState, JobStore, job_params
 from api.service.security import PathError, confine
 from geoservice.errors import DataError
 from geoservice.kitti.drive import open_drive
@@ -77,7 +77,7 @@ def run_job(store: JobStore, job_id: str, owner: str, cache_path: Path, data_roo
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m api.service.job_worker", description=__doc__)
+    p = argparse.ArgumentParser(prog="python -m api.service.jobs.worker", description=__doc__)
     p.add_argument("--jobs-db", required=True)
     p.add_argument("--job", required=True)
     p.add_argument("--owner", required=True)
