@@ -54,7 +54,7 @@ from common import REPO, real_drive_path, untrained_checkpoint
 
 from api.cli.common import print_table
 from api.service.client_demo import image_upload, lidar_uploads
-from api.service.render import NPY_MEDIA_TYPE
+from api.service.io.render import NPY_MEDIA_TYPE
 from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.kitti.depth_png import encode_depth_png
 from geoservice.kitti.drive import open_drive

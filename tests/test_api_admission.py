@@ -19,9 +19,9 @@ import pytest
 from api.client.poses import HttpPoseSource
 from api.client.retry import RetryPolicy
 from api.client.service import ServiceBusy, ServiceClient
-from api.service.admission import Gate, Overloaded
 from api.service.client_demo import image_upload, lidar_uploads, serve_in_background
 from api.service.settings import Settings
+from api.service.traffic.admission import Gate, Overloaded
 from geoservice.errors import DataError
 
 FAST = RetryPolicy(retries=2, max_wait_s=0.05, jitter=0.5)

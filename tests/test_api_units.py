@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from api.client.poses import HttpPoseSource, pose_from_json
-from api.service.inputs import field_problem
+from api.service.io.inputs import field_problem
 from api.service.jobs.store import JobState, JobStore, job_params
-from api.service.security import PathError, confine, key_problem
 from api.service.settings import Settings, SettingsError, load_settings
+from api.service.traffic.security import PathError, confine, key_problem
 from geoservice.errors import DataError
 from geoservice.fileio import image_header_size
 from geoservice.poses.estimate import PoseBuildParams

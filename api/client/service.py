@@ -19,7 +19,7 @@ import numpy as np
 from api.client.retry import RetryPolicy, gave_up
 from api.frames.runner import Inferred, RunSummary, run_frames
 from api.frames.source import DriveFrames, Frame, FrameSource
-from api.service.admission import TIMEOUT_HEADER
+from api.service.traffic.admission import TIMEOUT_HEADER
 from geoservice.kitti.calibration import ODOMETRY_CALIB, RAW_CAM_TO_CAM, RAW_VELO_TO_CAM
 from geoservice.kitti.drive import Drive
 

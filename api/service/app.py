@@ -7,15 +7,15 @@ from contextlib import asynccontextmanager
 from fastapi import Depends, FastAPI
 from starlette.formparsers import MultiPartParser
 
-from api.service.admission import AdmissionMiddleware
-from api.service.errors import install_error_handlers
-from api.service.metrics import MetricsMiddleware
+from api.service.io.uploads import BodyLimitMiddleware
 from api.service.openapi import install_contract
 from api.service.routers import depth, health, jobs, poses, sparse_depth
-from api.service.security import ApiKeyMiddleware, require_api_key
 from api.service.settings import Settings, load_settings
 from api.service.state import ServiceState
-from api.service.uploads import BodyLimitMiddleware
+from api.service.traffic.admission import AdmissionMiddleware
+from api.service.traffic.errors import install_error_handlers
+from api.service.traffic.metrics import MetricsMiddleware
+from api.service.traffic.security import ApiKeyMiddleware, require_api_key
 from api.version import package_version
 
 DESCRIPTION = """Classical-geometry poses and sparse depth from a camera and a few-beam LiDAR, and depth from a

@@ -17,8 +17,8 @@ from typing import Any
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
-from api.service.security import API_KEY_HEADER
 from api.service.settings import Settings
+from api.service.traffic.security import API_KEY_HEADER
 
 ERROR_REF = {"$ref": "#/components/schemas/ErrorOut"}
 _FASTAPI_ERRORS = ("HTTPValidationError", "ValidationError")
@@ -38,7 +38,7 @@ def _no_nulls(body: dict) -> None:
             body["properties"][name] = {**{k: v for k, v in prop.items() if k != "anyOf"}, **options[0]}
 
 
-# The combinations of LiDAR / calibration fields the service accepts (api.service.inputs.field_problem),
+# The combinations of LiDAR / calibration fields the service accepts (api.service.io.inputs.field_problem),
 # said in JSON Schema for the multipart bodies that have them.
 # (A property schema ``false`` forbids the property: "not both" without ``not``, which schemathesis's
 # coverage phase cannot apply to binary fields.)

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from api.service.security import PathError, confine
+from api.service.traffic.security import PathError, confine
 from geoservice.errors import DataError
 from geoservice.kitti.drive import Drive, open_drive
 from geoservice.poses.cache import DriveRecord, PoseCache

@@ -12,13 +12,13 @@ import anyio
 from anyio import to_thread
 from fastapi import Depends, Request
 
-from api.service.admission import ADMITTED, Gate, Kind, deadline_of, make_gates
 from api.service.jobs.runner import JobRunner, RunnerConfig
 from api.service.jobs.store import JobStore
-from api.service.metrics import Metrics
 from api.service.model import DepthModel
 from api.service.pose_lookup import PoseLookup
 from api.service.settings import Settings
+from api.service.traffic.admission import ADMITTED, Gate, Kind, deadline_of, make_gates
+from api.service.traffic.metrics import Metrics
 
 log = logging.getLogger("lidartouch.service")
 T = TypeVar("T")
@@ -85,7 +85,7 @@ class ServiceState:
 
     async def compute(self, request: Request | None, kind: Kind, fn: Callable[..., T], *args: Any) -> T:
         """Run ``fn(*args)`` in a worker thread (off the event loop) once the ``kind``'s gate admits it
-        (:mod:`api.service.admission`: 503 with Retry-After when its queue is full or the request's
+        (:mod:`api.service.traffic.admission`: 503 with Retry-After when its queue is full or the request's
         deadline passes in it); the time spent waiting is added to the request's ``queue_s``."""
         if self._limiter is None:  # an app driven without its lifespan
             self._limiter = anyio.CapacityLimiter(self._threads())

@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 from api.service.jobs.store import JobState, JobStore, job_params
-from api.service.security import PathError, confine
+from api.service.traffic.security import PathError, confine
 from geoservice.errors import DataError
 from geoservice.kitti.drive import open_drive
 from geoservice.poses.build import build_poses

@@ -10,13 +10,13 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, Depends, File, HTTPException, Query, Request, UploadFile
 from fastapi.responses import JSONResponse, Response
 
-from api.service import inputs, render, uploads
-from api.service.admission import request_timeout
-from api.service.fields import Beams, beams_or_all, geometry_fields
-from api.service.inputs import GeometryUploads
-from api.service.schemas import NO_MODEL_ERROR, UPLOAD_ERRORS, DepthStats, ModelOut, ModelsOut
+from api.service.io import inputs, render, uploads
+from api.service.io.fields import Beams, beams_or_all, geometry_fields
+from api.service.io.inputs import GeometryUploads
+from api.service.io.schemas import NO_MODEL_ERROR, UPLOAD_ERRORS, DepthStats, ModelOut, ModelsOut
+from api.service.io.uploads import require_multipart
 from api.service.state import ServiceState, State, add_queue_time
-from api.service.uploads import require_multipart
+from api.service.traffic.admission import request_timeout
 from geoservice.depth.completion import complete
 from geoservice.types import SparseDepth
 

@@ -8,7 +8,7 @@ from fastapi import APIRouter
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST
 
-from api.service.schemas import HealthOut, ReadyOut
+from api.service.io.schemas import HealthOut, ReadyOut
 from api.service.state import State
 from api.version import package_version
 

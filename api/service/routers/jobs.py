@@ -6,10 +6,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, Response
 
-from api.service.admission import request_timeout
-from api.service.jobs.store import Job, job_params
-from api.service.pose_lookup import resolve_under_root
-from api.service.schemas import (
+from api.service.io.schemas import (
     OVERLOADED,
     RETRY_AFTER,
     ErrorOut,
@@ -19,7 +16,10 @@ from api.service.schemas import (
     PoseJobsOut,
     utc,
 )
+from api.service.jobs.store import Job, job_params
+from api.service.pose_lookup import resolve_under_root
 from api.service.state import ServiceState, State
+from api.service.traffic.admission import request_timeout
 from geoservice.poses.cache import settings_difference
 from geoservice.poses.plan import plan_drive
 

@@ -9,11 +9,10 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends, File, HTTPException, Query, Request, UploadFile
 
-from api.service import inputs, uploads
-from api.service.admission import request_timeout
-from api.service.fields import Beams, beams_or_all, geometry_fields
-from api.service.inputs import GeometryUploads
-from api.service.schemas import (
+from api.service.io import inputs, uploads
+from api.service.io.fields import Beams, beams_or_all, geometry_fields
+from api.service.io.inputs import GeometryUploads
+from api.service.io.schemas import (
     DRIVE_PATTERN,
     OVERLOAD_ERROR,
     UPLOAD_ERRORS,
@@ -23,8 +22,9 @@ from api.service.schemas import (
     PoseOut,
     PosePairsIn,
 )
+from api.service.io.uploads import require_multipart
 from api.service.state import ServiceState, State
-from api.service.uploads import require_multipart
+from api.service.traffic.admission import request_timeout
 from geoservice.errors import DataError
 from geoservice.poses.estimate import PoseBuildParams, estimate_pose
 from geoservice.types import PoseMethod, RelativePose

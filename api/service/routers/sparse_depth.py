@@ -9,12 +9,12 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, Depends, File, Form, Query, Request, UploadFile
 from fastapi.responses import JSONResponse, Response
 
-from api.service import inputs, render, uploads
-from api.service.admission import request_timeout
-from api.service.fields import Beams, beams_or_all
-from api.service.schemas import OVERLOAD_ERROR, UPLOAD_ERRORS, LidarCounts, SparseDepthOut
+from api.service.io import inputs, render, uploads
+from api.service.io.fields import Beams, beams_or_all
+from api.service.io.schemas import OVERLOAD_ERROR, UPLOAD_ERRORS, LidarCounts, SparseDepthOut
+from api.service.io.uploads import require_multipart
 from api.service.state import ServiceState, State
-from api.service.uploads import require_multipart
+from api.service.traffic.admission import request_timeout
 from geoservice.errors import DataError
 
 router = APIRouter(prefix="/v1", tags=["geometry"])

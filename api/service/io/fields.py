@@ -6,8 +6,8 @@ from typing import Annotated
 
 from fastapi import File, Form, HTTPException, UploadFile
 
-from api.service import uploads
-from api.service.inputs import GeometryUploads, field_problem
+from api.service.io import uploads
+from api.service.io.inputs import GeometryUploads, field_problem
 
 ScanFile = Annotated[UploadFile | None, File(description="KITTI velodyne .bin of the (target) frame")]
 CalibFile = Annotated[UploadFile | None, File(

@@ -1,6 +1,6 @@
 """Reading uploads: the request size limit (413), the request and part content types (415).
 
-What the bytes hold is checked later, where they are decoded (:mod:`api.service.inputs`, 422).
+What the bytes hold is checked later, where they are decoded (:mod:`api.service.io.inputs`, 422).
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from fastapi import HTTPException, Request, UploadFile
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from api.service.asgi import DRAIN_LIMIT, drain, send_json_error
+from api.service.traffic.asgi import DRAIN_LIMIT, drain, send_json_error
 
 # Part content types that say nothing about the content: accepted for every field.
 _GENERIC = {"", "application/octet-stream", "binary/octet-stream", "application/x-www-form-urlencoded"}

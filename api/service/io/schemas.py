@@ -88,7 +88,7 @@ def json_int(**constraints):
 Frame = json_int(ge=0, le=10_000_000)
 # A drive under the data root or in the cache: relative, "/"-separated names of at most 255 bytes that
 # start with neither "." nor "~" (no "..", no hidden or home paths), no backslash or NUL. The server's
-# path confinement (api.service.security.confine) enforces it, with the reason in words; the pattern
+# path confinement (api.service.traffic.security.confine) enforces it, with the reason in words; the pattern
 # only says it in the schema.
 DRIVE_PATTERN = r"^[^/\\.~\x00][^/\\\x00]{0,254}(/[^/\\.\x00][^/\\\x00]{0,254})*$"
 DriveName = Annotated[str, Field(min_length=1, max_length=512, json_schema_extra={"pattern": DRIVE_PATTERN})]

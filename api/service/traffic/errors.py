@@ -18,7 +18,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Route
 
 from api.service.pose_lookup import NotFound
-from api.service.security import PathError
+from api.service.traffic.security import PathError
 from geoservice.errors import DataError
 
 log = logging.getLogger("lidartouch.service")

@@ -9,7 +9,7 @@ from typing import Annotated
 from fastapi import HTTPException, Request, Security
 from fastapi.security import APIKeyHeader
 
-from api.service.asgi import drain, send_json_error
+from api.service.traffic.asgi import drain, send_json_error
 
 API_KEY_HEADER = "X-API-Key"
 

@@ -83,7 +83,7 @@ class MetricsMiddleware:
         t0 = time.perf_counter()
         status = 500
         state = scope.setdefault("state", {})
-        state["arrived"] = t0   # a request's deadline counts from here (api/service/admission.py)
+        state["arrived"] = t0   # a request's deadline counts from here (api/service/traffic/admission.py)
 
         async def timed_send(message: Message) -> None:
             nonlocal status

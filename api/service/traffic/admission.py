@@ -24,7 +24,7 @@ from fastapi import Header, HTTPException, Request
 from fastapi.responses import JSONResponse
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from api.service.metrics import Metrics
+from api.service.traffic.metrics import Metrics
 
 Kind = Literal["depth", "pose", "sparse_depth", "jobs"]
 KINDS: tuple[Kind, ...] = get_args(Kind)
