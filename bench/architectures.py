@@ -17,14 +17,13 @@ from __future__ import annotations
 import argparse
 import json
 import resource
-import statistics
 import subprocess
 import sys
-import time
 from functools import partial
 from pathlib import Path
 
 import torch
+from common import median_ms
 
 from geoservice import jsonio
 from learn.networks.depth_net import ARCHS, DISPLAY_NAMES, build_depth_net
@@ -48,18 +47,9 @@ def inputs(batch: int, h: int, w: int, device: torch.device) -> tuple[torch.Tens
     return image.to(device), sparse.to(device), K.to(device)
 
 
-def median_ms(fn, repeat: int, device: torch.device) -> float:
-    fn()   # warm-up: allocations, kernel choice
-    times = []
-    for _ in range(repeat):
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        t = time.perf_counter()
-        fn()
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        times.append(1000 * (time.perf_counter() - t))
-    return statistics.median(times)
+def device_ms(fn, repeat: int, device: torch.device) -> float:
+    """bench/common.median_ms, synchronised on a GPU."""
+    return median_ms(fn, repeat, torch.cuda.synchronize if device.type == "cuda" else None)
 
 
 def peak_mb(device: torch.device) -> float:
@@ -85,9 +75,9 @@ def measure(arch: str, device_name: str, repeat: int, sizes) -> dict:
     net.eval()
     for h, w in sizes:
         x, s, K = inputs(1, h, w, device)
-        fp32 = median_ms(partial(forward, net, x, s, K, None), repeat, device)
+        fp32 = device_ms(partial(forward, net, x, s, K, None), repeat, device)
         net = net.to(memory_format=torch.channels_last)
-        fastest = median_ms(partial(forward, net, x, s, K, fast), repeat, device)
+        fastest = device_ms(partial(forward, net, x, s, K, fast), repeat, device)
         net = net.to(memory_format=torch.contiguous_format)
         row["forward"][f"{h}x{w}"] = (fp32, fastest)
     row["peak_mb"] = peak_mb(device)
@@ -106,7 +96,7 @@ def measure(arch: str, device_name: str, repeat: int, sizes) -> dict:
             loss.backward()
             opt.step()
 
-        row["train"][label] = median_ms(step, repeat, device)
+        row["train"][label] = device_ms(step, repeat, device)
     return row
 
 

@@ -20,8 +20,8 @@ import numpy as np
 from api.cli.common import print_table
 from geoservice.depth.completion import METHODS, complete, nearest_fill, ring_profiles
 from geoservice.kitti.drive import open_drive
+from learn.data.ground_truth import find_ground_truth
 from learn.deploy.inference import DepthPredictor
-from learn.evaluation.ground_truth import find_ground_truth
 from learn.evaluation.metrics import MAX_DEPTH, MIN_DEPTH, evaluation_mask
 
 EDGE_WINDOW = 7

@@ -24,6 +24,24 @@ def real_drive_path() -> Path:
     return data_root() / "kitti_raw" / "2011_09_26" / "2011_09_26_drive_0009_sync"
 
 
+def call_ms(fn, sync=None) -> float:
+    """Milliseconds of one call of ``fn()``; ``sync``: called before and after (torch.cuda.synchronize on
+    a GPU, whose work is asynchronous), none on the CPU."""
+    if sync is not None:
+        sync()
+    t = time.perf_counter()
+    fn()
+    if sync is not None:
+        sync()
+    return 1000 * (time.perf_counter() - t)
+
+
+def median_ms(fn, repeat: int, sync=None) -> float:
+    """The median of ``repeat`` timed calls of ``fn()`` after one untimed (allocations, kernel choice)."""
+    fn()
+    return statistics.median(call_ms(fn, sync) for _ in range(repeat))
+
+
 def median_ms_in_rounds(fns: dict, rounds: int = 3, block: int = 5) -> dict[str, float]:
     """Milliseconds per call of each of ``fns`` (name -> fn()), measured side by side: in each of
     ``rounds`` rounds every fn runs once to warm up, then ``block`` timed calls in a row; the median of
@@ -32,24 +50,13 @@ def median_ms_in_rounds(fns: dict, rounds: int = 3, block: int = 5) -> dict[str,
     medians: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(rounds):
         for name, fn in fns.items():
-            fn()
-            times = []
-            for _ in range(block):
-                t = time.perf_counter()
-                fn()
-                times.append(1000 * (time.perf_counter() - t))
-            medians[name].append(statistics.median(times))
+            medians[name].append(median_ms(fn, block))
     return {name: statistics.median(v) for name, v in medians.items()}
 
 
 def best_of(fn, repeat: int = 3) -> float:
-    """Best wall time in seconds of ``repeat`` calls of fn()."""
-    best = float("inf")
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t)
-    return best
+    """Best wall time in seconds of ``repeat`` calls of fn() (no warm-up: a first call counts)."""
+    return min(call_ms(fn) for _ in range(repeat)) / 1000
 
 
 def build_pose_cache(drives, path: Path, workers: int = 2) -> Path:

@@ -19,10 +19,11 @@ import argparse
 import statistics
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 
 import torch
-from common import build_pose_cache, real_drive_path
+from common import build_pose_cache, call_ms, real_drive_path
 
 from geoservice.kitti.drive import open_drive
 from learn.checkpoint import Checkpoint, save_checkpoint
@@ -42,17 +43,8 @@ RANGES = ("step/network", "step/objective", "step/backward", "step/optimizer")
 
 def timed(fn, batches, dev: torch.device) -> float:
     """Median ms of ``fn(batch)`` over the batches (each moved to ``dev`` first, not timed)."""
-    times = []
-    for b in batches:
-        b = b.to(dev)
-        if dev.type == "cuda":
-            torch.cuda.synchronize()
-        t0 = time.perf_counter()
-        fn(b)
-        if dev.type == "cuda":
-            torch.cuda.synchronize()
-        times.append(1000 * (time.perf_counter() - t0))
-    return statistics.median(times)
+    sync = torch.cuda.synchronize if dev.type == "cuda" else None
+    return statistics.median(call_ms(partial(fn, b.to(dev)), sync) for b in batches)
 
 
 def bare_step(training: Training, batch) -> None:

@@ -1,11 +1,11 @@
 """Learning layer of lidartouch (PyTorch), in rooms:
 
-- :mod:`learn.data`: datasets, the frame cache, augmentation, batches, splits;
+- :mod:`learn.data`: datasets, the frame cache, augmentation, batches, splits, ground truth;
 - :mod:`learn.networks`: the depth networks (their registry) and the pose network;
 - :mod:`learn.losses`: the pure math of the losses (photometric, SSIM, LiDAR, smoothness, IMU);
 - :mod:`learn.training`: the loop (trainer) with its checkpointer, validator, schedule and step
   pieces, the objective of a step, DDP, the run's logs;
-- :mod:`learn.evaluation`: Eigen metrics, ground truth, CDR, the evaluation of a drive or a split;
+- :mod:`learn.evaluation`: Eigen metrics, CDR, the evaluation of a drive or a split;
 - :mod:`learn.deploy`: inference at an image's own size, the ONNX export, int8.
 
 At the top: ``config`` (typed configs), ``checkpoint`` (what a checkpoint holds), ``precision``

@@ -78,8 +78,8 @@ def overfit_one_frame(arch: str, drive: Drive, pose_cache: Path, out: Path, seed
                       steps: int = STEPS) -> Overfit:
     """Train ``arch`` on frame :data:`FRAME` of ``drive`` (its poses from ``pose_cache``) into ``out``."""
     from learn.config import load_config
+    from learn.data.ground_truth import ground_truth_depth
     from learn.deploy.inference import DepthPredictor
-    from learn.evaluation.ground_truth import ground_truth_depth
     from learn.training.runlog import read_metrics
     from learn.training.trainer import Training, build_dataset, with_resolution
 

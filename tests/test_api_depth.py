@@ -49,7 +49,7 @@ def test_the_service_answers_what_the_predictor_computes(client, frame, lidar, r
 
 def test_depth_of_a_real_frame_is_a_kitti_png_that_agrees_with_its_64_beam_scan(client, frame, lidar,
                                                                                  real_drive) -> None:
-    from learn.evaluation.ground_truth import ground_truth_depth
+    from learn.data.ground_truth import ground_truth_depth
 
     r = client.post("/v1/depth", files=frame)
     assert r.status_code == 200, r.text

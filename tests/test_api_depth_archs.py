@@ -50,7 +50,7 @@ def train_short(arch: str, drive, poses: Path, out: Path) -> Path:
 @pytest.mark.parametrize("arch", ARCHS)
 def test_each_network_answers_depth_near_the_64_beam_scan(arch: str, real_drive, real_pose_cache: Path,
                                                           tmp_path: Path, record_property) -> None:
-    from learn.evaluation.ground_truth import ground_truth_depth
+    from learn.data.ground_truth import ground_truth_depth
 
     checkpoint = train_short(arch, real_drive, real_pose_cache, tmp_path / "run")
     lidar = frame_sparse_depth(real_drive, FRAME, SparsifyParams(beams=4))[0].depth

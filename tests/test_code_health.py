@@ -134,6 +134,30 @@ def test_geoservice_rooms_import_downwards_only() -> None:
     assert not bad, "\n".join(bad)
 
 
+# The rooms and top modules of learn, each importing only those before it in this order (the warping
+# geometry, the networks and their registry, the configs that name them, the losses' math, the data
+# pipeline, deployment, evaluation, and training, which uses them all).
+LEARN_ORDER = ("warping", "networks", "config", "precision", "checkpoint", "losses", "data", "deploy", "evaluation",
+               "training")
+
+
+def test_learn_rooms_import_downwards_only() -> None:
+    rooms = {n.split(".")[1] for n in SOURCES if n.startswith("learn.")}
+    assert rooms == set(LEARN_ORDER), f"a room or top module of learn without its place: {rooms ^ set(LEARN_ORDER)}"
+    bad = []
+    for name, (path, tree) in SOURCES.items():
+        if not name.startswith("learn."):
+            continue
+        room = LEARN_ORDER.index(name.split(".")[1])
+        for module, names, line in _imports(name, tree):
+            for target in _project_target(module, names) or [module]:
+                parts = target.split(".")
+                if parts[0] == "learn" and len(parts) > 1 and parts[1] in LEARN_ORDER \
+                        and LEARN_ORDER.index(parts[1]) > room:
+                    bad.append(f"{path.relative_to(REPO)}:{line} imports {target}")
+    assert not bad, "\n".join(bad)
+
+
 # Small modules with one job each, and classes that do one thing (docs/ARCHITECTURE.md).
 MAX_MODULE_LINES = 300
 MAX_CLASS_LINES = 150

@@ -126,7 +126,7 @@ def test_complete_writes_the_rings_completion_of_each_frame_near_its_64_beam_sca
     from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
     from geoservice.kitti.depth_png import read_depth_png
     from geoservice.kitti.drive import open_drive
-    from learn.evaluation.ground_truth import ground_truth_depth
+    from learn.data.ground_truth import ground_truth_depth
     from learn.evaluation.metrics import compute_depth_metrics
 
     drive = open_drive(next((real_excerpt(3) / "kitti_raw").glob("*/*_sync")))
@@ -151,9 +151,9 @@ def test_the_classical_predictor_scores_like_a_model_in_evaluate_drive(real_driv
     64-beam scan, averaged like a network's (and better than the nearest fill on these frames)."""
     from geoservice.depth.completion import complete
     from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
+    from learn.data.ground_truth import ground_truth_depth
     from learn.evaluation.classical import ClassicalPredictor
     from learn.evaluation.evaluate import evaluate_drive
-    from learn.evaluation.ground_truth import ground_truth_depth
     from learn.evaluation.metrics import compute_depth_metrics
 
     frames = [5, 20]

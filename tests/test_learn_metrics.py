@@ -9,7 +9,7 @@ import pytest
 
 from geoservice.errors import DataError
 from geoservice.geometry.projection import sparse_depth
-from learn.evaluation.ground_truth import ground_truth_depth
+from learn.data.ground_truth import ground_truth_depth
 from learn.evaluation.metrics import (
     MetricsAccumulator,
     compute_depth_metrics,

@@ -51,7 +51,7 @@ def checkpoint(real_drive, real_pose_cache: Path, tmp_path_factory) -> Path:
 
 def test_served_depth_agrees_with_the_64_beam_scan_between_the_rings(checkpoint: Path, real_drive,
                                                                      record_property) -> None:
-    from learn.evaluation.ground_truth import ground_truth_depth
+    from learn.data.ground_truth import ground_truth_depth
 
     frame = 10
     files = {"image": image_upload(real_drive, frame), **lidar_uploads(real_drive, frame)}

@@ -10,12 +10,12 @@ from api.cli.common import CommandError, add_inference_options, announce, print_
 from geoservice.depth.completion import METHODS
 from geoservice.errors import DataError
 from geoservice.kitti.drive import open_drive
+from learn.data.ground_truth import GT_SOURCES
 from learn.data.splits import samples_from_split
 from learn.deploy.inference import DepthPredictor
 from learn.evaluation.cdr import plot_cdr, write_cdr_csv
 from learn.evaluation.classical import ClassicalPredictor
 from learn.evaluation.evaluate import Evaluation, evaluate_each, write_per_frame_csv
-from learn.evaluation.ground_truth import GT_SOURCES
 from learn.evaluation.metrics import METRIC_NAMES
 
 # The paper's Table 3 headings of METRIC_NAMES.

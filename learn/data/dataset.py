@@ -38,10 +38,10 @@ from learn.data.augment import (
 )
 from learn.data.batch import Batch
 from learn.data.drive_reads import DriveReads
+from learn.data.ground_truth import GT_SOURCES
 from learn.data.point_graphs import sample_graphs
 from learn.data.pose_source import PoseSource
 from learn.data.resize import prior_map, resize_returns
-from learn.evaluation.ground_truth import GT_SOURCES
 
 
 @dataclass(frozen=True)

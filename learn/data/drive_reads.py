@@ -16,9 +16,9 @@ from geoservice.geometry.se3 import relative
 from geoservice.kitti.drive import Drive
 from geoservice.poses.cache import PoseCache
 from learn.data.frame_cache import FrameCache
+from learn.data.ground_truth import ground_truth_depth
 from learn.data.pose_source import PoseSource
 from learn.data.resize import resize_image
-from learn.evaluation.ground_truth import ground_truth_depth
 
 
 def open_pose_source(pose_cache: str | Path | PoseSource | None) -> tuple[Path | None, PoseSource | None]:

@@ -1,5 +1,7 @@
-"""Evaluation of depth networks: Eigen metrics, ground truth for a frame, the CDR curve."""
+"""Evaluation of depth networks: Eigen metrics and the CDR curve (the ground truth of a frame, from
+learn.data.ground_truth, re-exported)."""
 
+from learn.data.ground_truth import GT_SOURCES, ground_truth_depth, scan_ground_truth
 from learn.evaluation.cdr import (
     TAUS,
     CDRAccumulator,
@@ -14,7 +16,6 @@ from learn.evaluation.cdr import (
     read_cdr_csv,
     write_cdr_csv,
 )
-from learn.evaluation.ground_truth import GT_SOURCES, ground_truth_depth, scan_ground_truth
 from learn.evaluation.metrics import (
     METRIC_NAMES,
     DepthMetrics,

@@ -19,9 +19,9 @@ from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.errors import DataError
 from geoservice.fileio import atomic_write_text
 from geoservice.kitti.drive import Drive
+from learn.data.ground_truth import find_ground_truth
 from learn.deploy.inference import DepthPredictor
 from learn.evaluation.cdr import CDRAccumulator
-from learn.evaluation.ground_truth import find_ground_truth
 from learn.evaluation.metrics import METRIC_NAMES, DepthMetrics, MetricsAccumulator, MetricsSummary
 
 
