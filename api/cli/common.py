@@ -31,8 +31,9 @@ def announce(predictor, prefix: str = "") -> None:
     """What runs the network (:meth:`learn.deploy.inference.DepthPredictor.describe`) on standard error at
     start-up, and on a line of its own the warning of a model this CPU may compute wrong, if any."""
     print(f"{prefix}{predictor.describe()}", file=sys.stderr)
-    if predictor.warning:
-        print(predictor.warning, file=sys.stderr)
+    warning = predictor.warning   # reads the CPU's flags: once
+    if warning:
+        print(warning, file=sys.stderr)
 
 
 def print_json(obj) -> None:

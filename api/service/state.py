@@ -45,8 +45,9 @@ class ServiceState:
         if settings.checkpoint is not None:
             model = DepthModel.load(settings.checkpoint, settings.device, settings.precision, settings.compile)
             log.info("depth model %s loaded: %s", settings.checkpoint.name, model.predictor.describe())
-            if model.predictor.warning:
-                log.warning("%s", model.predictor.warning)
+            warning = model.predictor.warning   # reads the CPU's flags: once
+            if warning:
+                log.warning("%s", warning)
         metrics.model_loaded.set(1 if model is not None else 0)
         s = settings
         gates = make_gates({"depth": s.depth_concurrency, "pose": s.compute_threads, "sparse_depth": s.compute_threads,

@@ -88,11 +88,17 @@ def reduce_range(target: Target) -> bool:
     return target == "portable"
 
 
+def saturates(target: Target, cpu: CpuInfo) -> bool:
+    """True where weights made for ``target`` can saturate the int8 sums of ``cpu``: 8-bit weights on an
+    x86 CPU without VNNI."""
+    return target == "vnni" and cpu.x86 and not cpu.vnni
+
+
 def mismatch_warning(quantization: dict, cpu: CpuInfo, name: str) -> str | None:
     """One line to say that the int8 model ``name`` (its calibration summary ``quantization``) was made
     for CPUs with VNNI and runs on an x86 ``cpu`` without, where its depth can be wrong; None otherwise.
     A summary without a target was made before targets existed, with 8-bit weights: "vnni"."""
-    if quantization.get("target", "vnni") != "vnni" or not cpu.x86 or cpu.vnni:
+    if not saturates(quantization.get("target", "vnni"), cpu):
         return None
     made_on = quantization.get("made_on") or "a CPU with VNNI"
     return (f"warning: {name} is int8 made for CPUs with VNNI (8-bit weights, made on {made_on}); this CPU, "

@@ -28,7 +28,7 @@ from geoservice import jsonio
 from geoservice.errors import DataError
 from geoservice.fileio import atomic_write_bytes
 from geoservice.kitti.drive import Drive
-from learn.deploy.int8_cpu import CpuInfo, Target, choose_target, reduce_range, this_cpu
+from learn.deploy.int8_cpu import CpuInfo, Target, choose_target, reduce_range, saturates, this_cpu
 from learn.deploy.onnx_network import QUANTIZATION_KEY, input_names
 from learn.networks.base import disp_to_depth
 
@@ -230,7 +230,7 @@ def quantize_int8(fp32_path: str | Path, out: str | Path, predictor, drive: Driv
                                     target=target, weight_bits=7 if reduce_range(target) else 8,
                                     made_on=cpu.describe())
         if not p99 <= tolerance:
-            hint = "" if target != "vnni" or cpu.vnni else (
+            hint = "" if not saturates(target, cpu) else (
                 "; this CPU has no VNNI, where 8-bit weights saturate: --int8-target portable (auto does so here)")
             raise ValueError(f"the int8 depth differs from fp32 by {100 * p99:.1f} % at p99 on {len(compare_frames)} "
                              f"frames of {drive.name} (median {100 * median:.2f} %; {len(measured)} more layers "
