@@ -53,7 +53,7 @@ import numpy as np
 from common import REPO, real_drive_path, untrained_checkpoint
 
 from api.cli.common import print_table
-from api.service.client_demo import image_upload, lidar_uploads
+from api.client.in_process import image_upload, lidar_uploads
 from api.service.io.render import NPY_MEDIA_TYPE
 from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.kitti.depth_png import encode_depth_png

@@ -16,10 +16,10 @@ import anyio
 import httpx
 import pytest
 
+from api.client.in_process import image_upload, lidar_uploads, serve_in_background
 from api.client.poses import HttpPoseSource
 from api.client.retry import RetryPolicy
 from api.client.service import ServiceBusy, ServiceClient
-from api.service.client_demo import image_upload, lidar_uploads, serve_in_background
 from api.service.settings import Settings
 from api.service.traffic.admission import Gate, Overloaded
 from geoservice.errors import DataError

@@ -12,7 +12,7 @@ import httpx
 import pytest
 from learning_check import held_out_pixels, median_rel
 
-from api.service.client_demo import image_upload, lidar_uploads, serve_in_background
+from api.client.in_process import image_upload, lidar_uploads, serve_in_background
 from api.service.settings import Settings
 from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.kitti.depth_png import decode_depth_png

@@ -12,7 +12,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from api.service.client_demo import serve_in_background
+from api.client.in_process import serve_in_background
 from api.service.settings import Settings
 
 EXAMPLES = 5  # per operation and phase (the coverage phase tries every boundary whatever this number)

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from api.cli.main import main
+from api.client.in_process import serve_in_background
 from api.client.poses import HttpPoseSource
-from api.service.client_demo import serve_in_background
 from api.service.jobs.store import JobState, JobStore
 from api.service.settings import Settings
 from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth

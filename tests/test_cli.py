@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from api.cli.main import COMMANDS, main, parse_args
-from geoservice.kitti.depth_png import read_depth_png
+from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.kitti.depth_png import depth_to_uint16, read_depth_png, uint16_to_depth
 
 
 def run_cli(*args) -> subprocess.CompletedProcess:
@@ -50,7 +51,7 @@ def test_info_text(real_drive_path, capsys):
     assert "64 rings in 51 scans" in out and "1242x375" in out
 
 
-def test_sparsify_real_drive_and_resume(real_drive_path, tmp_path, capsys):
+def test_sparsify_real_drive_and_resume(real_drive_path, real_drive, tmp_path, capsys):
     out = tmp_path / "sparse"
     assert main(["sparsify", "--drive", str(real_drive_path), "--beams", "4", "--out", str(out),
                  "--workers", "2", "-q"]) == 0
@@ -61,8 +62,10 @@ def test_sparsify_real_drive_and_resume(real_drive_path, tmp_path, capsys):
     assert all(e["rings"] == 64 and e["beams_in_image"] == 3 for e in summary)
     assert all(e["points_in_image"] > 800 for e in summary)
     d = read_depth_png(pngs[10])
-    assert d.shape == (375, 1242) and (d > 0).sum() == summary[10]["pixels"]
-    assert 3.0 < np.median(d[d > 0]) < 40.0
+    # The PNG is the library's sparse depth of that frame, to the format's 1/256 m.
+    sd, counts = frame_sparse_depth(real_drive, 10, SparsifyParams(beams=4))
+    assert d.shape == (375, 1242) and {k: summary[10][k] for k in counts} == counts
+    np.testing.assert_array_equal(d, uint16_to_depth(depth_to_uint16(sd.depth)))
     mtime = pngs[5].stat().st_mtime_ns
     capsys.readouterr()
     assert main(["sparsify", "--drive", str(real_drive_path), "--out", str(out), "-q"]) == 0
@@ -75,7 +78,7 @@ def test_sparsify_real_drive_and_resume(real_drive_path, tmp_path, capsys):
     assert "other settings" in capsys.readouterr().err
 
 
-def test_sparsify_motion_compensation(real_drive_path, tmp_path):
+def test_sparsify_motion_compensation(real_drive_path, real_drive, tmp_path):
     out = tmp_path / "mc"
     assert main(["sparsify", "--drive", str(real_drive_path), "--out", str(out), "--motion-compensation",
                  "--workers", "1", "-q"]) == 0
@@ -83,6 +86,11 @@ def test_sparsify_motion_compensation(real_drive_path, tmp_path):
     assert main(["sparsify", "--drive", str(real_drive_path), "--out", str(plain), "--workers", "1", "-q"]) == 0
     a, b = read_depth_png(out / "0000000050.png"), read_depth_png(plain / "0000000050.png")
     assert (a > 0).sum() > 800  # the last frame too (the official recipe saves zeros there)
+    # Each is the library's depth of that frame, the one with the sweep's motion undone from the OXTS.
+    imu = real_drive.oxts().imu_poses()
+    for png, mc in ((a, True), (b, False)):
+        sd, _ = frame_sparse_depth(real_drive, 50, SparsifyParams(beams=4, motion_compensation=mc), imu)
+        np.testing.assert_array_equal(png, uint16_to_depth(depth_to_uint16(sd.depth)))
     assert not np.array_equal(a, b)
 
 

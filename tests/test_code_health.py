@@ -158,6 +158,45 @@ def test_learn_rooms_import_downwards_only() -> None:
     assert not bad, "\n".join(bad)
 
 
+# The rooms of api in the order they may import one another: the frame sources and runners, the
+# service, its clients (which may name the service's headers and run one in a thread), and the command
+# line over them all. Inside the service: the traffic rules, the jobs, the request and answer formats,
+# then the routers, which only the app mounts; its top modules (settings, model, state, pose lookup)
+# are shared by its rooms.
+API_ORDER = ("version", "frames", "service", "client", "cli")
+SERVICE_ORDER = ("traffic", "jobs", "io", "routers")
+
+
+def _rank(module: str, prefix: str, order: tuple[str, ...]) -> int | None:
+    """The index in ``order`` of the room of ``module`` below ``prefix`` (None outside or at the top)."""
+    parts = module.split(".")
+    depth = prefix.count(".") + 1
+    if module.split(".")[:depth] != prefix.split(".") or len(parts) <= depth or parts[depth] not in order:
+        return None
+    return order.index(parts[depth])
+
+
+def test_api_rooms_import_downwards_only() -> None:
+    assert {n.split(".")[1] for n in SOURCES if n.startswith("api.")} == set(API_ORDER), \
+        "a room of api without its place in API_ORDER"
+    assert {n.split(".")[2] for n in SOURCES if n.startswith("api.service.") and n.count(".") >= 3} == set(
+        SERVICE_ORDER), "a room of api.service without its place in SERVICE_ORDER"
+    bad = []
+    for name, (path, tree) in SOURCES.items():
+        if not name.startswith("api."):
+            continue
+        for module, names, line in _imports(name, tree):
+            for target in _project_target(module, names) or [module]:
+                for prefix, order in (("api", API_ORDER), ("api.service", SERVICE_ORDER)):
+                    mine, theirs = _rank(name, prefix, order), _rank(target, prefix, order)
+                    # A top module of the service is below its rooms, except that only the app mounts routers.
+                    if mine is None and prefix == "api.service" and name.startswith("api.service."):
+                        mine = len(order) - 1 if name == "api.service.app" else len(order) - 2
+                    if mine is not None and theirs is not None and theirs > mine:
+                        bad.append(f"{path.relative_to(REPO)}:{line} imports {target}")
+    assert not bad, "\n".join(bad)
+
+
 # Small modules with one job each, and classes that do one thing (docs/ARCHITECTURE.md).
 MAX_MODULE_LINES = 300
 MAX_CLASS_LINES = 150

@@ -204,7 +204,7 @@ def test_the_service_answers_model_classical_without_a_checkpoint(real_drive) ->
     checkpoint is 503."""
     import httpx
 
-    from api.service.client_demo import image_upload, lidar_uploads, serve_in_background
+    from api.client.in_process import image_upload, lidar_uploads, serve_in_background
     from api.service.settings import Settings
     from geoservice.depth.completion import complete
     from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth

@@ -83,7 +83,7 @@ def test_the_container_runs_as_uid_10001_on_a_read_only_root(container) -> None:
 def test_the_container_answers_depth_as_the_host_predicts_it(container, real_drive, trained_checkpoint) -> None:
     import httpx
 
-    from api.service.client_demo import image_upload, lidar_uploads
+    from api.client.in_process import image_upload, lidar_uploads
     from learn.deploy.inference import DepthPredictor
     from learn.evaluation.evaluate import predict_frame
 

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from api.cli.main import main
-from api.service.client_demo import image_upload, lidar_uploads, serve_in_background
+from api.client.in_process import image_upload, lidar_uploads, serve_in_background
 from api.service.settings import Settings
 from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.errors import DataError

@@ -148,22 +148,67 @@ def test_monodepth2l_feeds_inverse_depth_to_lidar_branch(mono_l: Monodepth2L, mo
     assert torch.equal(sparse_to_inverse_depth(torch.tensor([0.0, 2.0, 0.5])), torch.tensor([0.0, 0.5, 2.0]))
 
 
-def test_monodepth2l_gradients_reach_both_branches(mono_l: Monodepth2L) -> None:
-    mono_l.zero_grad()
-    disps = mono_l(_image(size=SMALL), _sparse(size=SMALL))
-    sum(d.mean() for d in disps).backward()
-    for conv in (mono_l.encoder.conv1, mono_l.lidar_encoder.conv1):
-        assert conv.weight.grad is not None and conv.weight.grad.abs().sum() > 0
-    mono_l.zero_grad()
+# A step this small crosses no ReLU / max-pool kink along the direction (a step of 1e-6 crosses enough to
+# move the difference by ~1 %, measured), while fp64 rounding still costs at most ~1e-4 of the derivative.
+FD_STEP = 1e-8
+FD_REL = 1e-3
 
 
-def test_monodepth2l_output_depends_on_lidar(mono_l: Monodepth2L) -> None:
-    mono_l.eval()
+def _directional(f, params: list[torch.Tensor], eps: float = FD_STEP) -> tuple[float, float]:
+    """(autograd, central finite difference) derivative of the scalar ``f()`` along a random direction
+    of ``params`` (fp64 tensors that require grad): equal to :data:`FD_REL` when the gradient is right."""
+    g = torch.Generator().manual_seed(3)
+    dirs = [torch.randn(p.shape, generator=g, dtype=p.dtype) for p in params]
+    grads = torch.autograd.grad(f(), params)
+    analytic = sum((gr * d).sum() for gr, d in zip(grads, dirs, strict=True)).item()
     with torch.no_grad():
-        a = mono_l(_image(size=SMALL), _sparse(0, SMALL))[0]
-        b = mono_l(_image(size=SMALL), _sparse(1, SMALL))[0]
-    mono_l.train()
-    assert not torch.allclose(a, b)
+        for p, d in zip(params, dirs, strict=True):
+            p.add_(eps * d)
+        plus = f().item()
+        for p, d in zip(params, dirs, strict=True):
+            p.sub_(2 * eps * d)
+        minus = f().item()
+        for p, d in zip(params, dirs, strict=True):
+            p.add_(eps * d)
+    return analytic, (plus - minus) / (2 * eps)
+
+
+def _fp64_eval(net: nn.Module) -> nn.Module:
+    """A deep copy of ``net`` in fp64 and eval mode (batch norm a fixed map, as finite differences need)."""
+    import copy
+
+    return copy.deepcopy(net).double().eval()
+
+
+def test_monodepth2l_gradients_of_both_branches_match_finite_differences(mono_l: Monodepth2L) -> None:
+    net = _fp64_eval(mono_l)
+    image, sparse = _image(size=SMALL).double(), _sparse(size=SMALL).double()
+
+    def loss() -> torch.Tensor:
+        return sum(d.mean() for d in net(image, sparse))
+
+    for conv in (net.encoder.conv1, net.lidar_encoder.conv1):
+        analytic, numeric = _directional(loss, [conv.weight])
+        assert abs(analytic) > 1e-6
+        assert analytic == pytest.approx(numeric, rel=FD_REL)
+
+
+def test_monodepth2l_output_derivative_in_the_lidar_matches_finite_differences(mono_l: Monodepth2L) -> None:
+    """The depth's derivative in the LiDAR depths, at the pixels with a return, is what perturbing them
+    gives (and not zero): the LiDAR reaches the output by the amount the graph says."""
+    net = _fp64_eval(mono_l)
+    image = _image(size=SMALL).double()
+    sparse0 = _sparse(1, SMALL).double()
+    has = sparse0 > 0
+    values = sparse0[has].clone().requires_grad_(True)
+
+    def depth_mean() -> torch.Tensor:
+        sparse = torch.zeros_like(sparse0).masked_scatter(has, values)
+        return net(image, sparse)[0].mean()
+
+    analytic, numeric = _directional(depth_mean, [values])
+    assert abs(analytic) > 1e-9
+    assert analytic == pytest.approx(numeric, rel=FD_REL)
 
 
 @pytest.mark.parametrize("size", [(64, 200), (60, 192), (32, 192)])
@@ -217,11 +262,12 @@ def test_pose_net_output_scale_is_linear_and_order_matters(pose_net: PoseNet, mo
     assert pose_net.encoder.conv1.in_channels == 6
 
 
-def test_pose_net_gradients(pose_net: PoseNet) -> None:
-    pose_net.zero_grad()
-    pose_net(_image(0, SMALL), _image(1, SMALL))[:, :3, 3].sum().backward()
-    assert pose_net.encoder.conv1.weight.grad.abs().sum() > 0
-    pose_net.zero_grad()
+def test_pose_net_gradient_matches_finite_differences(pose_net: PoseNet) -> None:
+    net = _fp64_eval(pose_net)
+    im0, im1 = _image(0, SMALL).double(), _image(1, SMALL).double()
+    analytic, numeric = _directional(lambda: net(im0, im1)[:, :3, 3].sum(), [net.encoder.conv1.weight])
+    assert abs(analytic) > 1e-9
+    assert analytic == pytest.approx(numeric, rel=FD_REL)
 
 
 # The convolution operators as a dispatch mode sees them (inference mode keeps conv2d whole); each takes

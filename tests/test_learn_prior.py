@@ -16,7 +16,7 @@ from geoservice.kitti.drive import open_drive
 from learn.checkpoint import Checkpoint, ModelSpec
 from learn.config import ConfigError, LossConfig, load_config
 from learn.data import DatasetConfig, DepthDataset, collate
-from learn.data.dataset import holdout_mask
+from learn.data.augment import holdout_mask
 from learn.data.resize import prior_map
 from learn.deploy.inference import DepthPredictor
 from learn.evaluation.metrics import MetricsAccumulator

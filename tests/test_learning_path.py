@@ -13,7 +13,7 @@ import pytest
 from learning_check import FRAME, HELD_OUT_REL, LIDAR_REL, LOSS_RATIO, STEPS, overfit_one_frame
 
 from api.cli.main import main
-from api.service.client_demo import image_upload, lidar_uploads, serve_in_background
+from api.client.in_process import image_upload, lidar_uploads, serve_in_background
 from api.service.settings import Settings
 from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.kitti.depth_png import decode_depth_png, read_depth_png

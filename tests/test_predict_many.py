@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from api.cli.main import main
+from api.client.in_process import BackgroundServer
 from api.client.service import ServiceClient
 from api.frames.source import DriveFrames
-from api.service.client_demo import BackgroundServer
 from api.service.settings import Settings
 from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.kitti.depth_png import read_depth_png

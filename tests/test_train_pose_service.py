@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from api.cli.main import main
-from api.service.client_demo import BackgroundServer
+from api.client.in_process import BackgroundServer
 from api.service.settings import Settings
 from learn.checkpoint import load_checkpoint
 from learn.training.runlog import read_metrics

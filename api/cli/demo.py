@@ -127,7 +127,7 @@ def call_service(drive, out: Path, checkpoint: Path | None) -> bool:
     """Step 8: the HTTP service on loopback, asked once for depth and once for a pose, then stopped."""
     import httpx
 
-    from api.service.client_demo import image_upload, lidar_uploads, serve_in_background
+    from api.client.in_process import image_upload, lidar_uploads, serve_in_background
     from api.service.settings import Settings
 
     t0 = _step("8. the HTTP service: POST /v1/depth and POST /v1/pose on 127.0.0.1, then stop it")

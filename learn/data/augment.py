@@ -1,8 +1,12 @@
-"""Training augmentation: colour jitter (torch, and OpenCV's HSV on the CPU) and the geometry of a horizontal flip.
+"""Training augmentation: what is drawn per sample (:class:`Augmentation`: a flip, a colour jitter, a
+ring held out of the LiDAR input), colour jitter (torch, and OpenCV's HSV on the CPU) and the geometry
+of a horizontal flip.
 
 Colour jitter follows the Monodepth2 recipe (brightness, contrast, saturation factors in
 [1 - x, 1 + x], hue shift in [-h, h] turns of the colour wheel, the four applied in a random
 order). One :class:`Jitter` is drawn per sample and applied to the target and every source alike.
+An augmentation is drawn from (seed, epoch, index) alone, so a run is reproducible whatever the
+number of DataLoader workers.
 """
 
 from __future__ import annotations
@@ -51,6 +55,50 @@ def sample_jitter(params: JitterParams, generator: torch.Generator) -> Jitter:
     order = tuple(torch.randperm(4, generator=generator).tolist())
     return Jitter(factor(params.brightness, u[0]), factor(params.contrast, u[1]),
                   factor(params.saturation, u[2]), (2.0 * u[3] - 1.0) * params.hue, order)
+
+
+@dataclass(frozen=True)
+class Augmentation:
+    """The random choices of one sample. ``holdout``: None, or a number in [0, 1) that picks the ring
+    held out of the LiDAR input among those that may be (:func:`holdout_mask`)."""
+
+    flip: bool
+    jitter: Jitter | None
+    holdout: float | None = None
+
+
+NONE = Augmentation(False, None)
+
+
+def draw_augmentation(seed: int, epoch: int, index: int, flip_prob: float, jitter: JitterParams | None,
+                      holdout_ring_prob: float) -> Augmentation:
+    """The augmentation of sample ``index`` in ``epoch`` of a run seeded ``seed``: a flip with
+    probability ``flip_prob``, a jitter of strengths ``jitter`` (None: none), and a ring held out with
+    probability ``holdout_ring_prob``."""
+    state = np.random.SeedSequence([seed, epoch, int(index)]).generate_state(1, np.uint64)[0]
+    g = torch.Generator().manual_seed(int(state) & 0x7FFF_FFFF_FFFF_FFFF)
+    flip = bool(torch.rand(1, generator=g).item() < flip_prob)
+    drawn = None if jitter is None else sample_jitter(jitter, g)
+    holdout = None
+    if holdout_ring_prob > 0:
+        held, pick = torch.rand(2, generator=g).tolist()
+        holdout = pick if held < holdout_ring_prob else None
+    return Augmentation(flip, drawn, holdout)
+
+
+# A ring may be held out when it has at least this part of the points of the fullest ring in the image.
+HOLDOUT_MIN_SHARE = 0.25
+
+
+def holdout_mask(rings: np.ndarray, pick: float) -> np.ndarray | None:
+    """(M,) bool: the returns kept in the input when one ring is held out, or None when fewer than
+    three rings lie in the image (too few to interpolate between once one is gone). ``pick`` in [0, 1)
+    chooses among the rings with at least :data:`HOLDOUT_MIN_SHARE` of the points of the fullest."""
+    ids, counts = np.unique(rings, return_counts=True)
+    if len(ids) < 3:
+        return None
+    eligible = ids[counts >= HOLDOUT_MIN_SHARE * counts.max()]
+    return rings != eligible[min(int(pick * len(eligible)), len(eligible) - 1)]
 
 
 def grey(images: torch.Tensor) -> torch.Tensor:

@@ -27,6 +27,12 @@ SIZE_MULTIPLE = 32
 MIN_SIZE = 64
 
 
+def at_least_fp32(x: Tensor) -> Tensor:
+    """``x`` in fp32 when it is in a narrower float type (bf16, fp16), else unchanged: a network put in
+    fp64 (the gradient checks of the tests) stays in fp64 where the fp32 islands of autocast are."""
+    return x.to(torch.promote_types(x.dtype, torch.float32))
+
+
 def disparity_head(head: nn.Module, features: Tensor) -> Tensor:
     """sigmoid(head(features)): a network's disparity, computed in fp32 whatever the autocast.
 
@@ -35,7 +41,7 @@ def disparity_head(head: nn.Module, features: Tensor) -> Tensor:
     in fp32. The head has one output channel; fp32 costs nothing there.
     """
     with torch.autocast(features.device.type, enabled=False):
-        return torch.sigmoid(head(features.float()))
+        return torch.sigmoid(head(at_least_fp32(features)))
 
 
 def disp_to_depth(disp: Tensor, min_depth: float, max_depth: float) -> Tensor:

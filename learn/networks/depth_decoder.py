@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from learn.networks.base import disparity_head
+from learn.networks.base import at_least_fp32, disparity_head
 
 DECODER_CHANNELS = (16, 32, 64, 128, 256)
 NUM_SCALES = 4
@@ -79,7 +79,7 @@ class DepthDecoder(nn.Module):
         if not self.fp32_under_autocast:
             return self._decode(features)
         with torch.autocast(features[-1].device.type, enabled=False):
-            return self._decode([f.float() for f in features])
+            return self._decode([at_least_fp32(f) for f in features])
 
     def _decode(self, features: list[Tensor]) -> list[Tensor]:
         x = features[-1]
