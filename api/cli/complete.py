@@ -17,7 +17,9 @@ def configure(p: argparse.ArgumentParser) -> None:
                      "depth of the two lowest rings) extrapolated below the lowest ring, the best measured, "
                      "'nearest' gives every pixel the depth of its nearest LiDAR pixel. Writes "
                      "DIR/<frame:010d>.png (uint16, metres x 256) and DIR/summary.json; frames already done are "
-                     "skipped when run again; a broken scan fails its frame only.")
+                     "skipped when run again; a broken scan fails its frame only. With --accumulate P, each frame "
+                     "is completed with the filtered beams of its P frames before (causal), moved into it with the "
+                     "drive's poses.")
     add_job_arguments(p)
     p.add_argument("--method", choices=METHODS, default="ground", help="completion method (default ground)")
     p.set_defaults(func=run)

@@ -4,17 +4,20 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 from pathlib import Path
 
 from api.cli.common import CommandError, add_inference_options, announce, print_json, print_table, progress_bar
+from geoservice.depth.accumulate import Window
 from geoservice.depth.completion import METHODS
 from geoservice.errors import DataError
-from geoservice.kitti.drive import open_drive
+from geoservice.kitti.drive import Drive, open_drive
+from geoservice.poses.drive_poses import POSE_SOURCES, drive_trajectory
 from learn.data.ground_truth import GT_SOURCES
 from learn.data.splits import samples_from_split
 from learn.deploy.inference import DepthPredictor
 from learn.evaluation.cdr import plot_cdr, write_cdr_csv
-from learn.evaluation.classical import ClassicalPredictor
+from learn.evaluation.classical import AccumulatedClassicalPredictor, ClassicalPredictor
 from learn.evaluation.evaluate import Evaluation, evaluate_each, write_per_frame_csv
 from learn.evaluation.metrics import METRIC_NAMES
 
@@ -47,6 +50,13 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", help="folder for per_frame.csv, and cdr.csv and cdr.png where instance masks exist")
     p.add_argument("--json", action="store_true", help="print the results as JSON (classical rows: 'classical')")
     p.add_argument("--no-classical", action="store_true", help="skip the classical completions")
+    p.add_argument("--accumulate", metavar="P[:F]",
+                   help="add the classical row of each frame's beams with those of its P frames before (and F after), "
+                        "moved into it with the drive's poses and filtered (lidartouch complete --accumulate)")
+    p.add_argument("--pose-cache", metavar="FILE", help="with --accumulate: the pose cache of the drives (default: "
+                                                        "one built per drive, into --out when given)")
+    p.add_argument("--poses", choices=POSE_SOURCES, default="cache",
+                   help="with --accumulate: the project's own poses (default) or the drives' reference poses")
     p.add_argument("--quiet", "-q", action="store_true")
     p.set_defaults(func=run)
 
@@ -95,11 +105,28 @@ def _evaluate(args, predictors: list) -> list[Evaluation]:
         return evaluate_each(predictors, items, args.gt, advance)
 
 
+def _accumulated_predictor(args: argparse.Namespace, beams: int) -> AccumulatedClassicalPredictor:
+    """The classical row of ``--accumulate``, its poses read or built per drive as it meets them."""
+    try:
+        window = Window.parse(args.accumulate)
+    except ValueError as exc:
+        raise CommandError(f"--accumulate: {exc}") from None
+    builds = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="lidartouch-poses-"))
+
+    def poses_of(drive: Drive) -> dict:
+        into = None if args.pose_cache else builds / f"poses-{drive.path.name}.sqlite"
+        return drive_trajectory(drive, args.poses, args.pose_cache, into)
+
+    return AccumulatedClassicalPredictor(window, poses_of, beams)
+
+
 def run(args: argparse.Namespace) -> int:
     predictor = DepthPredictor.load(args.checkpoint, args.device, args.precision, args.compile)
     announce(predictor)
     beams = predictor.spec.beams if predictor.needs_lidar else 4
     classical = [] if args.no_classical else [ClassicalPredictor(m, beams) for m in METHODS]
+    if args.accumulate is not None:
+        classical.append(_accumulated_predictor(args, beams))
     result, *baselines = _evaluate(args, [predictor, *classical])
     by_label = {c.label: r for c, r in zip(classical, baselines, strict=True)}
     if not result.frames:

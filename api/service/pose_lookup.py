@@ -20,6 +20,7 @@ from geoservice.errors import DataError
 from geoservice.kitti.drive import Drive, open_drive
 from geoservice.poses.cache import DriveRecord, PoseCache
 from geoservice.poses.compute import compute_chunk
+from geoservice.poses.drive_poses import cache_trajectory
 from geoservice.poses.estimate import PoseBuildParams
 from geoservice.types import PoseMethod, PoseStatus, RelativePose
 
@@ -113,6 +114,19 @@ class PoseLookup:
             raise NotFound(f"drive {name!r} is not in the pose cache (and this server has no data root to "
                            "compute poses from)")
         return resolve_under_root(self.data_root, name)[0]
+
+    def trajectory(self, name: str) -> tuple[Drive, dict[int, np.ndarray]]:
+        """The drive called ``name`` and its smoothed trajectory (T_world_cam per frame) from the cache.
+        NotFound when the cache holds no poses of it."""
+        drive = self.resolve(name)
+        with self._lock:
+            cache = self._open()
+            if cache is None or cache.drive(drive.name) is None:
+                raise NotFound(f"{drive.name} is not in the pose cache: build its poses first (POST /v1/pose-jobs)")
+            try:
+                return drive, cache_trajectory(cache, drive)
+            except DataError as exc:
+                raise NotFound(exc.problem) from None
 
     def lookup(self, name: str, target: int, source: int, method: PoseMethod, compute: bool = True
                ) -> tuple[str, RelativePose, bool]:

@@ -17,8 +17,16 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from geoservice import jsonio
 from geoservice.allocator import retain_freed_memory
+from geoservice.depth.accumulated_depth import (
+    AccumulateParams,
+    accumulated_map,
+    accumulated_returns,
+    complete_accumulated,
+)
 from geoservice.depth.completion import complete
 from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.errors import DataError
@@ -55,17 +63,40 @@ def _png_name(frame: int) -> str:
     return f"{frame:010d}.png"
 
 
-def _process(task: tuple[str, int, SparsifyParams, str]) -> dict:
+@dataclass(frozen=True)
+class Accumulation:
+    """What an accumulating job needs besides its sparsify parameters: the window and filters, and
+    T_world_cam per frame of the drive."""
+
+    params: AccumulateParams
+    poses: dict[int, np.ndarray]
+
+
+def _frame_depth(drive: Drive, frame: int, params: SparsifyParams, imu: dict | None,
+                 accumulation: Accumulation | None) -> tuple[np.ndarray, dict]:
+    """(H, W) depth of one frame (sparse or completed, alone or accumulated) and its summary entry."""
+    sd, entry = frame_sparse_depth(drive, frame, params, imu)
+    if accumulation is None:
+        return (sd.depth if params.completion is None else complete(sd, params.completion)), entry
+    acc = accumulated_returns(drive, frame, accumulation.poses, accumulation.params, params, imu)
+    size = drive.calibration.image_size
+    depth = accumulated_map(acc.returns, size) if params.completion is None else \
+        complete_accumulated(acc.returns, size, params.completion)
+    entry.update(window_frames=acc.frames, other_points=acc.other_points, dropped=acc.dropped,
+                 accumulated_pixels=int((accumulated_map(acc.returns, size) > 0).sum()))
+    return depth, entry
+
+
+def _process(task: tuple[str, int, SparsifyParams, str, Accumulation | None]) -> dict:
     """Write the PNG of one frame; its journal entry (or the reason it failed)."""
-    path, frame, params, out_dir = task
+    path, frame, params, out_dir, accumulation = task
     state = _worker_state(path)
     drive = state["drive"]
     try:
         if params.motion_compensation and "poses" not in state:
             ox = drive.oxts()
             state["poses"] = None if ox is None else ox.imu_poses()
-        sd, entry = frame_sparse_depth(drive, frame, params, state.get("poses"))
-        depth = sd.depth if params.completion is None else complete(sd, params.completion)
+        depth, entry = _frame_depth(drive, frame, params, state.get("poses"), accumulation)
         data = encode_depth_png(depth)
         atomic_write_bytes(Path(out_dir) / _png_name(frame), data, durable=False)
         return {**entry, "png_bytes": len(data), "png_crc32": zlib.crc32(data)}
@@ -138,12 +169,17 @@ SCANS_PER_WORKER = 100
 
 def run_sparsify(drive: Drive, out_dir: str | Path, params: SparsifyParams, workers: int | None = None,
                  frames: Sequence[int] | None = None, overwrite: bool = False,
-                 progress: Callable[[int], None] | None = None) -> SparsifyReport:
+                 progress: Callable[[int], None] | None = None,
+                 accumulation: Accumulation | None = None) -> SparsifyReport:
     """Write ``out_dir/<frame:010d>.png`` for every scan frame and ``out_dir/summary.json``.
-    ``workers``: processes (None: one per :data:`SCANS_PER_WORKER` scans to do, at most 4)."""
+    ``workers``: processes (None: one per :data:`SCANS_PER_WORKER` scans to do, at most 4);
+    ``accumulation``: each frame with the returns of its window's frames (None: alone)."""
     out_dir = Path(out_dir)
+    wanted = {"drive": str(drive.path), **params.describe()}
+    if accumulation is not None:
+        wanted["accumulate"] = accumulation.params.describe()
     out_dir.mkdir(parents=True, exist_ok=True)
-    _claim_folder(out_dir, {"drive": str(drive.path), **params.describe()}, overwrite)
+    _claim_folder(out_dir, wanted, overwrite)
     # Fail early, once, on what every frame needs.
     _ = drive.calibration
     frames = list(drive.scan_frames if frames is None else frames)
@@ -159,7 +195,8 @@ def run_sparsify(drive: Drive, out_dir: str | Path, params: SparsifyParams, work
         workers = auto_workers(len(todo), SCANS_PER_WORKER)
     record = _Journal(out_dir / JOURNAL)
     try:
-        for entry in run_tasks(_process, [(str(drive.path), f, params, str(out_dir)) for f in todo], workers):
+        tasks = [(str(drive.path), f, params, str(out_dir), accumulation) for f in todo]
+        for entry in run_tasks(_process, tasks, workers):
             record.record(entry)
             journal[entry["frame"]] = entry
             (report.failed if "error" in entry else report.done).append(entry)

@@ -102,11 +102,7 @@ def write_synthetic_drive(out: str | Path, frames: int, seed: int, width: int = 
     final = drive_path(out, layout, drive_id)
     if final.exists() and not overwrite:
         raise DataError(final, "already exists (pass overwrite to replace it)")
-    rig = kitti_like_rig(width, height)
-    rng = np.random.default_rng(seed)
-    traj = trajectory_for(rig, phase=float(rng.uniform(0, 2 * np.pi)))
-    length = traj.speed * frames * FRAME_PERIOD_S
-    street = build_street(seed, -60.0, length + 450.0, traj, lead_vehicles)
+    rig, traj, street = synthetic_scene(seed, frames, width, height, lead_vehicles)
 
     out.mkdir(parents=True, exist_ok=True)
     stage = Path(tempfile.mkdtemp(prefix=".synth-", dir=out))
@@ -129,6 +125,16 @@ def write_synthetic_drive(out: str | Path, frames: int, seed: int, width: int = 
     finally:
         shutil.rmtree(stage, ignore_errors=True)
     return final
+
+
+def synthetic_scene(seed: int, frames: int, width: int, height: int, lead_vehicles: int) -> tuple:
+    """(rig, trajectory, street) of the drive :func:`write_synthetic_drive` renders for these arguments:
+    what a test needs to cast its own rays into the scene (exact depth anywhere, at any time)."""
+    rig = kitti_like_rig(width, height)
+    rng = np.random.default_rng(seed)
+    traj = trajectory_for(rig, phase=float(rng.uniform(0, 2 * np.pi)))
+    length = traj.speed * frames * FRAME_PERIOD_S
+    return rig, traj, build_street(seed, -60.0, length + 450.0, traj, lead_vehicles)
 
 
 def _cam0_poses_text(rig, T_world_imu: np.ndarray) -> str:
@@ -175,4 +181,10 @@ def synthetic_ground_truth(drive: Path) -> dict:
     meta = json.loads((Path(drive) / "synth.json").read_text())
     meta["T_world_cam"] = np.array(meta["T_world_cam"])
     return meta
+
+
+def scene_of(drive: Path) -> tuple:
+    """The (rig, trajectory, street) of a synthetic drive on disk (:func:`synthetic_scene`)."""
+    meta = synthetic_ground_truth(drive)
+    return synthetic_scene(meta["seed"], meta["frames"], *meta["image_size"], meta["lead_vehicles"])
 

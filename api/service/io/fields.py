@@ -4,10 +4,16 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import File, Form, HTTPException, UploadFile
+from fastapi import File, Form, HTTPException, Query, UploadFile
 
 from api.service.io import uploads
 from api.service.io.inputs import GeometryUploads, field_problem
+from api.service.io.schemas import DRIVE_PATTERN
+
+DriveQuery = Annotated[str, Query(min_length=1, max_length=512, json_schema_extra={"pattern": DRIVE_PATTERN},
+                                  description="drive name as in the pose cache (date/drive, sequences/NN) or its path "
+                                              "relative to the data root")]
+FrameQuery = Annotated[int, Query(ge=0, le=10_000_000)]
 
 ScanFile = Annotated[UploadFile | None, File(description="KITTI velodyne .bin of the (target) frame")]
 CalibFile = Annotated[UploadFile | None, File(

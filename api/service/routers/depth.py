@@ -11,18 +11,29 @@ from fastapi import APIRouter, Depends, File, HTTPException, Query, Request, Upl
 from fastapi.responses import JSONResponse, Response
 
 from api.service.io import inputs, render, uploads
-from api.service.io.fields import Beams, beams_or_all, geometry_fields
+from api.service.io.fields import Beams, DriveQuery, FrameQuery, beams_or_all, geometry_fields
 from api.service.io.inputs import GeometryUploads
-from api.service.io.schemas import NO_MODEL_ERROR, UPLOAD_ERRORS, DepthStats, ModelOut, ModelsOut
+from api.service.io.schemas import NO_MODEL_ERROR, UPLOAD_ERRORS, DepthStats, ErrorOut, ModelOut, ModelsOut
 from api.service.io.uploads import require_multipart
+from api.service.pose_lookup import NotFound
 from api.service.state import ServiceState, State, add_queue_time
 from api.service.traffic.admission import request_timeout
+from geoservice.depth.accumulate import Window
+from geoservice.depth.accumulated_depth import (
+    AccumulateParams,
+    accumulated_map,
+    accumulated_returns,
+    complete_accumulated,
+)
 from geoservice.depth.completion import complete
+from geoservice.depth.sparsify import SparsifyParams
 from geoservice.types import SparseDepth
 
 router = APIRouter(prefix="/v1", tags=["depth"])
 
 CLASSICAL = "classical"
+# Past frames a request may add: each costs a scan read and its share of the filters (~40 ms).
+MAX_ACCUMULATE = 20
 # What model=classical answers with: the best-measured completion of docs/geometry.md.
 CLASSICAL_INFO = {"method": "ground", "description": "ring interpolation of the scan's kept beams (inverse depth "
                   "linear between the rings per column, the ground plane below the lowest), no learning: the "
@@ -65,15 +76,61 @@ def _predict(state: ServiceState, image_bytes: bytes, geo: GeometryUploads, beam
         model = state.model   # a LiDAR model without LiDAR was refused before decoding (depth())
         depth, model_s, waited_s = model.predict(rgb, lidar.sparse, lidar.K)
         info, max_depth = model.info, model.info.get("max_depth")
+    return _answer(depth, lidar.depth_map, fmt, preview, info, max_depth, model_s, waited_s)
+
+
+def _answer(depth, lidar_map, fmt: str, preview: bool, info: dict, max_depth: float | None, model_s: float,
+            waited_s: float) -> _Answer:
+    """The body of a depth map in the asked format."""
     if preview:
         return _Answer(render.preview_png(depth, max_depth), "image/png", model_s, waited_s)
     if fmt == "npy":
         return _Answer(render.npy(depth), render.NPY_MEDIA_TYPE, model_s, waited_s)
     if fmt == "json":
-        stats = render.depth_stats(depth, lidar.depth_map)
+        stats = render.depth_stats(depth, lidar_map)
         return _Answer(DepthStats(**stats, model_ms=round(model_s * 1000, 3), model=info).model_dump(),
                        "application/json", model_s, waited_s)
     return _Answer(render.depth_png(depth), "image/png", model_s, waited_s)
+
+
+def _drive_depth(state: ServiceState, name: str, frame: int, accumulate: int, beams: int, fmt: str,
+                 preview: bool) -> _Answer:
+    drive, poses = state.poses.trajectory(name)
+    if frame not in set(drive.scan_frames):
+        raise NotFound(f"{drive.name} has no scan {frame}")
+    t0 = time.perf_counter()
+    params = AccumulateParams(Window(accumulate, 0))
+    acc = accumulated_returns(drive, frame, poses, params, SparsifyParams(beams=beams))
+    size = drive.calibration.image_size
+    depth = complete_accumulated(acc.returns, size, CLASSICAL_INFO["method"])
+    info = {"name": CLASSICAL, **CLASSICAL_INFO, "accumulate": str(params.window), "drive": drive.name,
+            "frame": frame, "window_frames": acc.frames}
+    return _answer(depth, accumulated_map(acc.returns, size), fmt, preview, info, None, time.perf_counter() - t0, 0.0)
+
+
+@router.get("/depth", dependencies=[Depends(request_timeout)], response_class=Response,
+            summary="the classical completion of a frame of a pose-cache drive with the beams of its past frames",
+            responses={200: {"description": "as POST /v1/depth", "model": DepthStats,
+                             "content": {"image/png": {}, render.NPY_MEDIA_TYPE: {}}},
+                       404: {"model": ErrorOut, "description": "unknown drive or frame, or a drive without poses"},
+                       422: {"model": ErrorOut, "description": "invalid parameters"}})
+async def drive_depth(request: Request, state: State,
+                      drive: DriveQuery, frame: FrameQuery,
+                      accumulate: Annotated[int, Query(ge=0, le=MAX_ACCUMULATE,
+                                                       description="past frames whose beams join the frame's")] = 5,
+                      beams: Annotated[int, Query(ge=1, le=64)] = 4,
+                      model: Annotated[Literal["classical"], Query(description="classical only: no network "
+                                                                               "reads a drive on the server")]
+                      = "classical",
+                      format: Annotated[Literal["png", "npy", "json"], Query(description="answer format")] = "png",
+                      preview: Annotated[bool, Query(description="a colourised PNG instead")] = False) -> Response:
+    answer = await state.compute(request, "sparse_depth", _drive_depth, state, drive, frame, accumulate, beams,
+                                 format, preview)
+    request.state.compute_s = answer.model_s
+    state.metrics.compute.labels("depth_classical").observe(answer.model_s)
+    if isinstance(answer.body, dict):
+        return JSONResponse(answer.body)
+    return Response(answer.body, media_type=answer.media_type)
 
 
 @router.post("/depth", dependencies=[Depends(require_multipart), Depends(request_timeout)],

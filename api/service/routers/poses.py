@@ -10,10 +10,9 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, File, HTTPException, Query, Request, UploadFile
 
 from api.service.io import inputs, uploads
-from api.service.io.fields import Beams, beams_or_all, geometry_fields
+from api.service.io.fields import Beams, DriveQuery, FrameQuery, beams_or_all, geometry_fields
 from api.service.io.inputs import GeometryUploads
 from api.service.io.schemas import (
-    DRIVE_PATTERN,
     OVERLOAD_ERROR,
     UPLOAD_ERRORS,
     CachedPoseOut,
@@ -77,12 +76,7 @@ async def pose(request: Request, state: State, image_target: ImageFile, image_so
             responses={404: {"model": ErrorOut, "description": "unknown drive or frame"},
                        422: {"model": ErrorOut, "description": "invalid parameters"}, **OVERLOAD_ERROR})
 async def get_pose(request: Request, state: State,
-                   drive: Annotated[str, Query(min_length=1, max_length=512,
-                                               json_schema_extra={"pattern": DRIVE_PATTERN},
-                                               description="drive name as in the cache (date/drive, sequences/NN) "
-                                                           "or its path relative to the data root")],
-                   target: Annotated[int, Query(ge=0, le=10_000_000)],
-                   source: Annotated[int, Query(ge=0, le=10_000_000)],
+                   drive: DriveQuery, target: FrameQuery, source: FrameQuery,
                    method: Annotated[PoseMethod, Query(description="which pose of the cache")] = "smoothed",
                    compute: Annotated[bool, Query(description="compute the raw PnP pose on a cache miss")] = True,
                    ) -> CachedPoseOut:

@@ -1,0 +1,137 @@
+"""Accumulated N-beam depth of a frame: the window's returns moved into it
+(:mod:`geoservice.depth.accumulate`), filtered (:mod:`geoservice.depth.visibility`,
+:mod:`geoservice.depth.photo_check`), as points, a sparse map or a completion."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from geoservice.depth.accumulate import MovedReturns, Window, move_returns, relative_to
+from geoservice.depth.completion import nearest_fill, ring_interpolation
+from geoservice.depth.photo_check import PhotoParams, grey_float, photo_consistent
+from geoservice.depth.scattered import complete_scattered
+from geoservice.depth.sparsify import SparsifyParams
+from geoservice.depth.visibility import VisibilityParams, moves_with_ego, own_conflict, sandwiched
+from geoservice.errors import DataError
+from geoservice.geometry.plane import fit_plane
+from geoservice.geometry.projection import backproject, pixel_indices, zbuffer
+from geoservice.kitti.drive import Drive
+
+FILTERS = ("occlusion", "own_conflict", "moving", "photometric")
+# The measured choice (docs/geometry.md#accumulation): the photometric check drops three times the
+# points it should for the wrong ones it finds, so it is there to ask for, not on by default.
+DEFAULT_FILTERS = ("occlusion", "own_conflict", "moving")
+
+
+@dataclass(frozen=True)
+class AccumulateParams:
+    """The window and the filters of an accumulated frame (``filters``: a subset of :data:`FILTERS`)."""
+
+    window: Window = field(default_factory=Window)
+    filters: tuple[str, ...] = DEFAULT_FILTERS
+    visibility: VisibilityParams = field(default_factory=VisibilityParams)
+    photo: PhotoParams = field(default_factory=PhotoParams)
+
+    def __post_init__(self) -> None:
+        unknown = sorted(set(self.filters) - set(FILTERS))
+        if unknown:
+            raise ValueError(f"unknown filter {unknown[0]!r}: one of {', '.join(FILTERS)}")
+
+    def describe(self) -> dict:
+        return {"window": str(self.window), "filters": list(self.filters)}
+
+
+@dataclass(frozen=True)
+class Accumulated:
+    """The kept returns of a frame's window and, per filter, how many of the other frames' points it
+    dropped (a point dropped by several counts for each); ``frames``: the window's frames with a pose;
+    ``kept``: (M,) bool over the window's moved returns before filtering (in
+    :func:`geoservice.depth.accumulate.move_returns` order)."""
+
+    returns: MovedReturns
+    dropped: dict[str, int]
+    frames: list[int]
+    other_points: int
+    kept: np.ndarray
+
+
+def drop_masks(drive: Drive, t: int, moved: MovedReturns, params: AccumulateParams) -> dict[str, np.ndarray]:
+    """(M,) bool per filter of ``params``: the other frames' points it drops."""
+    other = ~moved.own
+    masks = {}
+    if "occlusion" in params.filters:
+        masks["occlusion"] = sandwiched(moved.uv, moved.z, other, params.visibility)
+    if "own_conflict" in params.filters:
+        masks["own_conflict"] = own_conflict(moved.uv, moved.z, other, moved.own, params.visibility)
+    if "moving" in params.filters:
+        exempt = on_road(moved, drive.calibration.K) | on_own_surface(moved, drive.calibration.image_size,
+                                                                       2 * params.visibility.ego_agree)
+        masks["moving"] = moves_with_ego(moved.uv, moved.z, moved.uv_src, moved.z_src, other, moved.own, exempt,
+                                         params.visibility)
+    if "photometric" in params.filters:
+        drop = np.zeros(len(moved.z), dtype=bool)
+        grey_t = grey_float(drive.image(t))
+        for s in np.unique(moved.source[other]):
+            m = moved.source == s
+            drop[m] = ~photo_consistent(grey_t, moved.uv[m], grey_float(drive.image(int(s))), moved.uv_src[m],
+                                        params.photo)
+        masks["photometric"] = drop
+    return masks
+
+
+# Returns within this of frame t's road plane are on the road, metres (KITTI's HDL-64 ranges to ~2 cm;
+# a road is flat to a few cm over the 20 m its nearest rings span).
+ROAD_TOLERANCE_M = 0.1
+
+
+def on_road(moved: MovedReturns, K: np.ndarray) -> np.ndarray:
+    """(M,) bool: the returns within :data:`ROAD_TOLERANCE_M` of the plane that most of frame t's own
+    returns lie on, its road (all False when it has too few)."""
+    X = backproject(K, moved.uv, moved.z)
+    plane = fit_plane(X[moved.own], ROAD_TOLERANCE_M / 2)
+    if plane is None:
+        return np.zeros(len(moved.z), dtype=bool)
+    n, offset = plane
+    return np.abs(X @ n - offset) <= ROAD_TOLERANCE_M
+
+
+def on_own_surface(moved: MovedReturns, size: tuple[int, int], agree: float) -> np.ndarray:
+    """(M,) bool: the returns within ``agree`` (relative) of frame t's own ``ground`` completion at their
+    pixel, which is exact on any plane its rings cross (a wall along the street, the road)."""
+    own = moved.own
+    dense = ring_interpolation(moved.uv[own], moved.z[own], moved.rings[own], size, ground=True)
+    cols, rows = pixel_indices(moved.uv)
+    return np.abs(dense[rows, cols] - moved.z) <= agree * moved.z
+
+
+def accumulated_returns(drive: Drive, t: int, poses: Mapping[int, np.ndarray], params: AccumulateParams,
+                        sparsify: SparsifyParams, imu_poses: dict[int, np.ndarray] | None = None) -> Accumulated:
+    """The filtered returns of frame ``t``'s window, moved with ``poses`` (T_world_cam of the colour
+    camera per frame). DataError when frame t has no pose or a scan is broken."""
+    if t not in poses:
+        raise DataError(drive.path, f"frame {t} has no pose: it cannot take other frames' points")
+    frames = params.window.frames(t, set(drive.scan_frames) & set(poses))
+    moved = move_returns(drive, t, relative_to(poses, t, frames), sparsify, imu_poses)
+    masks = drop_masks(drive, t, moved, params)
+    keep = np.ones(len(moved.z), dtype=bool)
+    for m in masks.values():
+        keep &= ~m
+    return Accumulated(moved.subset(keep), {k: int(m.sum()) for k, m in masks.items()}, frames,
+                       int((~moved.own).sum()), keep)
+
+
+def accumulated_map(returns: MovedReturns, size: tuple[int, int]) -> np.ndarray:
+    """(H, W) float32 metres, 0 = none: the z-buffered depth of the returns in an image of ``size``."""
+    return zbuffer(returns.uv, returns.z.astype(np.float32), size).depth
+
+
+def complete_accumulated(returns: MovedReturns, size: tuple[int, int], method: str) -> np.ndarray:
+    """(H, W) float32 metres: the completion ``method`` ("ground", "rings" or "nearest") of the
+    returns, by :func:`geoservice.depth.scattered.complete_scattered` for the first two."""
+    if method == "nearest":
+        return nearest_fill(accumulated_map(returns, size))
+    return complete_scattered(returns.uv, returns.z, returns.rings, returns.source, returns.own, size,
+                              ground=method == "ground")

@@ -1,0 +1,139 @@
+"""Accumulated LiDAR (geoservice.depth.accumulate / accumulated_depth / visibility / scattered) on a
+synthetic drive with exact depth, exact poses and lead vehicles that drive at the ego's speed (so their
+points, moved with the ego motion, are smeared): every claim is checked against rays cast into the
+scene itself."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from geoservice.depth.accumulate import Window, move_returns, relative_to
+from geoservice.depth.accumulated_depth import AccumulateParams, accumulated_returns, complete_accumulated
+from geoservice.depth.completion import complete
+from geoservice.depth.scattered import complete_scattered
+from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.geometry.se3 import transform_points
+from geoservice.kitti.drive import open_drive
+from geoservice.synth.raycast import cast, make_ray_grid
+from geoservice.synth.render import CAMERA_VIEW_AHEAD_M, CAMERA_VIEW_BEHIND_M
+from geoservice.synth.rig import FRAME_PERIOD_S
+from geoservice.synth.writer import scene_of, synthetic_ground_truth
+
+SPARSIFY = SparsifyParams(beams=4)
+T = 3                       # the target frame: two frames either side in the 6-frame drive
+WINDOW = Window(2, 2)
+
+
+@pytest.fixture(scope="module")
+def scene(synth_root):
+    drive = open_drive(synth_root)
+    poses = dict(enumerate(synthetic_ground_truth(drive.path)["T_world_cam"]))
+    return drive, poses, scene_of(drive.path)
+
+
+def true_depth(scene, frame: int, X_cam: np.ndarray) -> np.ndarray:
+    """(N,) the camera z of the first surface along the ray of camera ``frame`` through each (N, 3)
+    camera-frame point, in the scene at that frame's time."""
+    _, poses, (_, _, street) = scene
+    T_w = poses[frame]
+    d = (X_cam / X_cam[:, 2:3]) @ T_w[:3, :3].T          # scaled so that the ray parameter is camera z
+    x = float(T_w[0, 3])
+    objects = street.objects_near(x, CAMERA_VIEW_BEHIND_M, CAMERA_VIEW_AHEAD_M, frame * FRAME_PERIOD_S)
+    hit, _ = cast(make_ray_grid(T_w[:3, 3].copy(), d, (1, len(d)), (1, 64)), objects)
+    return hit
+
+
+def on_lead_vehicle(scene, frame: int, X_cam: np.ndarray) -> np.ndarray:
+    """(N,) bool: the points (camera ``frame``) on a lead vehicle's surface at that frame's time."""
+    _, poses, (_, _, street) = scene
+    X_w = transform_points(poses[frame], X_cam)
+    out = np.zeros(len(X_w), dtype=bool)
+    for box in street.lead_boxes(frame * FRAME_PERIOD_S):
+        local = box.to_local(X_w - box.center)
+        out |= np.all(np.abs(local) <= box.half + 0.01, axis=1)
+    return out
+
+
+@pytest.fixture(scope="module")
+def moved(scene):
+    """The window's returns in frame T and, per point, its truth: the depth camera T sees along its
+    ray, and whether it was measured on a lead vehicle."""
+    drive, poses, _ = scene
+    frames = WINDOW.frames(T, set(drive.scan_frames))
+    mr = move_returns(drive, T, relative_to(poses, T, frames), SPARSIFY)
+    K = drive.calibration.K
+    X_t = np.column_stack([(mr.uv[:, 0] - K[0, 2]) / K[0, 0] * mr.z, (mr.uv[:, 1] - K[1, 2]) / K[1, 1] * mr.z, mr.z])
+    seen = true_depth(scene, T, X_t)
+    lead = np.zeros(len(mr.z), dtype=bool)
+    for s in frames:
+        m = mr.source == s
+        X_s = np.column_stack([(mr.uv_src[m, 0] - K[0, 2]) / K[0, 0] * mr.z_src[m],
+                               (mr.uv_src[m, 1] - K[1, 2]) / K[1, 1] * mr.z_src[m], mr.z_src[m]])
+        lead[m] = on_lead_vehicle(scene, s, X_s)
+    return mr, seen, lead
+
+
+def test_static_points_land_on_the_true_depth_with_exact_poses(moved) -> None:
+    mr, seen, lead = moved
+    static = ~lead
+    visible = static & (seen > mr.z - 0.01)
+    # Every static point lies on a surface: camera T sees it there, or something nearer hides it.
+    assert (seen[static] <= mr.z[static] + 1e-3).all()
+    assert np.abs(seen[visible] - mr.z[visible]).max() < 1e-3
+    assert visible.sum() > 0.8 * static.sum() and (~mr.own & visible).sum() > 2 * (mr.own & visible).sum()
+
+
+def test_the_window_holds_smeared_and_hidden_points_that_the_filters_remove(scene, moved) -> None:
+    drive, poses, _ = scene
+    mr, seen, lead = moved
+    other = ~mr.own
+    smeared = other & lead & (np.abs(seen - mr.z) > 0.05 * mr.z)
+    hidden = other & ~lead & (seen < 0.9 * mr.z)
+    assert smeared.sum() > 50 and hidden.sum() > 20          # the drive does test both
+    acc = accumulated_returns(drive, T, poses, AccumulateParams(WINDOW), SPARSIFY)
+    kept_mask = acc.kept
+    assert len(kept_mask) == len(mr.z)
+    # Frame T's own returns are all kept; of the wrong points of the other frames, few are.
+    assert kept_mask[mr.own].all()
+    wrong = smeared | hidden
+    right = other & ~wrong & (np.abs(seen - mr.z) < 0.01 * mr.z)
+    assert kept_mask[wrong].mean() < 0.2
+    assert kept_mask[right].mean() > 0.8
+    assert acc.other_points == other.sum() and set(acc.dropped) == {"occlusion", "own_conflict", "moving"}
+
+
+def test_scattered_completion_of_frame_t_alone_is_the_ground_completion(scene) -> None:
+    drive, _, _ = scene
+    sd, _ = frame_sparse_depth(drive, T, SPARSIFY)
+    size = drive.calibration.image_size
+    alone = complete_scattered(sd.uv, sd.z, sd.rings, np.full(len(sd.z), T), np.ones(len(sd.z), bool), size)
+    np.testing.assert_array_equal(alone, complete(sd, "ground"))
+
+
+def test_accumulated_completion_is_closer_to_the_truth_than_frame_t_alone(scene) -> None:
+    drive, poses, _ = scene
+    size = drive.calibration.image_size
+    gt = drive.depth_gt(T)
+    sd, _ = frame_sparse_depth(drive, T, SPARSIFY)
+    acc = accumulated_returns(drive, T, poses, AccumulateParams(Window(2, 0)), SPARSIFY)
+    lower = np.zeros_like(gt, dtype=bool)
+    lower[int(0.4 * gt.shape[0]):] = True
+    valid = lower & (gt > 0) & (gt < 80)
+
+    def abs_rel(pred: np.ndarray) -> float:
+        return float(np.mean(np.abs(pred[valid] - gt[valid]) / gt[valid]))
+
+    assert abs_rel(complete_accumulated(acc.returns, size, "ground")) < 0.95 * abs_rel(complete(sd, "ground"))
+
+
+@pytest.mark.parametrize(("text", "message"), [("-1:2", "negative"), ("2:x", "whole numbers"), ("1:2:3", "P:F or P")])
+def test_bad_windows_are_refused(text: str, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        Window.parse(text)
+
+
+def test_window_frames_are_clipped_to_the_drive() -> None:
+    assert Window.parse("2:1").frames(0, set(range(5))) == [0, 1]
+    assert Window.parse("3").frames(4, set(range(5))) == [4, 1, 2, 3]
+    assert Window.parse("3").causal and not Window.parse("3:1").causal
