@@ -45,6 +45,10 @@ class DataConfig(_Section):
     val_drives: list[str] = Field(default_factory=list, description="validation drive folders, relative to "
                                                                     "--data-root: every frame, evaluated at each "
                                                                     "checkpoint; best.pt by their AbsRel")
+    accumulate: list[int] | None = Field(None, description="[P, F]: the LiDAR targets of each training sample "
+                                                           "hold the filtered beams of its P frames before and F "
+                                                           "after, moved into it with the pose cache's smoothed "
+                                                           "poses (loss.lidar_target accumulated); None: off")
     cache_images: bool = Field(False, description="keep the resized images in memory (small drives)")
     cache_dir: str | None = Field(None, description="folder where each frame, decoded at the training size, and "
                                                     "its N-beam LiDAR returns are kept for every worker and epoch "
@@ -56,6 +60,13 @@ class DataConfig(_Section):
     def _multiple_of_32(cls, v: int) -> int:
         if v % 32:
             raise ValueError(f"{v} is not a multiple of 32 (the encoder halves the image 5 times)")
+        return v
+
+    @field_validator("accumulate")
+    @classmethod
+    def _window(cls, v: list[int] | None) -> list[int] | None:
+        if v is not None and (len(v) != 2 or min(v) < 0):
+            raise ValueError("accumulate is [P, F]: frames before and after, none negative")
         return v
 
     @field_validator("source_offsets")
@@ -113,6 +124,9 @@ class LossConfig(_Section):
     automask: bool = True
     lidar: Literal["none", LidarMode] = "masked"
     lidar_space: LidarSpace = "depth"
+    lidar_target: Literal["input", "accumulated"] = Field(
+        "input", description="what the LiDAR term supervises with: the network's own N-beam input (the paper), "
+                             "or the accumulated beams of data.accumulate (the input staying frame t's own)")
     lidar_weight: float = Field(1.0, ge=0)
     lidar_dilation: int = Field(0, ge=0, description="dilate the LiDAR supervision with this square kernel (0 = off; "
                                                      "the paper uses 10)")
@@ -172,6 +186,10 @@ class TrainConfig(_Section):
             raise ValueError("the photometric loss needs poses: pose.source pnp, service or posenet")
         if self.loss.imu > 0 and self.pose.source != "posenet":
             raise ValueError("loss.imu supervises a pose network: set pose.source posenet")
+        if (self.loss.lidar_target == "accumulated") != (self.data.accumulate is not None):
+            raise ValueError("loss.lidar_target accumulated and data.accumulate [P, F] go together")
+        if self.data.accumulate is not None and self.pose.source != "pnp":
+            raise ValueError("data.accumulate moves other frames' beams with the pose cache: pose.source pnp")
         return self
 
     def to_yaml(self) -> str:

@@ -20,6 +20,7 @@ from pathlib import Path
 
 from torch.utils.data import Dataset
 
+from geoservice.depth.accumulated_depth import AccumulateParams
 from geoservice.depth.completion import METHODS
 from geoservice.depth.sparsify import SparsifyParams
 from geoservice.errors import DataError
@@ -44,6 +45,9 @@ class DatasetConfig:
     (:data:`geoservice.depth.completion.METHODS`) of the LiDAR input given with each sample (None: none);
     ``holdout_ring_prob``: in training, the chance that one ring of the input is held out of it (and
     of the prior) and only supervises, so a network learns how depth goes on between and beyond rings.
+    ``accumulate``: in training, the LiDAR supervision is the frame's own returns with the filtered
+    returns of its window's other frames (:mod:`geoservice.depth.accumulated_depth`, moved with the pose
+    cache's smoothed trajectory), the input staying the frame's own.
     ``graph_strides``, ``graph_k``: the point graphs (k nearest neighbours) of the LiDAR input at these
     strides with each sample, for a network that reads them (ACMNet; none when empty)."""
 
@@ -61,6 +65,7 @@ class DatasetConfig:
     cache_dir: str | None = None
     prior: str | None = None
     holdout_ring_prob: float = 0.0
+    accumulate: AccumulateParams | None = None
     graph_strides: tuple[int, ...] = ()
     graph_k: int = 6
 

@@ -1,21 +1,25 @@
 """What a dataset reads of its drives, kept per process: the relative poses of a target from the pose
 source (a cache file reopened in each DataLoader worker, or a PoseSource used as it is), the OXTS
 translations, the IMU poses of motion compensation, the frames at the training size (in memory or in
-the frame cache), the N-beam returns, the ground truth."""
+the frame cache), the N-beam returns (alone, or with the window's other frames' accumulated), the
+ground truth."""
 
 from __future__ import annotations
 
+import hashlib
 import os
 from pathlib import Path
 
 import numpy as np
 
+from geoservice.depth.accumulated_depth import accumulated_returns
 from geoservice.depth.sparsify import frame_sparse_depth
 from geoservice.errors import DataError
 from geoservice.geometry.se3 import relative
 from geoservice.kitti.drive import Drive
 from geoservice.poses.cache import PoseCache
-from learn.data.frame_cache import FrameCache
+from geoservice.poses.drive_poses import cache_trajectory
+from learn.data.frame_cache import FrameCache, sparsify_key
 from learn.data.ground_truth import ground_truth_depth
 from learn.data.pose_source import PoseSource
 from learn.data.resize import resize_image
@@ -53,6 +57,7 @@ class DriveReads:
         self._camera_poses: dict[int, dict[int, np.ndarray] | None] = {}
         self._imu_poses: dict[int, dict[int, np.ndarray] | None] = {}
         self._images: dict[tuple[int, int], tuple[np.ndarray, tuple[int, int]]] = {}
+        self._trajectories: dict[int, dict[int, np.ndarray]] = {}
         cfg = self.config
         self._frames = None if cfg.cache_dir is None else FrameCache(cfg.cache_dir, (cfg.width, cfg.height),
                                                                        cfg.sparsify)
@@ -60,7 +65,7 @@ class DriveReads:
     def __getstate__(self) -> dict:
         # The SQLite connection cannot cross processes; workers reopen the cache.
         state = self.__dict__.copy()
-        for k in ("_cache", "_cache_pid", "_camera_poses", "_imu_poses", "_images"):
+        for k in ("_cache", "_cache_pid", "_camera_poses", "_imu_poses", "_images", "_trajectories"):
             state.pop(k, None)
         return state
 
@@ -144,6 +149,34 @@ class DriveReads:
             return self._frames.lidar(self.drives[di], frame, self._motion_poses(di))
         sd, _ = frame_sparse_depth(self.drives[di], frame, self.config.sparsify, self._motion_poses(di))
         return sd.uv, sd.z, sd.rings
+
+    def trajectory(self, di: int) -> dict[int, np.ndarray]:
+        """T_world_cam per frame of drive ``di`` from the pose cache file (DataError without one)."""
+        if di not in self._trajectories:
+            if self.pose_cache_path is None:
+                raise DataError(self.drives[di].path, "accumulated LiDAR targets move other frames' beams with "
+                                                      "the poses of a pose cache file: give one")
+            with PoseCache(self.pose_cache_path) as cache:
+                self._trajectories[di] = cache_trajectory(cache, self.drives[di])
+        return self._trajectories[di]
+
+    def accumulated(self, di: int, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """(M, 2) sub-pixel coordinates in the full-size image and (M,) metres of the frame's returns with
+        the filtered returns of its window (``config.accumulate``), made once per frame with a frame cache."""
+        params = self.config.accumulate
+        drive = self.drives[di]
+
+        def make() -> tuple[np.ndarray, np.ndarray]:
+            acc = accumulated_returns(drive, frame, self.trajectory(di), params, self.config.sparsify,
+                                      self._motion_poses(di))
+            return acc.returns.uv, acc.returns.z.astype(np.float32)
+
+        if self._frames is None:
+            return make()
+        poses = self.trajectory(di)
+        digest = hashlib.sha1(b"".join(np.asarray(poses[f]).tobytes() for f in sorted(poses))).hexdigest()[:10]
+        key = f"{params.window.before}-{params.window.after}_{'-'.join(params.filters)}_{digest}"
+        return self._frames.accumulated(drive, frame, f"{sparsify_key(self.config.sparsify)}_{key}", make)
 
     def ground_truth(self, drive: Drive, frame: int, shape: tuple[int, int]) -> np.ndarray:
         """(H, W) float32 metres; zeros where the requested source has nothing for this frame, so

@@ -9,14 +9,15 @@ that cannot be read back is made again.
 Layout under the cache root, per drive (``date/drive`` or ``sequences/NN``):
 ``image_<W>x<H>/<frame>.npy`` ((H, W, 3) uint8 RGB) and ``lidar_<key>/<frame>.npz`` (the kept
 returns' sub-pixel ``uv`` (M, 2) float64 in the full-size image, ``z`` (M,) float32 metres and ``rings``
-(M,) their ring ids),
-where ``key`` names the sparsification parameters.
+(M,) their ring ids), where ``key`` names the sparsification parameters; with accumulated LiDAR
+targets, ``accumulated_<key>/<frame>.npz`` (``uv``, ``z`` of the frame's returns with its window's).
 """
 
 from __future__ import annotations
 
 import io
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -91,3 +92,18 @@ class FrameCache:
         sd, _ = frame_sparse_depth(drive, frame, self.sparsify, imu_poses)
         atomic_write_bytes(path, _npz_bytes(uv=sd.uv, z=sd.z, rings=sd.rings), durable=False)
         return sd.uv, sd.z, sd.rings
+
+    def accumulated(self, drive: Drive, frame: int, key: str,
+                    make: Callable[[], tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+        """The (M, 2) sub-pixel coordinates (full-size image) and (M,) metres of the frame's accumulated
+        returns, kept under ``accumulated_<key>/`` (``key``: the window, the filters and the poses they
+        were moved with); ``make()`` computes them on a miss."""
+        path = self.root / drive.name / f"accumulated_{key}" / f"{frame:010d}.npz"
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                return f["uv"], f["z"]
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile):
+            pass
+        uv, z = make()
+        atomic_write_bytes(path, _npz_bytes(uv=uv, z=z), durable=False)
+        return uv, z

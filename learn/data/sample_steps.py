@@ -87,15 +87,19 @@ def load_sample(reads: DriveReads, di: int, t: int, train: bool) -> LoadedSample
 
 def lidar_maps(loaded: LoadedSample, aug: Augmentation, reads: DriveReads, train: bool) -> dict[str, np.ndarray]:
     """At the training resolution: "sparse_depth" (the LiDAR input, ``aug``'s ring held out),
-    "lidar_target" in a run that holds rings out (the LiDAR supervision; otherwise the input
-    supervises) and "prior" when the config asks for the classical completion of the input."""
+    "lidar_target" in a run that holds rings out or accumulates other frames' returns (the LiDAR
+    supervision; otherwise the input supervises) and "prior" when the config asks for the classical
+    completion of the input."""
     cfg = reads.config
     new_size = (cfg.width, cfg.height)
     uv, z, rings = loaded.returns
     depth = resize_returns(uv, z, loaded.native, new_size)
     maps = {"sparse_depth": depth}
     # Every sample of a run that holds rings out has a supervision map, so that batches stack.
-    if train and cfg.holdout_ring_prob > 0:
+    if train and cfg.accumulate is not None:
+        acc_uv, acc_z = reads.accumulated(loaded.drive, loaded.frame)
+        maps["lidar_target"] = resize_returns(acc_uv, acc_z, loaded.native, new_size)
+    elif train and cfg.holdout_ring_prob > 0:
         maps["lidar_target"] = depth
     keep = None if aug.holdout is None else holdout_mask(rings, aug.holdout)
     if keep is not None:

@@ -23,6 +23,8 @@ import torch
 from torch import nn
 from torch.profiler import record_function
 
+from geoservice.depth.accumulate import Window
+from geoservice.depth.accumulated_depth import AccumulateParams
 from geoservice.depth.sparsify import SparsifyParams
 from geoservice.fileio import atomic_write_text
 from geoservice.kitti.drive import Drive
@@ -55,6 +57,8 @@ def dataset_config(cfg: TrainConfig, train: bool = True) -> DatasetConfig:
                          cache_images=cfg.data.cache_images, cache_dir=cfg.data.cache_dir,
                          prior=None if cfg.model.prior == "none" else cfg.model.prior,
                          holdout_ring_prob=cfg.data.holdout_ring_prob if train else 0.0,
+                         accumulate=None if cfg.data.accumulate is None or not train else
+                         AccumulateParams(Window(*cfg.data.accumulate)),
                          # Graphs for the batches the network is fed; evaluation predicts frame by frame.
                          graph_strides=network.graph_strides if train else (), graph_k=network.graph_k)
 

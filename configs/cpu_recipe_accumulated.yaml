@@ -1,0 +1,28 @@
+# The CPU recipe supervised by accumulated LiDAR (docs/training.md#accumulated-lidar-targets): the
+# network still sees frame t's own 4 beams and their classical completion, while its LiDAR term reads
+# the filtered beams of frames t-5..t+5 moved into frame t with the pose cache's smoothed poses (1.6x
+# the 64-beam pixels of frame t's own, between its rings). Sequence 07 is kept out of training and of
+# checkpoint selection (best.pt is chosen on sequence 10), to judge the model on a drive it never saw.
+# lidartouch train --config configs/cpu_recipe_accumulated.yaml --data-root ../shared/data --out RUN
+name: cpu-recipe-accumulated
+model: {arch: monodepth2l, num_layers: 18, min_depth: 0.1, max_depth: 100.0, prior: ground, prior_bound: 0.5}
+pose: {source: pnp, method: smoothed}
+loss: {photometric: true, lidar: masked, lidar_space: depth, lidar_target: accumulated, smoothness: 0.001, scales: 1}
+data:
+  height: 96
+  width: 320
+  beams: 4
+  source_offsets: [-1, 1]
+  batch_size: 4
+  holdout_ring_prob: 0.5
+  accumulate: [5, 5]
+  train_drives:
+    - kitti_raw/2011_09_26/2011_09_26_drive_0009_sync
+    - kitti_odometry/sequences/05
+    - kitti_odometry/sequences/06
+    - kitti_odometry/sequences/08
+    - kitti_odometry/sequences/09
+  val_drives:
+    - kitti_odometry/sequences/10
+optim: {lr: 1.0e-4, epochs: 1000, schedule: paper}
+run: {time_budget_s: 2400, checkpoint_every: 100, precision: fp32}
