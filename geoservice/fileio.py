@@ -6,7 +6,6 @@ import contextlib
 import io
 import os
 import secrets
-import shutil
 import struct
 from collections.abc import Iterator
 from pathlib import Path
@@ -55,20 +54,6 @@ def atomic_write_bytes(path: str | Path, data: bytes, durable: bool = True) -> N
             f.write(data)
             if durable:
                 f.flush()
-                os.fsync(f.fileno())
-
-
-def atomic_link(src: str | Path, dst: str | Path) -> None:
-    """Make ``dst`` a second name of the file ``src`` (a hard link; a durable copy where the file
-    system has no links), replacing any old ``dst`` at once. Both names keep the content they had when
-    either is later replaced by :func:`atomic_write_bytes`, which never writes into an existing file."""
-    src, dst = Path(src), Path(dst)
-    with _replacing(dst) as tmp:
-        try:
-            os.link(src, tmp)
-        except OSError:
-            shutil.copyfile(src, tmp)
-            with open(tmp, "rb+") as f:
                 os.fsync(f.fileno())
 
 

@@ -93,15 +93,20 @@ class ModelSpec:
 @dataclass
 class TrainState:
     """What resuming a run needs besides the weights: the step, the optimiser and scheduler states,
-    the best score so far (lower is better) and what it scores, and the last loss."""
+    the best score so far (lower is better) and what it scores, and the last loss. A best.pt keeps
+    the step and the scores only (``optimizer`` and ``scheduler`` None): it is for inference."""
 
     step: int
-    optimizer: dict
-    scheduler: dict
+    optimizer: dict | None
+    scheduler: dict | None
     best_loss: float
     loss: float
     # "train_loss": the mean training loss of a checkpoint interval; "val_abs_rel": the validation AbsRel.
     best_by: str = "train_loss"
+
+    @property
+    def resumable(self) -> bool:
+        return self.optimizer is not None and self.scheduler is not None
 
 
 @dataclass

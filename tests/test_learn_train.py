@@ -112,7 +112,32 @@ def test_train_writes_run_folder_and_loss_goes_down(tiny_drive, tmp_path) -> Non
     assert all(0.5 < r["diag/pose_translation_m"] < 2.0 for r in log)   # metric PnP poses reach the loss
     assert {"diag/median_disp_lidar", "diag/median_disp_no_lidar", "train/photometric"} <= set(log[0])
     ckpt = load_checkpoint(out / "checkpoints" / "last.pt")
-    assert ckpt.spec.height == 64 and ckpt.spec.needs_lidar and ckpt.state.step == 8
+    assert ckpt.spec.height == 64 and ckpt.spec.needs_lidar and ckpt.state.step == 8 and ckpt.state.resumable
+
+
+def test_best_pt_holds_what_inference_needs_and_refuses_to_resume(tiny_drive, tmp_path, capsys) -> None:
+    out = tmp_path / "run"
+    assert _train(tiny_drive, out, "--max-steps", "2", *SMALLEST_NETWORK) == 0
+    best, last = out / "checkpoints" / "best.pt", out / "checkpoints" / "last.pt"
+    b, a = load_checkpoint(best), load_checkpoint(last)
+    assert b.state.optimizer is None and b.state.scheduler is None and not b.state.resumable
+    assert a.state.resumable and b.state.step <= a.state.step
+    # Adam's two moments per weight are what last.pt holds on top of the weights.
+    assert best.stat().st_size < 0.45 * last.stat().st_size
+    # What predict and serve load.
+    predictor = DepthPredictor.load(best, "cpu", "fp32")
+    assert predictor.step == b.state.step
+    from api.service.model import DepthModel
+
+    model = DepthModel.load(best)
+    assert model.info["step"] == b.state.step
+    model.close()
+    # A run whose last.pt is a best.pt is refused, naming the file to resume from.
+    best.replace(last)
+    capsys.readouterr()
+    assert _train(tiny_drive, out, "--max-steps", "4", *SMALLEST_NETWORK) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "holds the weights only" in err and f"resume from the run's last.pt ({last})" in err
 
 
 def test_killed_run_resumes_to_the_same_weights(tiny_drive, pose_cache_of, tmp_path) -> None:

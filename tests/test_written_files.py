@@ -17,7 +17,7 @@ from eigen_reference import frame_metrics, mean_metrics, velodyne_depth
 from api.cli.main import main
 from geoservice import jsonio
 from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
-from geoservice.fileio import atomic_link, atomic_write_bytes, atomic_write_json, write_png
+from geoservice.fileio import atomic_write_bytes, atomic_write_json, write_png
 from geoservice.kitti.depth_png import read_depth_png, write_depth_png
 from geoservice.types import PoseStatus
 from learn.evaluation.cdr import plot_cdr, write_cdr_csv
@@ -117,19 +117,6 @@ def test_written_files_carry_the_mode_of_the_umask(tmp_path, umask) -> None:
     files = sorted(p for p in tmp_path.iterdir())
     assert [p.name for p in files] == ["a.bin", "a.json", "cdr.csv", "cdr.png", "d.png", "p.png"]  # no temporaries
     assert {p.name: _mode(p) for p in files} == {p.name: 0o666 & ~umask for p in files}
-
-
-def test_a_link_names_the_file_until_either_name_is_written_again(tmp_path) -> None:
-    """How best.pt and last.pt share one checkpoint file: a second name, replaced at once, and never
-    changed when the other name gets new content."""
-    atomic_write_bytes(tmp_path / "best.pt", b"step 10")
-    atomic_write_bytes(tmp_path / "last.pt", b"step 5")
-    atomic_link(tmp_path / "best.pt", tmp_path / "last.pt")
-    assert (tmp_path / "last.pt").read_bytes() == b"step 10"
-    assert (tmp_path / "last.pt").stat().st_ino == (tmp_path / "best.pt").stat().st_ino
-    atomic_write_bytes(tmp_path / "last.pt", b"step 20")
-    assert (tmp_path / "best.pt").read_bytes() == b"step 10" and (tmp_path / "last.pt").read_bytes() == b"step 20"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["best.pt", "last.pt"]   # no temporaries
 
 
 def test_sparsify_redoes_a_journalled_frame_whose_png_is_damaged(synth_root, tmp_path, capsys) -> None:

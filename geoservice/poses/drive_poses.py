@@ -33,7 +33,7 @@ def cache_trajectory(cache: PoseCache, drive: Drive) -> dict[int, np.ndarray]:
         if poses:
             return chain_trajectory(poses, drive.paired_frames)[0]
     raise DataError(cache.path, f"holds no poses of {drive.name}: build them first (lidartouch poses build "
-                                f"--drive {drive.path} --out {cache.path})")
+                                f"--drive {drive.path} --cache {cache.path})")
 
 
 def reference_trajectory(drive: Drive) -> dict[int, np.ndarray]:

@@ -1,6 +1,7 @@
-"""A run's checkpoints: last.pt at every checkpoint, best.pt when the checkpoint scores best so far,
-and the restore of a run from its last.pt (exact resume: the weights, the optimiser and the
-schedule, the step, the best score)."""
+"""A run's checkpoints: last.pt at every checkpoint (what resuming needs: the weights, the optimiser and
+the schedule, the step, the best score), best.pt when the checkpoint scores best so far (what
+inference needs: the weights and the spec, a third of last.pt's size), and the restore of a run from
+its last.pt (exact resume)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,6 @@ from pathlib import Path
 from torch import nn
 
 from geoservice.errors import DataError
-from geoservice.fileio import atomic_link
 from learn.checkpoint import Checkpoint, ModelSpec, TrainState, save_checkpoint
 from learn.config import TrainConfig
 
@@ -46,8 +46,9 @@ class Checkpointer:
             if ckpt.pose_net is None:
                 raise DataError(path, "has no pose network but the config trains one")
             self.pose_net.load_state_dict(ckpt.pose_net)
-        if ckpt.state is None:
-            raise DataError(path, "holds no training state to resume from")
+        if ckpt.state is None or not ckpt.state.resumable:
+            raise DataError(path, "holds the weights only (as best.pt does, for inference), no training state: "
+                                  f"resume from the run's last.pt ({self.last})")
         self.optimizer.load_state_dict(ckpt.state.optimizer)
         self.scheduler.load_state_dict(ckpt.state.scheduler)
         # A run resumed with (or without) validation scores its checkpoints anew.
@@ -55,23 +56,19 @@ class Checkpointer:
         return ckpt.state.step
 
     def commit(self, step: int, score: float, loss: float) -> None:
-        """Write last.pt at ``step`` (``loss``: the last step's), and best.pt when ``score`` is the best so far.
-
-        A best checkpoint is written once, as best.pt, and last.pt becomes a second name of that file
-        (Monodepth2-L's checkpoint with its optimiser state is 330 MB). best.pt first: a run killed
-        in between resumes from the previous last.pt and scores this checkpoint again."""
+        """Write last.pt at ``step`` (``loss``: the last step's), and before it best.pt, without the
+        training state, when ``score`` is the best so far. best.pt first: a run killed in between
+        resumes from the previous last.pt and scores this checkpoint again."""
         if score < self.best_score:
             self.best_score = score
-            self._save(self.best, step, loss)
-            if self.writes:
-                atomic_link(self.best, self.last)
-        else:
-            self._save(self.last, step, loss)
+            self._save(self.best, step, loss, resumable=False)
+        self._save(self.last, step, loss)
 
-    def _save(self, path: Path, step: int, loss: float) -> None:
+    def _save(self, path: Path, step: int, loss: float, resumable: bool = True) -> None:
         if not self.writes:
             return
-        state = TrainState(step=step, optimizer=self.optimizer.state_dict(), scheduler=self.scheduler.state_dict(),
+        state = TrainState(step=step, optimizer=self.optimizer.state_dict() if resumable else None,
+                           scheduler=self.scheduler.state_dict() if resumable else None,
                            best_loss=self.best_score, loss=loss, best_by=self.best_by)
         save_checkpoint(path, Checkpoint(
             spec=self.spec, config=self.cfg.model_dump(), model=self.model.state_dict(),
