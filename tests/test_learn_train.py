@@ -137,7 +137,8 @@ def test_best_pt_holds_what_inference_needs_and_refuses_to_resume(tiny_drive, tm
     capsys.readouterr()
     assert _train(tiny_drive, out, "--max-steps", "4", *SMALLEST_NETWORK) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "holds the weights only" in err and f"resume from the run's last.pt ({last})" in err
+    assert len(err.splitlines()) == 1 and "holds the weights only" in err
+    assert f"resume from the run's last.pt ({last})" in err
 
 
 def test_killed_run_resumes_to_the_same_weights(tiny_drive, pose_cache_of, tmp_path) -> None:
