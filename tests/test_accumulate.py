@@ -13,6 +13,7 @@ from geoservice.depth.accumulated_depth import AccumulateParams, accumulated_ret
 from geoservice.depth.completion import complete
 from geoservice.depth.scattered import complete_scattered
 from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.geometry.projection import backproject
 from geoservice.geometry.se3 import transform_points
 from geoservice.kitti.drive import open_drive
 from geoservice.synth.raycast import cast, make_ray_grid
@@ -63,14 +64,11 @@ def moved(scene):
     frames = WINDOW.frames(T, set(drive.scan_frames))
     mr = move_returns(drive, T, relative_to(poses, T, frames), SPARSIFY)
     K = drive.calibration.K
-    X_t = np.column_stack([(mr.uv[:, 0] - K[0, 2]) / K[0, 0] * mr.z, (mr.uv[:, 1] - K[1, 2]) / K[1, 1] * mr.z, mr.z])
-    seen = true_depth(scene, T, X_t)
+    seen = true_depth(scene, T, backproject(K, mr.uv, mr.z))
     lead = np.zeros(len(mr.z), dtype=bool)
     for s in frames:
         m = mr.source == s
-        X_s = np.column_stack([(mr.uv_src[m, 0] - K[0, 2]) / K[0, 0] * mr.z_src[m],
-                               (mr.uv_src[m, 1] - K[1, 2]) / K[1, 1] * mr.z_src[m], mr.z_src[m]])
-        lead[m] = on_lead_vehicle(scene, s, X_s)
+        lead[m] = on_lead_vehicle(scene, s, backproject(K, mr.uv_src[m], mr.z_src[m]))
     return mr, seen, lead
 
 

@@ -111,10 +111,11 @@ def _accumulated_predictor(args: argparse.Namespace, beams: int) -> AccumulatedC
         window = Window.parse(args.accumulate)
     except ValueError as exc:
         raise CommandError(f"--accumulate: {exc}") from None
-    builds = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="lidartouch-poses-"))
-
     def poses_of(drive: Drive) -> dict:
-        into = None if args.pose_cache else builds / f"poses-{drive.path.name}.sqlite"
+        into = None
+        if args.pose_cache is None and args.poses == "cache":   # a cache is built only where none is read
+            builds = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="lidartouch-poses-"))
+            into = builds / f"poses-{drive.path.name}.sqlite"
         return drive_trajectory(drive, args.poses, args.pose_cache, into)
 
     return AccumulatedClassicalPredictor(window, poses_of, beams)

@@ -72,6 +72,7 @@ class MovedReturns:
     source:  (M,) int64 frame the point was measured at (t for frame t's own returns)
     uv_src:  (M, 2) float64 coordinates in its own frame's image (non-finite where behind that camera)
     z_src:   (M,) float64 camera depth in its own frame, metres
+    target:  t
     """
 
     uv: np.ndarray
@@ -80,20 +81,21 @@ class MovedReturns:
     source: np.ndarray
     uv_src: np.ndarray
     z_src: np.ndarray
+    target: int
 
     @property
     def own(self) -> np.ndarray:
-        """(M,) bool: frame t's own returns (the first source)."""
-        return self.source == self.source[0] if len(self.source) else np.zeros(0, dtype=bool)
+        """(M,) bool: frame t's own returns."""
+        return self.source == self.target
 
     def subset(self, keep: np.ndarray) -> MovedReturns:
         return MovedReturns(self.uv[keep], self.z[keep], self.rings[keep], self.source[keep],
-                            self.uv_src[keep], self.z_src[keep])
+                            self.uv_src[keep], self.z_src[keep], self.target)
 
 
 def relative_to(poses: Mapping[int, np.ndarray], t: int, frames: list[int]) -> dict[int, np.ndarray]:
     """T_t_s (camera s -> camera t, metres) of every frame s in ``frames`` from T_world_cam per frame.
-    DataError-free: KeyError names the first frame without a pose."""
+    KeyError names the first frame (t or one of ``frames``) without a pose."""
     missing = [f for f in [t, *frames] if f not in poses]
     if missing:
         raise KeyError(missing[0])
@@ -135,4 +137,4 @@ def move_returns(drive: Drive, t: int, T_t_s: dict[int, np.ndarray], params: Spa
         uv_s, z_s = project(calib.K, X_s[inside])
         uv_s = np.where((z_s > 0)[:, None], uv_s, np.nan)
         parts.append((uv[inside], z[inside], rings[inside], np.full(int(inside.sum()), s, np.int64), uv_s, z_s))
-    return MovedReturns(*(np.concatenate(a) for a in zip(*parts, strict=True)))
+    return MovedReturns(*(np.concatenate(a) for a in zip(*parts, strict=True)), target=int(t))

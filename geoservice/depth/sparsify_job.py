@@ -80,10 +80,10 @@ def _frame_depth(drive: Drive, frame: int, params: SparsifyParams, imu: dict | N
         return (sd.depth if params.completion is None else complete(sd, params.completion)), entry
     acc = accumulated_returns(drive, frame, accumulation.poses, accumulation.params, params, imu)
     size = drive.calibration.image_size
-    depth = accumulated_map(acc.returns, size) if params.completion is None else \
-        complete_accumulated(acc.returns, size, params.completion)
+    sparse = accumulated_map(acc.returns, size)
+    depth = sparse if params.completion is None else complete_accumulated(acc.returns, size, params.completion)
     entry.update(window_frames=acc.frames, other_points=acc.other_points, dropped=acc.dropped,
-                 accumulated_pixels=int((accumulated_map(acc.returns, size) > 0).sum()))
+                 accumulated_pixels=int((sparse > 0).sum()))
     return depth, entry
 
 

@@ -6,7 +6,6 @@ ground truth."""
 
 from __future__ import annotations
 
-import hashlib
 import os
 from pathlib import Path
 
@@ -19,7 +18,7 @@ from geoservice.geometry.se3 import relative
 from geoservice.kitti.drive import Drive
 from geoservice.poses.cache import PoseCache
 from geoservice.poses.drive_poses import cache_trajectory
-from learn.data.frame_cache import FrameCache, sparsify_key
+from learn.data.frame_cache import FrameCache, accumulated_key
 from learn.data.ground_truth import ground_truth_depth
 from learn.data.pose_source import PoseSource
 from learn.data.resize import resize_image
@@ -58,6 +57,7 @@ class DriveReads:
         self._imu_poses: dict[int, dict[int, np.ndarray] | None] = {}
         self._images: dict[tuple[int, int], tuple[np.ndarray, tuple[int, int]]] = {}
         self._trajectories: dict[int, dict[int, np.ndarray]] = {}
+        self._accumulated_keys: dict[int, str] = {}
         cfg = self.config
         self._frames = None if cfg.cache_dir is None else FrameCache(cfg.cache_dir, (cfg.width, cfg.height),
                                                                        cfg.sparsify)
@@ -65,7 +65,8 @@ class DriveReads:
     def __getstate__(self) -> dict:
         # The SQLite connection cannot cross processes; workers reopen the cache.
         state = self.__dict__.copy()
-        for k in ("_cache", "_cache_pid", "_camera_poses", "_imu_poses", "_images", "_trajectories"):
+        for k in ("_cache", "_cache_pid", "_camera_poses", "_imu_poses", "_images", "_trajectories",
+                  "_accumulated_keys"):
             state.pop(k, None)
         return state
 
@@ -173,10 +174,9 @@ class DriveReads:
 
         if self._frames is None:
             return make()
-        poses = self.trajectory(di)
-        digest = hashlib.sha1(b"".join(np.asarray(poses[f]).tobytes() for f in sorted(poses))).hexdigest()[:10]
-        key = f"{params.window.before}-{params.window.after}_{'-'.join(params.filters)}_{digest}"
-        return self._frames.accumulated(drive, frame, f"{sparsify_key(self.config.sparsify)}_{key}", make)
+        if di not in self._accumulated_keys:   # once per drive and process: it hashes the poses
+            self._accumulated_keys[di] = accumulated_key(self.config.sparsify, params, self.trajectory(di))
+        return self._frames.accumulated(drive, frame, self._accumulated_keys[di], make)
 
     def ground_truth(self, drive: Drive, frame: int, shape: tuple[int, int]) -> np.ndarray:
         """(H, W) float32 metres; zeros where the requested source has nothing for this frame, so

@@ -15,6 +15,7 @@ targets, ``accumulated_<key>/<frame>.npz`` (``uv``, ``z`` of the frame's returns
 
 from __future__ import annotations
 
+import hashlib
 import io
 import zipfile
 from collections.abc import Callable
@@ -22,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from geoservice.depth.accumulated_depth import AccumulateParams
 from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.fileio import atomic_write_bytes
 from geoservice.kitti.drive import Drive
@@ -34,6 +36,14 @@ def sparsify_key(params: SparsifyParams) -> str:
     return f"b{params.beams}_r{rings}_m{int(params.motion_compensation)}"
 
 
+def accumulated_key(sparsify: SparsifyParams, params: AccumulateParams, poses: dict[int, np.ndarray]) -> str:
+    """A folder name that changes whenever a frame's accumulated returns would: the sparsification, the
+    window, the filters and a digest of the poses (T_world_cam per frame) they are moved with."""
+    digest = hashlib.sha1(b"".join(np.asarray(poses[f]).tobytes() for f in sorted(poses))).hexdigest()[:10]
+    window = params.window
+    return f"{sparsify_key(sparsify)}_{window.before}-{window.after}_{'-'.join(params.filters)}_{digest}"
+
+
 def _npy_bytes(array: np.ndarray) -> bytes:
     buf = io.BytesIO()
     np.save(buf, array, allow_pickle=False)
@@ -44,6 +54,20 @@ def _npz_bytes(**arrays: np.ndarray) -> bytes:
     buf = io.BytesIO()
     np.savez(buf, **arrays)
     return buf.getvalue()
+
+
+def _load_or_make(path: Path, names: tuple[str, ...], make: Callable[[], tuple[np.ndarray, ...]]
+                  ) -> tuple[np.ndarray, ...]:
+    """The arrays ``names`` of the .npz entry at ``path``, or, when it is missing, unreadable or lacks
+    one of them (an entry of an older cache), those ``make()`` returns, written there atomically."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return tuple(f[n] for n in names)
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile):
+        pass
+    arrays = make()
+    atomic_write_bytes(path, _npz_bytes(**dict(zip(names, arrays, strict=True))), durable=False)
+    return arrays
 
 
 class FrameCache:
@@ -83,15 +107,12 @@ class FrameCache:
         """(M, 2) float64 sub-pixel coordinates in the full-size image, (M,) float32 metres and (M,)
         ring ids of the frame's kept N-beam returns (as :func:`geoservice.depth.sparsify.frame_sparse_depth`
         gives them). An entry of an older cache, without the rings, is made again."""
-        path = self.lidar_path(drive, frame)
-        try:
-            with np.load(path, allow_pickle=False) as f:
-                return f["uv"], f["z"], f["rings"]
-        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile):
-            pass
-        sd, _ = frame_sparse_depth(drive, frame, self.sparsify, imu_poses)
-        atomic_write_bytes(path, _npz_bytes(uv=sd.uv, z=sd.z, rings=sd.rings), durable=False)
-        return sd.uv, sd.z, sd.rings
+
+        def make() -> tuple[np.ndarray, ...]:
+            sd, _ = frame_sparse_depth(drive, frame, self.sparsify, imu_poses)
+            return sd.uv, sd.z, sd.rings
+
+        return _load_or_make(self.lidar_path(drive, frame), ("uv", "z", "rings"), make)
 
     def accumulated(self, drive: Drive, frame: int, key: str,
                     make: Callable[[], tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
@@ -99,11 +120,4 @@ class FrameCache:
         returns, kept under ``accumulated_<key>/`` (``key``: the window, the filters and the poses they
         were moved with); ``make()`` computes them on a miss."""
         path = self.root / drive.name / f"accumulated_{key}" / f"{frame:010d}.npz"
-        try:
-            with np.load(path, allow_pickle=False) as f:
-                return f["uv"], f["z"]
-        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile):
-            pass
-        uv, z = make()
-        atomic_write_bytes(path, _npz_bytes(uv=uv, z=z), durable=False)
-        return uv, z
+        return _load_or_make(path, ("uv", "z"), make)
