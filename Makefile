@@ -10,7 +10,10 @@ BIN := $(VENV)/bin
 TORCH ?= torch==2.13.0
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-learning lint install clean image image-run
+# A headless Chromium for the test of the offline /docs page (Debian's package; needs apt-get as root or sudo).
+BROWSER ?= chromium-headless-shell
+
+.PHONY: demo test test-learning lint install browser clean image image-run
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,11 +24,16 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+browser:
+	@command -v $(BROWSER) >/dev/null || command -v chromium >/dev/null || { \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq --no-install-recommends $(BROWSER); }
+
 demo: $(STAMP)
 	$(BIN)/lidartouch demo
 
 # pytest exits 5 when it collects no tests: that is a failure too.
-test: $(STAMP)
+test: $(STAMP) browser
 	$(BIN)/python -m pytest -q; rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest collected no tests" >&2; exit 1; fi; exit $$rc
 
 # The trainings that show learning works on real frames (pytest marker "learning"; not in CI).

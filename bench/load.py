@@ -263,13 +263,14 @@ def soak(url: str, eps: list[Endpoint], n: int, clients: int, headers: dict) -> 
     refused = sum(c == 503 for c in codes)
     errors = sum(c not in (200, 503) for c in codes)
     base = next((mb for k, mb in rss if k >= 500), rss[-1][1])
+    half = next((mb for k, mb in rss if k >= n // 2), rss[-1][1])   # the goal: the last half within 2 %
     print(f"soak: {n} requests ({', '.join(e.name for e in eps)} alternating), {clients} clients, {wall:.0f} s, "
           f"{n / wall:.2f} req/s")
     print_table([[k, f"{mb:.0f}", f"{100 * (mb / base - 1):+.1f}"] for k, mb in rss],
                 ["requests done", "server RSS MB", "vs request 500 %"])
     print_table([[n, errors, f"{100 * refused / n:.2f}", f"{_p(lat, 50):.0f}", f"{_p(lat, 99):.0f}",
-                  f"{100 * (rss[-1][1] / base - 1):+.1f}"]],
-                ["requests", "errors", "503 %", "p50 ms", "p99 ms", "RSS growth after 500 %"])
+                  f"{100 * (rss[-1][1] / base - 1):+.1f}", f"{100 * (rss[-1][1] / half - 1):+.1f}"]],
+                ["requests", "errors", "503 %", "p50 ms", "p99 ms", "RSS growth after 500 %", "last half %"])
     return 1 if errors else 0
 
 

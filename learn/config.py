@@ -13,6 +13,7 @@ from typing import Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from geoservice.depth.accumulated_depth import DEFAULT_FILTERS, FILTERS
 from geoservice.types import PoseMethod
 
 # The vocabulary of the configs, spelled once: the LiDAR loss modes and spaces of learn.losses.lidar,
@@ -49,6 +50,9 @@ class DataConfig(_Section):
                                                            "hold the filtered beams of its P frames before and F "
                                                            "after, moved into it with the pose cache's smoothed "
                                                            "poses (loss.lidar_target accumulated); None: off")
+    accumulate_filters: list[Literal[FILTERS]] = Field(
+        default_factory=lambda: list(DEFAULT_FILTERS),
+        description="the filters the accumulated targets pass (docs/geometry.md#accumulation); [] keeps every point")
     cache_images: bool = Field(False, description="keep the resized images in memory (small drives)")
     cache_dir: str | None = Field(None, description="folder where each frame, decoded at the training size, and "
                                                     "its N-beam LiDAR returns are kept for every worker and epoch "

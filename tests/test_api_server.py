@@ -72,7 +72,9 @@ def test_health_readiness_metrics_docs(client) -> None:
     r = client.get("/readyz")
     assert r.status_code == 200 and r.json()["ready"] and r.json()["checks"]["jobs"] == "running"
     assert [m["name"] for m in client.get("/v1/models").json()["models"]] == ["classical"]  # no network
-    assert "swagger" in client.get("/docs").text.lower()
+    docs = client.get("/docs").text
+    assert "swagger" in docs.lower() and "/static-offline-docs/swagger-ui-bundle.js" in docs and "cdn" not in docs
+    assert client.get("/static-offline-docs/swagger-ui-bundle.js").status_code == 200
     paths = client.get("/openapi.json").json()["paths"]
     assert {"/v1/depth", "/v1/sparse-depth", "/v1/pose", "/v1/poses", "/v1/pose-jobs"} <= set(paths)
     m = client.get("/metrics")

@@ -307,3 +307,14 @@ def test_a_service_without_a_model_does_not_import_torch(tmp_path: Path) -> None
     r, imported = _imported(["serve", "--check"], env=env)
     assert r.returncode == 0, r.stderr
     assert "torch" not in imported and "learn" not in imported and "fastapi" in imported
+
+
+def test_inference_does_not_import_the_training_parts() -> None:
+    """predict, evaluate and the service load a model without the dataset, the trainer, SciPy's k-d
+    tree or GTSAM (a third of a second of start-up, docs/benchmarks.md#predict)."""
+    probe = ("import sys, api.cli.predict, learn.deploy.inference; "
+             "print(','.join(m for m in ('learn.data.dataset', 'learn.training', 'scipy.spatial', 'gtsam', "
+             "'matplotlib', 'tensorboard') if m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "", r.stdout

@@ -1,5 +1,6 @@
 """The service image, run as documented (container/run.sh): health, readiness, depth of a real frame equal
-to the host's, a pose job over the mounted drive served by /v1/poses, uid 10001, a read-only root.
+to the host's, a pose job over the mounted drive served by /v1/poses, /docs and /redoc offline, uid 10001,
+a read-only root.
 
 Opt-in (it needs podman or docker and the image built with ``make image``): LIDARTOUCH_CONTAINER_TESTS=1.
 """
@@ -97,6 +98,15 @@ def test_the_container_answers_depth_as_the_host_predicts_it(container, real_dri
     want = predict_frame(DepthPredictor.load(trained_checkpoint, "cpu", "auto"), real_drive, 10)
     assert got.shape == want.shape
     assert np.max(np.abs(got - want) / want) < 1e-3
+
+
+def test_the_containers_docs_pages_work_offline(container) -> None:
+    """/docs and /redoc of the image, in headless Chromium that can reach nothing but the loopback."""
+    from browser import rendered_offline
+
+    _, _, url = container
+    assert rendered_offline(url + "/docs").count('class="opblock-summary-path"') >= 10
+    assert "/v1/depth" in rendered_offline(url + "/redoc")
 
 
 def test_a_pose_job_over_the_mounted_drive_is_then_served(container) -> None:

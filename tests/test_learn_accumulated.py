@@ -20,6 +20,7 @@ from geoservice.synth.writer import synthetic_ground_truth
 from learn.config import ConfigError, load_config
 from learn.data.dataset import DatasetConfig, DepthDataset
 from learn.losses.lidar import masked_loss
+from learn.training.trainer import dataset_config
 from learn.training.runlog import read_metrics
 
 SIZE = (96, 320)
@@ -97,6 +98,14 @@ def test_the_config_asks_for_window_and_target_together(tmp_path) -> None:
         load_config(None, ["data.accumulate=[-1, 2]", "loss.lidar_target=accumulated"])
     cfg = load_config(None, ["data.accumulate=[5, 0]", "loss.lidar_target=accumulated"])
     assert cfg.data.accumulate == [5, 0]
+    assert dataset_config(cfg).accumulate == AccumulateParams(Window(5, 0))   # the default filters
+    # The ablation's knob: the filters the targets pass, by name, reaching the dataset (and its cache key).
+    cfg = load_config(None, ["data.accumulate=[2, 2]", "loss.lidar_target=accumulated",
+                             "data.accumulate_filters=[occlusion]"])
+    assert dataset_config(cfg).accumulate.filters == ("occlusion",)
+    assert dataset_config(cfg, train=False).accumulate is None      # validation reads the 64-beam scan
+    with pytest.raises(ConfigError, match=r"data\.accumulate_filters"):
+        load_config(None, ["data.accumulate_filters=[sharpness]"])
 
 
 def test_a_run_on_accumulated_targets_supervises_more_pixels(tiny_drive, tmp_path) -> None:

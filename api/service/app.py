@@ -5,6 +5,7 @@ from __future__ import annotations
 from contextlib import asynccontextmanager
 
 from fastapi import Depends, FastAPI
+from fastapi_offline import FastAPIOffline
 from starlette.formparsers import MultiPartParser
 
 from api.service.io.uploads import BodyLimitMiddleware
@@ -36,7 +37,9 @@ def create_app(settings: Settings) -> FastAPI:
         finally:
             await state.stop()
 
-    app = FastAPI(title="lidartouch", description=DESCRIPTION, version=package_version(), lifespan=lifespan)
+    # FastAPI's own /docs and /redoc load Swagger UI and ReDoc from a CDN: blank in an air-gapped
+    # deployment. FastAPIOffline serves the copies its package ships (under /static-offline-docs).
+    app = FastAPIOffline(title="lidartouch", description=DESCRIPTION, version=package_version(), lifespan=lifespan)
     app.state.service = state
     install_error_handlers(app)
     install_contract(app, settings)

@@ -58,7 +58,7 @@ def dataset_config(cfg: TrainConfig, train: bool = True) -> DatasetConfig:
                          prior=None if cfg.model.prior == "none" else cfg.model.prior,
                          holdout_ring_prob=cfg.data.holdout_ring_prob if train else 0.0,
                          accumulate=None if cfg.data.accumulate is None or not train else
-                         AccumulateParams(Window(*cfg.data.accumulate)),
+                         AccumulateParams(Window(*cfg.data.accumulate), tuple(cfg.data.accumulate_filters)),
                          # Graphs for the batches the network is fed; evaluation predicts frame by frame.
                          graph_strides=network.graph_strides if train else (), graph_k=network.graph_k)
 
