@@ -7,6 +7,7 @@ process, nothing else running (median forward). The ratio run / network-alone is
 (>= 0.9). Default model: an untrained Monodepth2-L at 192x640 (speed needs no training).
 
     python bench/predict_drive.py [--checkpoint A.pt,B.onnx] [--frames 0:39] [--drive DIR] [--precision fp32]
+        [--rounds 3]
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ def main() -> None:
     ap.add_argument("--drive", default=None, help="default: the shared KITTI raw drive")
     ap.add_argument("--frames", default="0:39")
     ap.add_argument("--precision", default="auto", help="the command's --precision (default auto, its default)")
+    ap.add_argument("--rounds", type=int, default=3, help="runs of the command per model (default 3; the median ratio)")
     args = ap.parse_args()
     drive_path = Path(args.drive) if args.drive else real_drive_path()
     drive = open_drive(drive_path)
@@ -61,25 +63,39 @@ def main() -> None:
                   [untrained_checkpoint("monodepth2l", 192, 640, tmp / "md2l_192x640.pt")])
         print(f"{drive.name}, frames {args.frames} ({len(frames)}); {torch.get_num_threads()} CPU threads")
         print(f"{'model':28s} {'path':44s} {'command s':>9s} {'fps cmd':>8s} {'fps run':>8s} {'in run':>8s} "
-              f"{'fps net':>8s} {'run/net':>7s}")
+              f"{'fps net':>8s} {'run/net':>7s} {'start-up s':>10s}")
         print("fps cmd: frames / whole command; fps run: the run without start-up (predict.json); in run: the "
-              "network's own rate inside the run; fps net: the network alone, nothing else running")
+              "network's own rate inside the run; fps net: the network alone, nothing else running (the mean "
+              "of before and after the command); start-up: the command's seconds before its first frame and "
+              "after its last (interpreter, imports, model, warm-up)")
         for model in models:
-            out = tmp / f"out_{model.stem}"
-            t0 = time.perf_counter()
-            done = subprocess.run([exe, "predict", "--checkpoint", str(model), "--drive", str(drive_path), "--frames",
-                                   args.frames, "--out", str(out), "--quiet", "--precision", args.precision],
-                                  capture_output=True, text=True)
-            whole = time.perf_counter() - t0
-            if done.returncode:
-                sys.exit(done.stderr)
-            run = json.loads((out / "predict.json").read_text())
-            path = done.stderr.strip().splitlines()[0].split("; ", 1)[-1].split(" on ", 1)[-1]
-            net = network_alone_fps(model, drive, frames, args.precision)
-            print(f"{model.name:28s} {path[:44]:44s} {whole:9.1f} {len(frames) / whole:8.2f} "
-                  f"{run['frames_per_s']:8.2f} {run['network_frames_per_s']:8.2f} {net:8.2f} "
-                  f"{run['frames_per_s'] / net:7.2f}", flush=True)
+            ratios = []
+            for k in range(args.rounds):
+                row, ratio = one_round(exe, model, drive, drive_path, frames, args, tmp / f"out_{model.stem}_{k}")
+                ratios.append(ratio)
+                print(row, flush=True)
+            print(f"{model.name}: run/net median of {args.rounds} rounds {statistics.median(ratios):.2f}")
 
+
+def one_round(exe: str, model: Path, drive, drive_path: Path, frames: list[int], args, out: Path
+              ) -> tuple[str, float]:
+    """The command once, between two measures of the network alone (this machine's pace drifts by a
+    tenth from minute to minute: the ratio is taken against their mean); its table row and ratio."""
+    net_before = network_alone_fps(model, drive, frames, args.precision)
+    t0 = time.perf_counter()
+    done = subprocess.run([exe, "predict", "--checkpoint", str(model), "--drive", str(drive_path), "--frames",
+                           args.frames, "--out", str(out), "--quiet", "--precision", args.precision],
+                          capture_output=True, text=True)
+    whole = time.perf_counter() - t0
+    if done.returncode:
+        sys.exit(done.stderr)
+    run = json.loads((out / "predict.json").read_text())
+    path = done.stderr.strip().splitlines()[0].split("; ", 1)[-1].split(" on ", 1)[-1]
+    net = (net_before + network_alone_fps(model, drive, frames, args.precision)) / 2
+    ratio = run["frames_per_s"] / net
+    row = (f"{model.name:28s} {path[:44]:44s} {whole:9.1f} {len(frames) / whole:8.2f} {run['frames_per_s']:8.2f} "
+           f"{run['network_frames_per_s']:8.2f} {net:8.2f} {ratio:7.2f} {whole - run['seconds']:10.2f}")
+    return row, ratio
 
 if __name__ == "__main__":
     main()

@@ -12,15 +12,17 @@ from __future__ import annotations
 import io
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import nn
 
 from geoservice.errors import DataError
 from geoservice.fileio import atomic_write_bytes
-from learn.config import TrainConfig
 from learn.networks.depth_net import build_depth_net, network_class, resolve_layers
+
+if TYPE_CHECKING:   # annotations only: inference does not import the training config (pydantic)
+    from learn.config import TrainConfig
 
 FORMAT = "lidartouch-checkpoint/1"
 

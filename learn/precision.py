@@ -14,10 +14,13 @@ from __future__ import annotations
 from contextlib import AbstractContextManager
 from functools import cache
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
-from learn.config import Precision
+if TYPE_CHECKING:   # annotations only: inference does not import the training config (pydantic)
+    from learn.config import Precision
+
 
 # /proc/cpuinfo flags of the instructions that compute bf16 natively.
 BF16_CPU_FLAGS = ("avx512_bf16", "amx_bf16")

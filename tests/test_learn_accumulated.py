@@ -20,8 +20,8 @@ from geoservice.synth.writer import synthetic_ground_truth
 from learn.config import ConfigError, load_config
 from learn.data.dataset import DatasetConfig, DepthDataset
 from learn.losses.lidar import masked_loss
-from learn.training.trainer import dataset_config
 from learn.training.runlog import read_metrics
+from learn.training.trainer import dataset_config
 
 SIZE = (96, 320)
 

@@ -7,6 +7,7 @@ commands and ``--help`` never import torch (the learning commands do, when they 
 from __future__ import annotations
 
 import argparse
+import gc
 import re
 import sys
 from collections.abc import Iterable, Sequence
@@ -91,5 +92,14 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def entry() -> None:
+    """The ``lidartouch`` command: :func:`main`, then an exit that skips the interpreter's last
+    collection of every object (a quarter of a second once torch is imported: the objects are frozen
+    out of the collector, not leaked; their finalisers and atexit handlers still run)."""
+    code = main()
+    gc.freeze()
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -4,8 +4,10 @@ folder of images or a video in one process (:mod:`api.frames.runner`)."""
 from __future__ import annotations
 
 import argparse
+import gc
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from api.cli.common import CommandError, add_inference_options, announce
@@ -20,6 +22,9 @@ from geoservice.kitti.drive import open_drive
 from geoservice.kitti.scan import load_scan
 from geoservice.types import Calibration, SparseDepth
 from learn.deploy.inference import DepthPredictor
+
+# Frames per forward in predict --drive / --images / --video (docs/benchmarks.md#predict).
+BATCH = 2
 
 
 def configure(p: argparse.ArgumentParser) -> None:
@@ -137,7 +142,14 @@ def run_many(args: argparse.Namespace) -> int:
         raise CommandError(f"this {predictor.spec.arch} checkpoint needs the LiDAR: give --scans (and --calib), "
                            "or a --drive with its velodyne_points")
     announce(predictor, f"{len(source)} frames; ")
+    # OpenCV's own worker threads (made at its first call, at the caller's priority) decoded and resized
+    # beside the network's threads at the same priority, slowing it by a tenth on 2 cores: the loader
+    # and the writer decode and encode in their own (lower-priority) threads alone.
+    cv2.setNumThreads(1)
     predictor.warm_up()
+    # The imported libraries' and the model's objects out of the collector's way: its full passes over
+    # them, triggered by the frames' allocations, would run on the network's cores.
+    gc.freeze()
 
     def prepare(frame: Frame) -> tuple[tuple, tuple[int, int], np.ndarray | None]:
         # In the loader thread: the scan projected, the network's inputs made (resize, prior).
@@ -149,11 +161,13 @@ def run_many(args: argparse.Namespace) -> int:
             raise CommandError(str(exc)) from None
         return inputs, frame.image.shape[:2], None if sparse is None else sparse.depth
 
-    def infer(prepared: tuple[tuple, tuple[int, int], np.ndarray | None]) -> Inferred:
-        inputs, size, lidar = prepared
-        return Inferred(predictor.predict_inputs(inputs, size), predictor.last_network_s, lidar)
+    def infer(batch: list[tuple[tuple, tuple[int, int], np.ndarray | None]]) -> list[Inferred]:
+        depths = predictor.predict_batch([inputs for inputs, _, _ in batch], [size for _, size, _ in batch])
+        each_s = predictor.last_network_s / len(batch)
+        return [Inferred(depth, each_s, lidar) for depth, (_, _, lidar) in zip(depths, batch, strict=True)]
 
     summary = run_frames(source, prepare, infer, args.out, predictor.spec.max_depth if args.preview else None,
-                         args.skip_existing, progress=not args.quiet, info={"model": predictor.info})
+                         args.skip_existing, progress=not args.quiet, info={"model": predictor.info},
+                         batch=BATCH)
     print(f"{args.out}: {summary.line()}")
     return 0

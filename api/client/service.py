@@ -113,8 +113,8 @@ class ServiceClient:
                 files.update(calibration)
             return files
 
-        def infer(files: dict[str, Upload]) -> Inferred:
-            return Inferred(self.depth(files, beams=beams))
+        def infer(batch: list[dict[str, Upload]]) -> list[Inferred]:
+            return [Inferred(self.depth(files, beams=beams)) for files in batch]
 
         return run_frames(source, prepare, infer, out_dir, skip_existing=skip_existing, progress=progress,
                           info={"service": str(self.http.base_url)})

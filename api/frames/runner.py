@@ -84,6 +84,23 @@ def _lower_priority() -> None:
         pass   # elsewhere the threads keep the process's priority
 
 
+def _next_batch(ahead: deque[Future], loader: ThreadPoolExecutor, next_inputs: Callable[[], Any], batch: int
+                ) -> tuple[list, BaseException | None]:
+    """Up to ``batch`` prepared frames from the loader's queue (refilled as they are taken), and the
+    error of a frame that failed to load (the frames before it in the batch are kept)."""
+    items: list = []
+    while len(items) < batch and ahead:
+        try:
+            item = ahead.popleft().result()
+        except Exception as exc:
+            return items, exc
+        if item is None:
+            break
+        ahead.append(loader.submit(next_inputs))
+        items.append(item)
+    return items, None
+
+
 def _write(out: Path, frame: Frame, result: Inferred, preview_max_depth: float | None) -> None:
     write_depth_png(out / f"{frame.name}.png", result.depth)
     if preview_max_depth is not None:
@@ -91,11 +108,12 @@ def _write(out: Path, frame: Frame, result: Inferred, preview_max_depth: float |
                   depth_preview(frame.image, result.depth, result.lidar, preview_max_depth))
 
 
-def run_frames(source: FrameSource, prepare: Callable[[Frame], Any], infer: Callable[[Any], Inferred],
+def run_frames(source: FrameSource, prepare: Callable[[Frame], Any], infer: Callable[[list[Any]], list[Inferred]],
                out_dir: str | Path, preview_max_depth: float | None = None, skip_existing: bool = False,
-               progress: bool = True, info: dict | None = None) -> RunSummary:
+               progress: bool = True, info: dict | None = None, batch: int = 1) -> RunSummary:
     """Depth of every frame of ``source`` into ``out_dir``/<name>.png (and <name>.preview.png with a
-    ``preview_max_depth``, metres); ``OUT/predict.json`` gets the summary and ``info`` at the end."""
+    ``preview_max_depth``, metres); ``OUT/predict.json`` gets the summary and ``info`` at the end.
+    ``infer`` gets the prepared inputs of up to ``batch`` frames at once and gives one result each."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     todo = [not (skip_existing and (out / f"{n}.png").is_file()) for n in source.names]
@@ -113,22 +131,23 @@ def run_frames(source: FrameSource, prepare: Callable[[Frame], Any], infer: Call
     with ThreadPoolExecutor(1, "frame-loader", _lower_priority) as loader, \
             ThreadPoolExecutor(1, "frame-writer", _lower_priority) as writer, \
             tqdm(total=sum(todo), unit="frame", disable=not progress, desc=f"depth -> {out}") as bar:
-        ahead: deque[Future] = deque(loader.submit(next_inputs) for _ in range(PREFETCH))
+        ahead: deque[Future] = deque(loader.submit(next_inputs) for _ in range(PREFETCH + batch - 1))
         written: deque[Future] = deque()
-        while True:
-            item = ahead.popleft().result()
-            if item is None:
+        failed: BaseException | None = None
+        while failed is None:
+            items, failed = _next_batch(ahead, loader, next_inputs, batch)
+            if not items:
                 break
-            ahead.append(loader.submit(next_inputs))
-            frame, inputs = item
-            result = infer(inputs)
-            network.append(result.network_s)
-            written.append(writer.submit(_write, out, frame, result, preview_max_depth))
-            while written and (written[0].done() or len(written) > PREFETCH):
+            for (frame, _), result in zip(items, infer([inputs for _, inputs in items]), strict=True):
+                network.append(result.network_s)
+                written.append(writer.submit(_write, out, frame, result, preview_max_depth))
+            while written and (written[0].done() or len(written) > PREFETCH + batch - 1):
                 written.popleft().result()
-            bar.update(1)
+            bar.update(len(items))
         for w in written:
             w.result()
+        if failed is not None:   # the frames before the bad one are written: raise its error now
+            raise failed
     known = None if None in network else float(sum(network))
     summary = RunSummary(len(network), len(todo) - sum(todo), time.perf_counter() - t0, known)
     record = {**asdict(summary), "frames_per_s": summary.frames_per_s,

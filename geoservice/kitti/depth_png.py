@@ -43,6 +43,10 @@ FAST_PNG = [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE, cv2.IMWRITE_PNG
 # filter, a higher level) make streams that inflate slowly: a 4-beam KITTI map of 1242x375 is 7.7 KB
 # and decodes in 5.2 ms with them, 8.2 KB and 1.4 ms without; a 64-beam map 79 KB in 5.6 ms, 60 KB in 2.7.
 SPARSE_PNG = [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE, cv2.IMWRITE_PNG_COMPRESSION, 1]
+# Dense maps (a network's depth, a completion): the "up" row filter, zlib level 1. Such maps are smooth
+# from row to row: on 1242x375 maps of the CPU recipe's network this is 240 KB, encoded in 8.9 ms and
+# decoded in 3.8 ms, against 470 KB, 11.7 ms and 6.1 ms with OpenCV's defaults (docs/benchmarks.md#predict).
+DENSE_PNG = [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP, cv2.IMWRITE_PNG_COMPRESSION, 1]
 # At most this fraction of valid pixels makes a map sparse.
 SPARSE_FRACTION = 0.25
 
@@ -50,14 +54,15 @@ SPARSE_FRACTION = 0.25
 def encode_depth_png(depth: np.ndarray, fast: bool = False) -> bytes:
     """KITTI depth PNG bytes of (H, W) metres; ``fast``: uncompressed (answers on a fast link, where
     8 ms of compression costs more than the bytes it saves). A sparse map (at most a quarter of its
-    pixels valid: a projected scan) is deflated without row filters, so that it decodes fast."""
+    pixels valid: a projected scan) is deflated without row filters, so that it decodes fast; a dense one
+    with the "up" filter (:data:`DENSE_PNG`)."""
     values = depth_to_uint16(depth)
     if fast:
         params = FAST_PNG
     elif np.count_nonzero(values) <= SPARSE_FRACTION * values.size:
         params = SPARSE_PNG
     else:
-        params = []
+        params = DENSE_PNG
     ok, buf = cv2.imencode(".png", values, params)
     if not ok:
         raise ValueError("PNG encoding failed")

@@ -4,13 +4,17 @@ an exported file (fp32 or int8, as exported)."""
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 
-from learn.config import Precision
 from learn.deploy.onnx_network import OnnxNetwork
 from learn.networks.base import DepthNet, cast_weights_for_autocast
 from learn.networks.depth_decoder import DepthDecoder
 from learn.precision import autocast, autocast_dtype, precision_name
+
+if TYPE_CHECKING:   # annotations only: inference does not import the training config (pydantic)
+    from learn.config import Precision
 
 
 class TorchBackend:
@@ -39,7 +43,7 @@ class TorchBackend:
         return precision_name(self.dtype)
 
     def disparity(self, inputs: list[torch.Tensor]) -> torch.Tensor:
-        """The (1, 1, h, w) disparity of scale 0 for the network's inputs (any device)."""
+        """The (B, 1, h, w) disparity of scale 0 for the network's (B, ...) inputs (any device)."""
         with autocast(self.device, self.dtype):
             disp = self.network(*(t.to(self.device) for t in inputs))[0]
         if self.device.type == "cuda":

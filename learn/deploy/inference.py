@@ -13,6 +13,7 @@ import os
 import threading
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -22,13 +23,15 @@ from geoservice.errors import DataError
 from geoservice.kitti.drive import Drive
 from geoservice.types import SparseDepth
 from learn.checkpoint import Checkpoint, ModelSpec, load_checkpoint
-from learn.config import Precision
 from learn.deploy import int8_cpu
 from learn.deploy.backends import OnnxBackend, TorchBackend
 from learn.deploy.inputs import Inputs, drive_inputs, drive_lidar, image_inputs
 from learn.deploy.onnx_network import OnnxNetwork, is_onnx_path
 from learn.networks.base import DepthNet, disp_to_depth
 from learn.networks.depth_net import DISPLAY_NAMES
+
+if TYPE_CHECKING:   # annotations only: inference does not import the training config (pydantic)
+    from learn.config import Precision
 
 
 def use_available_cpus() -> int:
@@ -165,10 +168,21 @@ class DepthPredictor:
     def predict_inputs(self, inputs: tuple[torch.Tensor | None, ...], size: tuple[int, int]) -> np.ndarray:
         """(H, W) = ``size`` float32 metres from what :meth:`inputs` made of an image of that size (a
         caller may make the inputs of the next frame in another thread meanwhile)."""
+        return self.predict_batch([inputs], [size])[0]
+
+    def predict_batch(self, batch: list[tuple[torch.Tensor | None, ...]], sizes: list[tuple[int, int]]
+                      ) -> list[np.ndarray]:
+        """One (H, W) = ``sizes[i]`` float32 metres map per element of ``batch`` (each what :meth:`inputs`
+        made of an image of that size), from one forward of them all: on a CPU a batch of two frames
+        keeps both cores busier than one frame at a time (docs/benchmarks.md#predict)."""
         with self._lock, torch.inference_mode():
             t0 = time.perf_counter()
-            disp = self.runtime.disparity([t for t in inputs if t is not None])
+            stacked = [torch.cat(ts) for ts in zip(*batch, strict=True) if ts[0] is not None]
+            disp = self.runtime.disparity(stacked)
             self.last_network_s = time.perf_counter() - t0
-            disp = F.interpolate(disp.float(), size=tuple(size), mode="bilinear", align_corners=False)
-            depth = disp_to_depth(disp, self.spec.min_depth, self.spec.max_depth) * self.spec.depth_scale
-        return depth[0, 0].float().cpu().numpy()
+            out = []
+            for i, size in enumerate(sizes):
+                d = F.interpolate(disp[i:i + 1].float(), size=tuple(size), mode="bilinear", align_corners=False)
+                depth = disp_to_depth(d, self.spec.min_depth, self.spec.max_depth) * self.spec.depth_scale
+                out.append(depth[0, 0].float().cpu().numpy())
+        return out
