@@ -12,6 +12,7 @@ import anyio
 from anyio import to_thread
 from fastapi import Depends, Request
 
+from api.service.heap import HeapTrimmer
 from api.service.jobs.runner import JobRunner, RunnerConfig
 from api.service.jobs.store import JobStore
 from api.service.model import DepthModel
@@ -35,6 +36,7 @@ class ServiceState:
     started: float = field(default_factory=time.time)
     draining: bool = False
     gates: dict[str, Gate] = field(default_factory=dict)
+    heap: HeapTrimmer = field(default_factory=HeapTrimmer)
     _limiter: anyio.CapacityLimiter | None = None
 
     @classmethod
@@ -67,6 +69,7 @@ class ServiceState:
 
     async def start(self) -> None:
         self._limiter = anyio.CapacityLimiter(self._threads())
+        self.heap.start()
         if self.runner is not None:
             self.runner.start()
 
@@ -79,6 +82,7 @@ class ServiceState:
             self.jobs.close()
         if self.model is not None:
             await to_thread.run_sync(self.model.close)
+        self.heap.stop()
 
     def _threads(self) -> int:
         """Worker threads for compute: every kind's concurrency at once."""
