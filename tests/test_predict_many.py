@@ -85,6 +85,13 @@ def test_predict_a_folder_of_images_with_their_scans(real_drive, trained_checkpo
     assert main([*args, "--scans", str(scans)]) == 2
     assert "frame2.png" in capsys.readouterr().err
     assert {p.name for p in out.glob("*.png")} == {"frame0.png", "frame1.png"}
+    # The same inside a batch (predict runs two frames per forward): frame 0 is still written.
+    shutil.copy(real_drive.image_path(2), images / "frame2.png")
+    (images / "frame1.png").write_bytes(b"not a png")
+    shutil.rmtree(out)
+    assert main([*args, "--scans", str(scans)]) == 2
+    assert "frame1.png" in capsys.readouterr().err
+    assert {p.name for p in out.glob("*.png")} == {"frame0.png"}
     # A scan missing for an image is said up front.
     (scans / "frame3.bin").unlink()
     assert main([*args, "--scans", str(scans)]) == 2
