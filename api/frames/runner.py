@@ -131,7 +131,8 @@ def run_frames(source: FrameSource, prepare: Callable[[Frame], Any], infer: Call
     with ThreadPoolExecutor(1, "frame-loader", _lower_priority) as loader, \
             ThreadPoolExecutor(1, "frame-writer", _lower_priority) as writer, \
             tqdm(total=sum(todo), unit="frame", disable=not progress, desc=f"depth -> {out}") as bar:
-        ahead: deque[Future] = deque(loader.submit(next_inputs) for _ in range(PREFETCH + batch - 1))
+        depth = PREFETCH + batch - 1   # frames decoded ahead, and results waiting to be written
+        ahead: deque[Future] = deque(loader.submit(next_inputs) for _ in range(depth))
         written: deque[Future] = deque()
         failed: BaseException | None = None
         while failed is None:
@@ -141,7 +142,7 @@ def run_frames(source: FrameSource, prepare: Callable[[Frame], Any], infer: Call
             for (frame, _), result in zip(items, infer([inputs for _, inputs in items]), strict=True):
                 network.append(result.network_s)
                 written.append(writer.submit(_write, out, frame, result, preview_max_depth))
-            while written and (written[0].done() or len(written) > PREFETCH + batch - 1):
+            while written and (written[0].done() or len(written) > depth):
                 written.popleft().result()
             bar.update(len(items))
         for w in written:
