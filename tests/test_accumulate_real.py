@@ -102,17 +102,22 @@ def test_frames_without_a_pose_are_refused(real_excerpt, real_drive_path, tmp_pa
 
 
 def test_evaluate_prints_the_accumulated_classical_row_beside_the_single_frame_ones(
-        trained_checkpoint, real_drive, real_drive_path, real_pose_cache, trajectory, capsys) -> None:
-    assert main(["evaluate", "--checkpoint", str(trained_checkpoint), "--drive", str(real_drive_path),
-                 "--accumulate", "5", "--pose-cache", str(real_pose_cache), "--json", "-q"]) == 0
+        trained_checkpoint, data_root, real_drive, real_pose_cache, trajectory, tmp_path, capsys) -> None:
+    # Frames of a split: the first has fewer than 5 frames before it, the others their whole window.
+    frames = [2, 17, 33, 50]
+    split = tmp_path / "split.txt"
+    split.write_text("".join(f"{NAME}/image_02/data/{f:010d}.png\n" for f in frames))
+    assert main(["evaluate", "--checkpoint", str(trained_checkpoint), "--kitti-root", str(data_root / "kitti_raw"),
+                 "--split", str(split), "--accumulate", "5", "--pose-cache", str(real_pose_cache), "--json",
+                 "-q"]) == 0
     rows = json.loads(capsys.readouterr().out)["classical"]
     label = "ground completion of the 4 beams with those of 5:0 frames before, filtered"
     assert {"ring interpolation of the 4 beams, ground plane below", label} <= set(rows)
-    assert rows[label]["count"] == 51
+    assert rows[label]["count"] == len(frames)
     # The same frames, the same ground truth: the accumulated row is the library's completion scored.
     m = MetricsAccumulator(rescale=False)
     size = real_drive.calibration.image_size
-    for f in real_drive.paired_frames:
+    for f in frames:
         acc = accumulated_returns(real_drive, f, trajectory, AccumulateParams(Window(5, 0)), SPARSIFY)
         m.update(complete_accumulated(acc.returns, size, "ground"), find_ground_truth(real_drive, f, "auto")[0])
     assert rows[label]["abs_rel"] == pytest.approx(m.result().abs_rel, rel=1e-12)

@@ -17,15 +17,17 @@ from api.service.settings import Settings
 
 EXAMPLES = 5  # per operation and phase (the coverage phase tries every boundary whatever this number)
 # The run with keys checks what keys change (401s, the declared security scheme, ignored authentication)
-# on every operation's examples and fuzzed requests; the coverage phase's boundaries (~600 requests, most
-# of a run's time) and the stateful links are those of the run without keys.
-PHASES = {(): "examples,coverage,fuzzing,stateful", ("a-key",): "examples,fuzzing"}
+# on every operation's examples and fuzzed requests; the stateful links are those of the run without keys.
+# The coverage phase (every boundary of every operation: ~600 requests, 45 s here) runs in the slow tier.
+RUNS = {"no keys": ((), "examples,fuzzing,stateful"), "with keys": (("a-key",), "examples,fuzzing"),
+        "boundaries": ((), "coverage")}
 REPO = Path(__file__).resolve().parents[1]
 ERROR_OUT = "#/components/schemas/ErrorOut"
 
 
-@pytest.mark.parametrize("keys", [(), ("a-key",)], ids=["no keys", "with keys"])
-def test_schemathesis_finds_no_failure(trained_checkpoint, real_excerpt, tmp_path, keys) -> None:
+@pytest.mark.parametrize("run_name", ["no keys", "with keys", pytest.param("boundaries", marks=pytest.mark.learning)])
+def test_schemathesis_finds_no_failure(trained_checkpoint, real_excerpt, tmp_path, run_name) -> None:
+    keys, phases = RUNS[run_name]
     cli = shutil.which("schemathesis", path=str(Path(sys.executable).parent)) or shutil.which("schemathesis")
     if cli is None:
         pytest.skip("schemathesis is not installed (pip install 'lidartouch[dev]')")
@@ -37,7 +39,7 @@ def test_schemathesis_finds_no_failure(trained_checkpoint, real_excerpt, tmp_pat
     with serve_in_background(settings) as url:
         cmd = [cli, "--config-file", str(REPO / "schemathesis.toml"), "run", f"{url}/openapi.json", "--checks", "all",
                "--max-examples", str(EXAMPLES), "--seed", "5", "--workers", "1", "--no-shrink",
-               "--request-timeout", "60", "--phases", PHASES[keys], "--max-failures", "5"]
+               "--request-timeout", "60", "--phases", phases, "--max-failures", "5"]
         if keys:
             cmd += ["-H", f"X-API-Key: {keys[0]}"]
         run = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)  # its cache there

@@ -1,7 +1,6 @@
 """ONNX export (``lidartouch export``) of every network, and the exported file run by predict, evaluate
 and the service (ONNX Runtime) with the depth of the checkpoint it came from. The files are the
-session's exports of its small trained checkpoints (tests/conftest.py: ``exported``); every network's
-depth through the file against its checkpoint is checked in tests/test_learning_path.py."""
+session's exports of its small trained checkpoints (tests/conftest.py: ``exported``)."""
 
 from __future__ import annotations
 
@@ -41,7 +40,13 @@ def frame10(real_drive):
             real_drive.calibration.K)
 
 
-@pytest.mark.parametrize("arch", ARCHS)
+# The export of a network traces it for 10-40 s here. make test exports one network of each set of inputs
+# (the image; the image and its LiDAR; those and the intrinsics); the learning tier exports the others.
+IN_THE_SLOW_TIER = {"s2d", "nlspn", "san"}
+
+
+@pytest.mark.parametrize("arch", [pytest.param(a, marks=pytest.mark.learning) if a in IN_THE_SLOW_TIER else a
+                                  for a in ARCHS])
 def test_every_network_exports_a_checked_file_that_predicts_the_checkpoints_depth(arch, trained, exported,
                                                                                    frame10) -> None:
     ckpt = load_checkpoint(trained(arch).checkpoint)

@@ -1,6 +1,6 @@
 """The learning path, end to end and deterministic, for every network: it overfits one real frame
 (tests/learning_check.py), and its checkpoint gives one and the same depth through ``lidartouch
-predict``, ``POST /v1/depth`` and its ONNX export."""
+predict`` and ``POST /v1/depth`` (its ONNX export's depth against it: tests/test_export.py)."""
 
 from __future__ import annotations
 
@@ -19,8 +19,6 @@ from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.kitti.depth_png import decode_depth_png, read_depth_png
 from learn.networks.depth_net import ARCHS, LIDAR_ARCHS
 
-# The ONNX file against its checkpoint: relative depth difference at the 99th percentile (learn.deploy.export).
-ONNX_TOLERANCE = 1e-3
 # A KITTI depth PNG holds metres x 256, rounded.
 PNG_STEP = 1 / 256
 
@@ -52,8 +50,8 @@ def test_the_overfit_check_holds_for_other_seeds(arch: str, seed: int, real_driv
 
 
 @pytest.mark.parametrize("arch", ARCHS)
-def test_a_checkpoint_gives_one_depth_through_predict_the_service_and_onnx(arch: str, trained, exported, real_drive,
-                                                                            tmp_path: Path) -> None:
+def test_a_checkpoint_gives_one_depth_through_predict_and_the_service(arch: str, trained, real_drive,
+                                                                       tmp_path: Path) -> None:
     from learn.deploy.inference import DepthPredictor
 
     checkpoint = trained(arch).checkpoint
@@ -87,5 +85,3 @@ def test_a_checkpoint_gives_one_depth_through_predict_the_service_and_onnx(arch:
     else:
         assert without.status_code == 200
 
-    by_onnx = DepthPredictor.load(exported(arch).path).predict(real_drive.image(FRAME), lidar, K)
-    assert np.percentile(np.abs(by_onnx - want) / want, 99) <= ONNX_TOLERANCE
