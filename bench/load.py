@@ -26,8 +26,8 @@ untrained network of that size (speed needs no training).
 while a prober asks /healthz every 0.1 s: accepted requests' p50/p99, the refused ones (503 with
 Retry-After) and how fast they were refused, any other error, /healthz's slowest answer, and whether
 the server serves normally right after. --soak N: N requests, depth and pose alternating, from
---clients' first count of clients: the server's resident memory every 500 requests, the refused
-fraction, p50/p99 of the accepted, errors.
+--clients' first count of clients: the server's resident memory, read every second, as the median of
+each tenth of the requests, the refused fraction, p50/p99 of the accepted, errors.
 
     python bench/load.py --model monodepth2l@96x320 --burst 64
     python bench/load.py --model monodepth2l@96x320 --soak 10000 --clients 4
@@ -228,49 +228,59 @@ def burst(url: str, ep: Endpoint, n: int, headers: dict) -> int:
 
 
 def soak(url: str, eps: list[Endpoint], n: int, clients: int, headers: dict) -> int:
-    """``n`` requests cycling through ``eps`` from ``clients`` threads; the server's RSS every 500."""
-    lock = threading.Lock()
+    """``n`` requests cycling through ``eps`` from ``clients`` threads. The server's RSS is read every
+    second: one reading holds the buffers of the requests in flight (tens of MB each), so the table
+    gives, for every tenth of the requests, the median of the readings taken while it was served."""
+    lock, stop = threading.Lock(), threading.Event()
     counter = iter(range(n))
     codes: list[int] = []
     lat: list[float] = []
-    rss: list[tuple[int, float]] = []
-    with httpx.Client(base_url=url, timeout=60, headers=headers) as m:
-        rss.append((0, rss_mb(m)))
+    readings: list[tuple[int, float]] = []          # (requests done, RSS MB)
+    block = max(n // 10, 1)
 
-        def loop() -> None:
-            with httpx.Client(base_url=url, timeout=300, headers=headers) as c:
-                while True:
-                    with lock:
-                        i = next(counter, None)
-                    if i is None:
-                        return
-                    code, s, _, _ = _send(c, eps[i % len(eps)])
-                    with lock:
-                        codes.append(code)
-                        if code == 200:
-                            lat.append(s * 1000)
-                        if len(codes) % 500 == 0:
-                            rss.append((len(codes), rss_mb(m)))
+    def monitor() -> None:
+        with httpx.Client(base_url=url, timeout=60, headers=headers) as m:
+            while not stop.wait(1.0):
+                readings.append((len(codes), rss_mb(m)))
 
-        t0 = time.perf_counter()
-        threads = [threading.Thread(target=loop) for _ in range(clients)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
-        wall = time.perf_counter() - t0
-        rss.append((len(codes), rss_mb(m)))
+    def loop() -> None:
+        with httpx.Client(base_url=url, timeout=300, headers=headers) as c:
+            while True:
+                with lock:
+                    i = next(counter, None)
+                if i is None:
+                    return
+                code, s, _, _ = _send(c, eps[i % len(eps)])
+                with lock:
+                    codes.append(code)
+                    if code == 200:
+                        lat.append(s * 1000)
+
+    t0 = time.perf_counter()
+    threads = [threading.Thread(target=loop) for _ in range(clients)]
+    watcher = threading.Thread(target=monitor)
+    for t in [watcher, *threads]:
+        t.start()
+    for t in threads:
+        t.join()
+    wall = time.perf_counter() - t0
+    stop.set()
+    watcher.join()
     refused = sum(c == 503 for c in codes)
     errors = sum(c not in (200, 503) for c in codes)
-    base = next((mb for k, mb in rss if k >= 500), rss[-1][1])
-    half = next((mb for k, mb in rss if k >= n // 2), rss[-1][1])   # the goal: the last half within 2 %
+    blocks = [(k, [mb for done, mb in readings if k - block <= done < k]) for k in range(block, n + 1, block)]
+    medians = [(k, float(np.median(v)), max(v)) for k, v in blocks if v]
+    first = medians[0][1]
+    half = next((mb for k, mb, _ in medians if k > n // 2), medians[-1][1])
     print(f"soak: {n} requests ({', '.join(e.name for e in eps)} alternating), {clients} clients, {wall:.0f} s, "
-          f"{n / wall:.2f} req/s")
-    print_table([[k, f"{mb:.0f}", f"{100 * (mb / base - 1):+.1f}"] for k, mb in rss],
-                ["requests done", "server RSS MB", "vs request 500 %"])
+          f"{n / wall:.2f} req/s; server RSS read {len(readings)} times")
+    print_table([[f"{k - block}-{k}", f"{mb:.0f}", f"{top:.0f}", f"{100 * (mb / first - 1):+.1f}"]
+                 for k, mb, top in medians],
+                ["requests", "server RSS MB (median)", "max", "vs the first tenth %"])
     print_table([[n, errors, f"{100 * refused / n:.2f}", f"{_p(lat, 50):.0f}", f"{_p(lat, 99):.0f}",
-                  f"{100 * (rss[-1][1] / base - 1):+.1f}", f"{100 * (rss[-1][1] / half - 1):+.1f}"]],
-                ["requests", "errors", "503 %", "p50 ms", "p99 ms", "RSS growth after 500 %", "last half %"])
+                  f"{100 * (medians[-1][1] / first - 1):+.1f}", f"{100 * (medians[-1][1] / half - 1):+.1f}"]],
+                ["requests", "errors", "503 %", "p50 ms", "p99 ms", "RSS last tenth vs first %",
+                 "last tenth vs middle %"])
     return 1 if errors else 0
 
 

@@ -3,11 +3,13 @@ freed in the middle of the heap stay resident until it runs (docs/service.md#mem
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import time
 
 import pytest
 
-from api.service.heap import HeapTrimmer
+from api.service.heap import ARENAS, HeapTrimmer
 
 
 def _rss_mb() -> float:
@@ -45,3 +47,44 @@ def test_the_trimmer_runs_in_the_background_and_stops() -> None:
     done = heap.trims
     time.sleep(0.2)
     assert done >= 3 and heap.trims == done
+
+
+# Threads that allocate at once, then the number of arenas glibc's malloc_info reports.
+_ARENAS_AFTER_THREADS = """
+import ctypes, ctypes.util, sys, tempfile, threading
+from api.service.heap import limit_arenas
+if sys.argv[1] == "limit":
+    assert limit_arenas()
+barrier = threading.Barrier(8)
+def work():
+    barrier.wait()
+    blocks = [bytearray(50_000) for _ in range(50)]
+    barrier.wait()
+threads = [threading.Thread(target=work) for _ in range(8)]
+for t in threads: t.start()
+for t in threads: t.join()
+libc = ctypes.CDLL(ctypes.util.find_library("c"))
+libc.fopen.restype = ctypes.c_void_p
+libc.malloc_info.argtypes = [ctypes.c_int, ctypes.c_void_p]
+libc.fclose.argtypes = [ctypes.c_void_p]
+with tempfile.NamedTemporaryFile(suffix=".xml") as f:
+    stream = libc.fopen(f.name.encode(), b"w")
+    libc.malloc_info(0, stream)
+    libc.fclose(stream)
+    print(open(f.name).read().count("<heap nr="))
+"""
+
+
+def test_the_service_shares_at_most_two_arenas_between_its_threads() -> None:
+    if not HeapTrimmer().available:
+        pytest.skip("no glibc here")
+
+    def arenas(mode: str) -> int:
+        run = subprocess.run([sys.executable, "-c", _ARENAS_AFTER_THREADS, mode], capture_output=True, text=True,
+                             timeout=120)
+        assert run.returncode == 0, run.stderr
+        return int(run.stdout)
+
+    # glibc's default gives 8 threads allocating at once arenas of their own (up to 8 per core).
+    assert arenas("default") > ARENAS
+    assert arenas("limit") <= ARENAS

@@ -1,14 +1,18 @@
-"""Memory the service's requests freed, given back to the system every few seconds (glibc).
+"""Memory the service's requests freed, given back to the system (glibc).
 
 Every request decodes an upload (a 1.4 MB image, a 1.9 MB scan) and makes maps, pyramids and
 descriptors of the same sizes in one of the server's threads. glibc serves blocks over its mmap
 threshold from mappings of their own, but raises the threshold to the size of every such block freed
-(up to 32 MB), so from the first requests on these buffers come from the threads' arenas, whose free
-space stays resident: the server held 821 MB after 500 requests and crept on. Keeping every large
-block in its own mapping plateaus at 480 MB but costs a third of the throughput (a mapping and its
-page faults per buffer, in 4 threads at once); ``malloc_trim`` from a background thread every few
-seconds gives the arenas' free pages back without changing how requests allocate
-(docs/service.md#memory).
+(up to 32 MB), so from the first requests on these buffers come from the arenas, whose free space
+stays resident: the server held 821 MB after 500 requests and crept on. Two things bound it without
+changing how a request allocates (docs/service.md#memory):
+
+- at most :data:`ARENAS` arenas: glibc's default, 8 per core, gives the request threads and the
+  network's threads heaps of their own, each holding the free space of the requests it served;
+- ``malloc_trim`` from a background thread every few seconds gives the arenas' free pages back.
+
+Keeping every large block in its own mapping plateaus too (480 MB) but costs a third of the throughput
+(a mapping and its page faults per buffer, in 4 threads at once).
 """
 
 from __future__ import annotations
@@ -17,22 +21,31 @@ import ctypes
 import ctypes.util
 import logging
 import threading
-from collections.abc import Callable
 
 log = logging.getLogger("lidartouch.service")
 
 # Seconds between two trims: a trim of a ~1 GB heap takes a few milliseconds of one core.
 TRIM_INTERVAL_S = 5.0
+# Arenas the process's threads share once the service starts (glibc's malloc.h: M_ARENA_MAX = -8).
+ARENAS = 2
+M_ARENA_MAX = -8
 
 
-def _malloc_trim() -> Callable[[int], int] | None:
-    """glibc's ``malloc_trim``, None where the C library has none (musl, macOS)."""
+def _libc() -> ctypes.CDLL | None:
+    """The C library, None where it is not glibc (no malloc_trim: musl, macOS)."""
     try:
-        trim = ctypes.CDLL(ctypes.util.find_library("c")).malloc_trim
+        libc = ctypes.CDLL(ctypes.util.find_library("c"))
+        libc.malloc_trim.argtypes, libc.malloc_trim.restype = [ctypes.c_size_t], ctypes.c_int
+        libc.mallopt.argtypes, libc.mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
     except (OSError, AttributeError, TypeError):
         return None
-    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
-    return trim
+    return libc
+
+
+def limit_arenas(arenas: int = ARENAS) -> bool:
+    """Let threads made from now on share at most ``arenas`` arenas; False without glibc."""
+    libc = _libc()
+    return libc is not None and libc.mallopt(M_ARENA_MAX, arenas) == 1
 
 
 class HeapTrimmer:
@@ -42,7 +55,8 @@ class HeapTrimmer:
     def __init__(self, interval_s: float = TRIM_INTERVAL_S) -> None:
         self.interval_s = interval_s
         self.trims = 0
-        self._trim = _malloc_trim()
+        libc = _libc()
+        self._trim = None if libc is None else libc.malloc_trim
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 

@@ -12,7 +12,7 @@ import anyio
 from anyio import to_thread
 from fastapi import Depends, Request
 
-from api.service.heap import HeapTrimmer
+from api.service.heap import HeapTrimmer, limit_arenas
 from api.service.jobs.runner import JobRunner, RunnerConfig
 from api.service.jobs.store import JobStore
 from api.service.model import DepthModel
@@ -43,6 +43,7 @@ class ServiceState:
     def open(cls, settings: Settings) -> ServiceState:
         """Load the model and open the stores; ValueError / DataError for a checkpoint that does not load."""
         metrics = Metrics()
+        limit_arenas()      # before the model's and the requests' threads exist (api.service.heap)
         model = None
         if settings.checkpoint is not None:
             model = DepthModel.load(settings.checkpoint, settings.device, settings.precision, settings.compile)
