@@ -57,11 +57,12 @@ def rss_mb() -> float:
 
 def mark(done: int, info) -> list:
     traced, _ = tracemalloc.get_traced_memory()
-    row = [done, f"{rss_mb():.0f}", f"{traced / MB:.0f}"]
+    rss = rss_mb()
+    row = [done, f"{rss:.0f}", f"{traced / MB:.0f}"]
     if info is not None:
         m = info()
         row += [f"{m.uordblks / MB:.0f}", f"{m.fordblks / MB:.0f}", f"{m.hblkhd / MB:.0f}",
-                f"{rss_mb() - (m.uordblks + m.fordblks + m.hblkhd) / MB:.0f}"]
+                f"{rss - (m.uordblks + m.fordblks + m.hblkhd) / MB:.0f}"]
     return row
 
 

@@ -240,8 +240,10 @@ def soak(url: str, eps: list[Endpoint], n: int, clients: int, headers: dict) -> 
 
     def monitor() -> None:
         with httpx.Client(base_url=url, timeout=60, headers=headers) as m:
-            while not stop.wait(1.0):
+            while True:     # a reading at the start, so that the first tenth always has one
                 readings.append((len(codes), rss_mb(m)))
+                if stop.wait(1.0):
+                    return
 
     def loop() -> None:
         with httpx.Client(base_url=url, timeout=300, headers=headers) as c:

@@ -49,12 +49,14 @@ def test_the_trimmer_runs_in_the_background_and_stops() -> None:
     assert done >= 3 and heap.trims == done
 
 
-# Threads that allocate at once, then the number of arenas glibc's malloc_info reports.
+# Threads that allocate at once, then the number of arenas glibc's malloc_info reports; "service": after
+# the service's state is opened, as `lidartouch serve` opens it.
 _ARENAS_AFTER_THREADS = """
 import ctypes, ctypes.util, sys, tempfile, threading
-from api.service.heap import limit_arenas
-if sys.argv[1] == "limit":
-    assert limit_arenas()
+if sys.argv[1] == "service":
+    from api.service.settings import Settings
+    from api.service.state import ServiceState
+    ServiceState.open(Settings())
 barrier = threading.Barrier(8)
 def work():
     barrier.wait()
@@ -87,4 +89,4 @@ def test_the_service_shares_at_most_two_arenas_between_its_threads() -> None:
 
     # glibc's default gives 8 threads allocating at once arenas of their own (up to 8 per core).
     assert arenas("default") > ARENAS
-    assert arenas("limit") <= ARENAS
+    assert arenas("service") <= ARENAS
