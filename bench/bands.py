@@ -7,7 +7,7 @@ predictions clamped to the same range, no rescaling).
         [--drive ANOTHER ...] [--method ground] [--accumulate 5:5 --pose-cache RUN/poses.sqlite]
 
 With --accumulate P:F, each band also gets the coverage of the accumulated LiDAR targets a training on
-that window supervises with (docs/training.md#accumulated-lidar-targets): the share of the band's
+that window supervises with (docs/training.md#the-cpu-recipe-accumulated-lidar-targets): the share of the band's
 64-beam pixels that a target lands on, beside the share that frame t's own beams land on.
 
 A pixel is near a depth edge when the 64-beam depth, nearest-filled, varies by more than 15 % (in

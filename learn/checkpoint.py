@@ -36,7 +36,9 @@ class ModelSpec:
     LiDAR beams it was trained with; depth_scale: the factor its depth is multiplied by at inference
     (10 for the PnP scale trick, else 1); prior,
     prior_bound: the classical completion it is fed and how far it may correct it
-    (:mod:`learn.networks.prior`; "none": no prior).
+    (:mod:`learn.networks.prior`; "none": no prior); input_accumulate: the frames before t whose
+    filtered beams its LiDAR input holds beside frame t's (0: frame t's own only;
+    :mod:`learn.evaluation.accumulated_input`).
     """
 
     arch: str
@@ -49,6 +51,7 @@ class ModelSpec:
     depth_scale: float = 1.0
     prior: str = "none"
     prior_bound: float = 0.0
+    input_accumulate: int = 0
 
     @property
     def needs_lidar(self) -> bool:
@@ -71,7 +74,8 @@ class ModelSpec:
                    min_depth=cfg.model.min_depth, max_depth=cfg.model.max_depth, height=cfg.data.height,
                    width=cfg.data.width, beams=cfg.data.beams,
                    depth_scale=1.0 / cfg.pose.translation_scale, prior=cfg.model.prior,
-                   prior_bound=cfg.model.prior_bound if cfg.model.prior != "none" else 0.0)
+                   prior_bound=cfg.model.prior_bound if cfg.model.prior != "none" else 0.0,
+                   input_accumulate=cfg.data.input_accumulate or 0)
 
     def as_dict(self) -> dict[str, Any]:
         return {**asdict(self), "needs_lidar": self.needs_lidar, "needs_intrinsics": self.needs_intrinsics}
@@ -84,7 +88,8 @@ class ModelSpec:
         return cls(arch=arch, num_layers=None if layers is None else int(layers), min_depth=float(d["min_depth"]),
                    max_depth=float(d["max_depth"]), height=int(d["height"]), width=int(d["width"]),
                    beams=int(d["beams"]), depth_scale=float(d.get("depth_scale", 1.0)),
-                   prior=str(d.get("prior", "none")), prior_bound=float(d.get("prior_bound", 0.0)))
+                   prior=str(d.get("prior", "none")), prior_bound=float(d.get("prior_bound", 0.0)),
+                   input_accumulate=int(d.get("input_accumulate", 0)))
 
     def build(self) -> nn.Module:
         """A freshly initialised network of this spec."""

@@ -50,6 +50,11 @@ class DataConfig(_Section):
                                                            "hold the filtered beams of its P frames before and F "
                                                            "after, moved into it with the pose cache's smoothed "
                                                            "poses (loss.lidar_target accumulated); None: off")
+    input_accumulate: int | None = Field(None, ge=1, description="P: the causal variant, whose LiDAR input (and "
+                                                                 "its prior) is frame t's beams with the filtered "
+                                                                 "beams of the P frames before it, as lidartouch "
+                                                                 "complete --accumulate P has them; None: frame "
+                                                                 "t's own (what predict and serve give)")
     accumulate_filters: list[Literal[FILTERS]] = Field(
         default_factory=lambda: list(DEFAULT_FILTERS),
         description="the filters the accumulated targets pass (docs/geometry.md#accumulation); [] keeps every point")
@@ -194,6 +199,9 @@ class TrainConfig(_Section):
             raise ValueError("loss.lidar_target accumulated and data.accumulate [P, F] go together")
         if self.data.accumulate is not None and self.pose.source != "pnp":
             raise ValueError("data.accumulate moves other frames' beams with the pose cache: pose.source pnp")
+        if self.data.input_accumulate is not None and (self.pose.source != "pnp" or self.model.prior == "nearest"):
+            raise ValueError("data.input_accumulate moves past frames' beams with the pose cache (pose.source pnp) "
+                             "into a ring completion (model.prior ground, rings or none)")
         return self
 
     def to_yaml(self) -> str:

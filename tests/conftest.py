@@ -20,7 +20,9 @@ from pathlib import Path
 import pytest
 
 from geoservice.kitti.drive import open_drive
-from geoservice.synth.writer import write_synthetic_drive
+from geoservice.poses.cache import PoseCache
+from geoservice.poses.estimate import PoseBuildParams
+from geoservice.synth.writer import synthetic_ground_truth, write_synthetic_drive
 
 REPO = Path(__file__).resolve().parents[1]
 REAL_DRIVE = Path("kitti_raw") / "2011_09_26" / "2011_09_26_drive_0009_sync"
@@ -106,11 +108,16 @@ def synthetic_drive(tmp_path_factory) -> Callable[..., Path]:
     base = tmp_path_factory.mktemp("synthetic")
 
     @functools.cache
-    def make(frames: int, seed: int, width: int = 1242, height: int = 375, lead_vehicles: int = 1,
-             layout: str = "raw", drive_id: int = 1) -> Path:
+    def render(frames: int, seed: int, width: int, height: int, lead_vehicles: int, layout: str,
+               drive_id: int) -> Path:
         args = {"frames": frames, "seed": seed, "width": width, "height": height, "lead_vehicles": lead_vehicles,
                 "layout": layout, "drive_id": drive_id}
         return write_synthetic_drive(base / content_key(**args), workers=2, **args)
+
+    def make(frames: int, seed: int, width: int = 1242, height: int = 375, lead_vehicles: int = 1,
+             layout: str = "raw", drive_id: int = 1) -> Path:
+        # One cache key per drive, whether a default is passed or left out.
+        return render(frames, seed, width, height, lead_vehicles, layout, drive_id)
 
     return make
 
@@ -141,6 +148,23 @@ def pose_cache_of(tmp_path_factory) -> Callable[..., Path]:
 def synth_root(synthetic_drive) -> Path:
     """The folder holding a 6-frame synthetic drive at KITTI size with two lead vehicles, raw layout."""
     return synthetic_drive(frames=6, seed=11, lead_vehicles=2).parents[1]
+
+
+@pytest.fixture(scope="session")
+def exact_cache(synth_root: Path, tmp_path_factory):
+    """The synthetic drive of ``synth_root`` and a pose cache whose trajectory is its exact one."""
+    drive = open_drive(synth_root)
+    path = tmp_path_factory.mktemp("exact") / "poses.sqlite"
+    with PoseCache(path, PoseBuildParams().to_dict()) as cache:
+        traj = exact_trajectory(drive)
+        cache.register_drive(drive.name, str(drive.path), drive.layout, len(traj))
+        cache.replace_stage(drive.name, [], [], traj, set())
+    return drive, path
+
+
+def exact_trajectory(drive) -> dict:
+    """T_world_cam per frame of a synthetic drive, exact."""
+    return dict(enumerate(synthetic_ground_truth(drive.path)["T_world_cam"]))
 
 
 @pytest.fixture(scope="session")

@@ -13,10 +13,6 @@ import torch
 from api.cli.main import main
 from geoservice.depth.accumulate import Window
 from geoservice.depth.accumulated_depth import AccumulateParams
-from geoservice.kitti.drive import open_drive
-from geoservice.poses.cache import PoseCache
-from geoservice.poses.estimate import PoseBuildParams
-from geoservice.synth.writer import synthetic_ground_truth
 from learn.config import ConfigError, load_config
 from learn.data.dataset import DatasetConfig, DepthDataset
 from learn.losses.lidar import masked_loss
@@ -24,18 +20,6 @@ from learn.training.runlog import read_metrics
 from learn.training.trainer import dataset_config
 
 SIZE = (96, 320)
-
-
-@pytest.fixture(scope="module")
-def exact_cache(synth_root, tmp_path_factory):
-    """A pose cache whose trajectory is the synthetic drive's exact one."""
-    drive = open_drive(synth_root)
-    path = tmp_path_factory.mktemp("exact") / "poses.sqlite"
-    traj = dict(enumerate(synthetic_ground_truth(drive.path)["T_world_cam"]))
-    with PoseCache(path, PoseBuildParams().to_dict()) as cache:
-        cache.register_drive(drive.name, str(drive.path), drive.layout, len(traj))
-        cache.replace_stage(drive.name, [], [], traj, set())
-    return drive, path
 
 
 def _sample(exact_cache, tmp_path, accumulate: bool):
@@ -112,9 +96,9 @@ def test_a_run_on_accumulated_targets_supervises_more_pixels(tiny_drive, tmp_pat
     common = ["train", "--config", "configs/cpu_recipe.yaml", "--drive", str(tiny_drive), "--workers", "1",
               "--height", "64", "--width", "192", "--max-steps", "3", "--set", "data.batch_size=2",
               "--set", "run.log_every=1", "--set", "data.holdout_ring_prob=0"]
-    assert main([*common, "--out", str(tmp_path / "plain")]) == 0
-    assert main([*common, "--out", str(tmp_path / "acc"), "--set", "data.accumulate=[2, 2]",
-                 "--set", "loss.lidar_target=accumulated"]) == 0
+    assert main([*common, "--out", str(tmp_path / "plain"), "--set", "data.accumulate=null",
+                 "--set", "loss.lidar_target=input"]) == 0
+    assert main([*common, "--out", str(tmp_path / "acc"), "--set", "data.accumulate=[2, 2]"]) == 0
     plain, acc = read_metrics(tmp_path / "plain"), read_metrics(tmp_path / "acc")
     assert [r["step"] for r in acc] == [1, 2, 3]
     assert np.mean([r["train/lidar_fraction"] for r in acc]) > 1.5 * np.mean([r["train/lidar_fraction"] for r in plain])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 from api.cli.common import CommandError, add_inference_options, announce, print_json, print_table, progress_bar
@@ -16,6 +17,7 @@ from geoservice.poses.drive_poses import POSE_SOURCES, drive_trajectory
 from learn.data.ground_truth import GT_SOURCES
 from learn.data.splits import samples_from_split
 from learn.deploy.inference import DepthPredictor
+from learn.evaluation.accumulated_input import AccumulatedInputPredictor
 from learn.evaluation.cdr import plot_cdr, write_cdr_csv
 from learn.evaluation.classical import AccumulatedClassicalPredictor, ClassicalPredictor
 from learn.evaluation.evaluate import Evaluation, evaluate_each, write_per_frame_csv
@@ -105,12 +107,8 @@ def _evaluate(args, predictors: list) -> list[Evaluation]:
         return evaluate_each(predictors, items, args.gt, advance)
 
 
-def _accumulated_predictor(args: argparse.Namespace, beams: int) -> AccumulatedClassicalPredictor:
-    """The classical row of ``--accumulate``, its poses read or built per drive as it meets them."""
-    try:
-        window = Window.parse(args.accumulate)
-    except ValueError as exc:
-        raise CommandError(f"--accumulate: {exc}") from None
+def _poses_of(args: argparse.Namespace) -> Callable[[Drive], dict]:
+    """T_world_cam per frame of a drive, read from --pose-cache or built per drive as it meets them."""
     def poses_of(drive: Drive) -> dict:
         into = None
         if args.pose_cache is None and args.poses == "cache":   # a cache is built only where none is read
@@ -118,7 +116,16 @@ def _accumulated_predictor(args: argparse.Namespace, beams: int) -> AccumulatedC
             into = builds / f"poses-{drive.path.name}.sqlite"
         return drive_trajectory(drive, args.poses, args.pose_cache, into)
 
-    return AccumulatedClassicalPredictor(window, poses_of, beams)
+    return poses_of
+
+
+def _accumulated_predictor(args: argparse.Namespace, beams: int) -> AccumulatedClassicalPredictor:
+    """The classical row of ``--accumulate``, its poses read or built per drive as it meets them."""
+    try:
+        window = Window.parse(args.accumulate)
+    except ValueError as exc:
+        raise CommandError(f"--accumulate: {exc}") from None
+    return AccumulatedClassicalPredictor(window, _poses_of(args), beams)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -128,7 +135,9 @@ def run(args: argparse.Namespace) -> int:
     classical = [] if args.no_classical else [ClassicalPredictor(m, beams) for m in METHODS]
     if args.accumulate is not None:
         classical.append(_accumulated_predictor(args, beams))
-    result, *baselines = _evaluate(args, [predictor, *classical])
+    # A network fed past frames' beams (data.input_accumulate) is given each frame's window.
+    fed = AccumulatedInputPredictor(predictor, _poses_of(args)) if predictor.spec.input_accumulate else predictor
+    result, *baselines = _evaluate(args, [fed, *classical])
     by_label = {c.label: r for c, r in zip(classical, baselines, strict=True)}
     if not result.frames:
         raise CommandError(f"none of the {len(result.no_gt)} frames has {args.gt} ground truth "

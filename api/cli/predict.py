@@ -22,6 +22,7 @@ from geoservice.kitti.drive import open_drive
 from geoservice.kitti.scan import load_scan
 from geoservice.types import Calibration, SparseDepth
 from learn.deploy.inference import DepthPredictor
+from learn.deploy.inputs import one_frame_refusal
 
 # Frames per forward in predict --drive / --images / --video (docs/benchmarks.md#predict).
 BATCH = 2
@@ -107,12 +108,21 @@ def frame_lidar(predictor: DepthPredictor, image: np.ndarray, scan_path: str | P
     return scan_sparse_depth(load_scan(scan_path), calib, (w, h), predictor.spec.beams)[0], calib.K
 
 
+def load_one_frame_predictor(args: argparse.Namespace) -> DepthPredictor:
+    """The checkpoint of ``args``; CommandError for one that cannot take a single frame's LiDAR."""
+    predictor = DepthPredictor.load(args.checkpoint, args.device, args.precision, args.compile)
+    refusal = one_frame_refusal(predictor.spec)
+    if refusal:
+        raise CommandError(refusal)
+    return predictor
+
+
 def run(args: argparse.Namespace) -> int:
     if args.image is None:
         return run_many(args)
     if args.scans or args.frames or args.skip_existing:
         raise CommandError("--scans, --frames and --skip-existing go with --drive, --images or --video")
-    predictor = DepthPredictor.load(args.checkpoint, args.device, args.precision, args.compile)
+    predictor = load_one_frame_predictor(args)
     announce(predictor)
     image = read_image(args.image)
     h, w = image.shape[:2]
@@ -137,7 +147,7 @@ def run(args: argparse.Namespace) -> int:
 
 def run_many(args: argparse.Namespace) -> int:
     source = source_of(args)
-    predictor = DepthPredictor.load(args.checkpoint, args.device, args.precision, args.compile)
+    predictor = load_one_frame_predictor(args)
     if predictor.needs_lidar and not source.has_scans:
         raise CommandError(f"this {predictor.spec.arch} checkpoint needs the LiDAR: give --scans (and --calib), "
                            "or a --drive with its velodyne_points")

@@ -16,11 +16,13 @@ from geoservice.fileio import atomic_write_text
 from geoservice.kitti.drive import Drive, open_drive
 from geoservice.poses.build import build_poses
 from geoservice.poses.cache import PoseCache
+from geoservice.poses.drive_poses import drive_trajectory
 from geoservice.poses.estimate import PoseBuildParams
 from geoservice.poses.plan import plan_drive
 from learn.config import ConfigError, TrainConfig, load_config
 from learn.data.splits import samples_from_split
 from learn.deploy.inference import DepthPredictor
+from learn.evaluation.accumulated_input import AccumulatedInputPredictor
 from learn.evaluation.classical import ClassicalPredictor
 from learn.evaluation.evaluate import evaluate_each
 from learn.training.trainer import Training, build_dataset, with_resolution
@@ -75,8 +77,8 @@ def make_config(args) -> TrainConfig:
     return cfg
 
 
-def pose_source_for(cfg: TrainConfig, drives: list, out: Path, pose_cache: str | None, workers: int, quiet: bool,
-                    targets: list[list[int]] | None = None):
+def pose_source_for(cfg: TrainConfig, drives: list, targets: list[list[int] | None] | None, out: Path,
+                    pose_cache: str | None, workers: int, quiet: bool):
     """What the dataset reads poses from: a cache file (built first if needed, for ``targets`` per
     drive, default every frame), the service, or nothing."""
     if cfg.pose.source in ("posenet", "none"):
@@ -117,6 +119,18 @@ class Targets:
         for i, f in self.samples:
             out[i].append(f)
         return out
+
+    def posed_drives(self, cfg: TrainConfig) -> tuple[list[Drive], list[list[int] | None] | None]:
+        """The drives whose poses the run reads and the frames of each (None: every frame): the
+        training drives' targets, and every frame of the validation drives when the network's input
+        holds past frames' beams (data.input_accumulate)."""
+        per_drive = self.frames_per_drive()
+        names = {d.name for d in self.drives}
+        extra = [] if not cfg.data.input_accumulate else list({d.name: d for d, _ in self.validation
+                                                                if d.name not in names}.values())
+        if not extra:
+            return self.drives, per_drive
+        return self.drives + extra, None if per_drive is None else per_drive + [None] * len(extra)
 
 
 def drive_targets(root: Path, cfg: TrainConfig, gt_root: str | None) -> Targets:
@@ -181,8 +195,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = make_config(args)
     out = Path(args.out)
     targets = targets_of(args, cfg)
-    source = pose_source_for(cfg, targets.drives, out, args.pose_cache, args.workers, args.quiet,
-                             targets.frames_per_drive())
+    source = pose_source_for(cfg, *targets.posed_drives(cfg), out, args.pose_cache, args.workers, args.quiet)
     try:
         dataset = build_dataset(cfg, targets.drives, source, samples=targets.samples)
         training = Training.create(cfg, dataset, out, validation=targets.validation)
@@ -201,17 +214,22 @@ def run(args: argparse.Namespace) -> int:
                      ["time", f"{result.seconds:.1f} s"], ["last checkpoint", result.last],
                      ["best checkpoint", f"{result.best or '-'} (by {training.checkpoints.best_by})"]], ["train", ""])
         if targets.validation and result.best is not None:
-            validation_table(result.best, targets.validation, out, args.quiet)
+            validation_table(result.best, targets.validation, out, args.quiet, source)
     return 0
 
 
-def validation_table(best: Path, validation: list[tuple[Drive, int]], out: Path, quiet: bool) -> None:
+def validation_table(best: Path, validation: list[tuple[Drive, int]], out: Path, quiet: bool,
+                     pose_cache: Path | None = None) -> None:
     """Print the best checkpoint's Eigen metrics on the validation frames beside the classical
-    completions of the same LiDAR input (no learning), and write them to RUN/validation.json."""
+    completions of the same LiDAR input (no learning), and write them to RUN/validation.json.
+    ``pose_cache``: the run's, for a network fed past frames' beams."""
     predictor = DepthPredictor.load(best)
     classical = [ClassicalPredictor(m, predictor.spec.beams) for m in METHODS]
+    fed = predictor
+    if predictor.spec.input_accumulate:
+        fed = AccumulatedInputPredictor(predictor, lambda drive: drive_trajectory(drive, "cache", pose_cache))
     with progress_bar(len(validation), "validate best", quiet) as advance:
-        result, *baselines = evaluate_each([predictor, *classical], validation, "auto", advance)
+        result, *baselines = evaluate_each([fed, *classical], validation, "auto", advance)
     by_label = {c.label: r for c, r in zip(classical, baselines, strict=True)}
     print(f"validation, {best.name} at step {predictor.step}, {result.frames} frames:")
     print_depth_evaluation(result)

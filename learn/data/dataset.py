@@ -47,7 +47,9 @@ class DatasetConfig:
     of the prior) and only supervises, so a network learns how depth goes on between and beyond rings.
     ``accumulate``: in training, the LiDAR supervision is the frame's own returns with the filtered
     returns of its window's other frames (:mod:`geoservice.depth.accumulated_depth`, moved with the pose
-    cache's smoothed trajectory), the input staying the frame's own.
+    cache's smoothed trajectory), the input staying the frame's own. ``input_accumulate``: the causal
+    variant, whose LiDAR input and prior hold the frame's returns with the filtered returns of the
+    frames before it (a window P:0), in training and evaluation alike.
     ``graph_strides``, ``graph_k``: the point graphs (k nearest neighbours) of the LiDAR input at these
     strides with each sample, for a network that reads them (ACMNet; none when empty)."""
 
@@ -66,6 +68,7 @@ class DatasetConfig:
     prior: str | None = None
     holdout_ring_prob: float = 0.0
     accumulate: AccumulateParams | None = None
+    input_accumulate: AccumulateParams | None = None
     graph_strides: tuple[int, ...] = ()
     graph_k: int = 6
 
@@ -82,6 +85,8 @@ class DatasetConfig:
             raise ValueError(f"prior must be one of {METHODS} or None")
         if not 0.0 <= self.holdout_ring_prob <= 1.0:
             raise ValueError("holdout_ring_prob must lie in [0, 1]")
+        if self.input_accumulate is not None and not self.input_accumulate.window.causal:
+            raise ValueError("the accumulated input is causal: a window P:0")
 
 
 def valid_targets(drive: Drive, offsets: Sequence[int]) -> list[int]:

@@ -11,14 +11,14 @@ from pathlib import Path
 
 import numpy as np
 
-from geoservice.depth.accumulated_depth import accumulated_returns
+from geoservice.depth.accumulated_depth import AccumulateParams, accumulated_returns
 from geoservice.depth.sparsify import frame_sparse_depth
 from geoservice.errors import DataError
 from geoservice.geometry.se3 import relative
 from geoservice.kitti.drive import Drive
 from geoservice.poses.cache import PoseCache
 from geoservice.poses.drive_poses import cache_trajectory
-from learn.data.frame_cache import FrameCache, accumulated_key
+from learn.data.frame_cache import ACCUMULATED, FrameCache, accumulated_key
 from learn.data.ground_truth import ground_truth_depth
 from learn.data.pose_source import PoseSource
 from learn.data.resize import resize_image
@@ -57,7 +57,7 @@ class DriveReads:
         self._imu_poses: dict[int, dict[int, np.ndarray] | None] = {}
         self._images: dict[tuple[int, int], tuple[np.ndarray, tuple[int, int]]] = {}
         self._trajectories: dict[int, dict[int, np.ndarray]] = {}
-        self._accumulated_keys: dict[int, str] = {}
+        self._accumulated_keys: dict[tuple[int, AccumulateParams], str] = {}
         cfg = self.config
         self._frames = None if cfg.cache_dir is None else FrameCache(cfg.cache_dir, (cfg.width, cfg.height),
                                                                        cfg.sparsify)
@@ -161,22 +161,23 @@ class DriveReads:
                 self._trajectories[di] = cache_trajectory(cache, self.drives[di])
         return self._trajectories[di]
 
-    def accumulated(self, di: int, frame: int) -> tuple[np.ndarray, np.ndarray]:
-        """(M, 2) sub-pixel coordinates in the full-size image and (M,) metres of the frame's returns with
-        the filtered returns of its window (``config.accumulate``), made once per frame with a frame cache."""
-        params = self.config.accumulate
-        drive = self.drives[di]
+    def accumulated(self, di: int, frame: int, params: AccumulateParams | None = None,
+                    wanted: tuple[str, ...] = ACCUMULATED) -> tuple[np.ndarray, ...]:
+        """The arrays ``wanted`` of :data:`learn.data.frame_cache.ACCUMULATED` of the frame's returns with
+        the filtered returns of its window (``params``, default the targets' ``config.accumulate``), made
+        once per frame and window with a frame cache."""
+        params, drive = params or self.config.accumulate, self.drives[di]
 
-        def make() -> tuple[np.ndarray, np.ndarray]:
-            acc = accumulated_returns(drive, frame, self.trajectory(di), params, self.config.sparsify,
-                                      self._motion_poses(di))
-            return acc.returns.uv, acc.returns.z.astype(np.float32)
+        def make() -> tuple[np.ndarray, ...]:
+            r = accumulated_returns(drive, frame, self.trajectory(di), params, self.config.sparsify,
+                                    self._motion_poses(di)).returns
+            return r.uv, r.z.astype(np.float32), r.rings, r.source
 
         if self._frames is None:
-            return make()
-        if di not in self._accumulated_keys:   # once per drive and process: it hashes the poses
-            self._accumulated_keys[di] = accumulated_key(self.config.sparsify, params, self.trajectory(di))
-        return self._frames.accumulated(drive, frame, self._accumulated_keys[di], make)
+            return tuple(dict(zip(ACCUMULATED, make(), strict=True))[n] for n in wanted)
+        if (di, params) not in self._accumulated_keys:   # once per drive, window and process: it hashes the poses
+            self._accumulated_keys[di, params] = accumulated_key(self.config.sparsify, params, self.trajectory(di))
+        return self._frames.accumulated(drive, frame, self._accumulated_keys[di, params], make, wanted)
 
     def ground_truth(self, drive: Drive, frame: int, shape: tuple[int, int]) -> np.ndarray:
         """(H, W) float32 metres; zeros where the requested source has nothing for this frame, so

@@ -10,7 +10,8 @@ Layout under the cache root, per drive (``date/drive`` or ``sequences/NN``):
 ``image_<W>x<H>/<frame>.npy`` ((H, W, 3) uint8 RGB) and ``lidar_<key>/<frame>.npz`` (the kept
 returns' sub-pixel ``uv`` (M, 2) float64 in the full-size image, ``z`` (M,) float32 metres and ``rings``
 (M,) their ring ids), where ``key`` names the sparsification parameters; with accumulated LiDAR
-targets, ``accumulated_<key>/<frame>.npz`` (``uv``, ``z`` of the frame's returns with its window's).
+targets or input, ``accumulated_<key>/<frame>.npz`` (``uv``, ``z``, ``rings`` and ``source`` frames of
+the frame's returns with its window's).
 """
 
 from __future__ import annotations
@@ -28,6 +29,9 @@ from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.fileio import atomic_write_bytes
 from geoservice.kitti.drive import Drive
 from learn.data.resize import resize_image
+
+# The arrays of an accumulated entry (a target needs the first two; the causal input all four).
+ACCUMULATED = ("uv", "z", "rings", "source")
 
 
 def sparsify_key(params: SparsifyParams) -> str:
@@ -56,18 +60,20 @@ def _npz_bytes(**arrays: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def _load_or_make(path: Path, names: tuple[str, ...], make: Callable[[], tuple[np.ndarray, ...]]
-                  ) -> tuple[np.ndarray, ...]:
-    """The arrays ``names`` of the .npz entry at ``path``, or, when it is missing, unreadable or lacks
-    one of them (an entry of an older cache), those ``make()`` returns, written there atomically."""
+def _load_or_make(path: Path, names: tuple[str, ...], make: Callable[[], tuple[np.ndarray, ...]],
+                  wanted: tuple[str, ...] | None = None) -> tuple[np.ndarray, ...]:
+    """The arrays ``wanted`` (default all ``names``) of the .npz entry at ``path``, or, when it is
+    missing, unreadable or lacks one of them (an entry of an older cache), those of the arrays
+    ``names`` that ``make()`` returns, all of them written there atomically."""
+    wanted = wanted or names
     try:
         with np.load(path, allow_pickle=False) as f:
-            return tuple(f[n] for n in names)
+            return tuple(f[n] for n in wanted)
     except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile):
         pass
-    arrays = make()
-    atomic_write_bytes(path, _npz_bytes(**dict(zip(names, arrays, strict=True))), durable=False)
-    return arrays
+    arrays = dict(zip(names, make(), strict=True))
+    atomic_write_bytes(path, _npz_bytes(**arrays), durable=False)
+    return tuple(arrays[n] for n in wanted)
 
 
 class FrameCache:
@@ -115,9 +121,11 @@ class FrameCache:
         return _load_or_make(self.lidar_path(drive, frame), ("uv", "z", "rings"), make)
 
     def accumulated(self, drive: Drive, frame: int, key: str,
-                    make: Callable[[], tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
-        """The (M, 2) sub-pixel coordinates (full-size image) and (M,) metres of the frame's accumulated
-        returns, kept under ``accumulated_<key>/`` (``key``: the window, the filters and the poses they
-        were moved with); ``make()`` computes them on a miss."""
+                    make: Callable[[], tuple[np.ndarray, ...]], wanted: tuple[str, ...] = ACCUMULATED
+                    ) -> tuple[np.ndarray, ...]:
+        """The arrays ``wanted`` of :data:`ACCUMULATED` (the (M, 2) sub-pixel coordinates in the full-size
+        image, (M,) metres, (M,) rings, (M,) source frames) of the frame's accumulated returns, kept under
+        ``accumulated_<key>/`` (``key``: the window, the filters and the poses they were moved with);
+        ``make()`` computes all of them on a miss (and where an entry of an older cache lacks one)."""
         path = self.root / drive.name / f"accumulated_{key}" / f"{frame:010d}.npz"
-        return _load_or_make(path, ("uv", "z"), make)
+        return _load_or_make(path, ACCUMULATED, make, wanted)

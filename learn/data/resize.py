@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 
 from geoservice.depth.completion import complete_points
+from geoservice.depth.scattered import complete_scattered
 from geoservice.geometry.projection import resize_pixels, zbuffer
 from geoservice.types import SparseDepth
 
@@ -42,13 +43,19 @@ def resize_returns(uv: np.ndarray, z: np.ndarray, size: tuple[int, int], new_siz
 
 
 def prior_map(uv: np.ndarray, z: np.ndarray, rings: np.ndarray | None, size: tuple[int, int], new_size: tuple[int, int],
-              method: str) -> np.ndarray:
+              method: str, source: np.ndarray | None = None, own: np.ndarray | None = None) -> np.ndarray:
     """(H', W') float32 metres: the classical completion ``method`` (:mod:`geoservice.depth.completion`) of the
     returns of an image of ``size`` moved to ``new_size``, holding each return's own depth at the pixel
     the returns give the network (so the prior is exact where the LiDAR is, and the LiDAR loss there
-    asks no correction of it)."""
+    asks no correction of it). ``source`` and ``own``: (M,) the frame each return was measured at and
+    whether it is frame t's own, for returns accumulated from other frames too, completed as scattered
+    rings (:func:`geoservice.depth.scattered.complete_scattered`; ``rings`` then names a ring within its
+    source frame)."""
     uv = resize_pixels(uv, size, new_size)
-    dense = complete_points(uv, z, rings, new_size, method)
+    if own is None or method == "nearest":
+        dense = complete_points(uv, z, rings, new_size, method)
+    else:
+        dense = complete_scattered(uv, z, rings, source, own, new_size, ground=method == "ground")
     returns = zbuffer(uv, z, new_size).depth
     return np.where(returns > 0, returns, dense).astype(np.float32)
 

@@ -86,7 +86,8 @@ def load_sample(reads: DriveReads, di: int, t: int, train: bool) -> LoadedSample
 
 
 def lidar_maps(loaded: LoadedSample, aug: Augmentation, reads: DriveReads, train: bool) -> dict[str, np.ndarray]:
-    """At the training resolution: "sparse_depth" (the LiDAR input, ``aug``'s ring held out),
+    """At the training resolution: "sparse_depth" (the LiDAR input, ``aug``'s ring held out of frame
+    t's own returns; with ``config.input_accumulate``, beside the past frames' returns),
     "lidar_target" in a run that holds rings out or accumulates other frames' returns (the LiDAR
     supervision; otherwise the input supervises) and "prior" when the config asks for the classical
     completion of the input."""
@@ -97,16 +98,22 @@ def lidar_maps(loaded: LoadedSample, aug: Augmentation, reads: DriveReads, train
     maps = {"sparse_depth": depth}
     # Every sample of a run that holds rings out has a supervision map, so that batches stack.
     if train and cfg.accumulate is not None:
-        acc_uv, acc_z = reads.accumulated(loaded.drive, loaded.frame)
+        acc_uv, acc_z = reads.accumulated(loaded.drive, loaded.frame, wanted=("uv", "z"))
         maps["lidar_target"] = resize_returns(acc_uv, acc_z, loaded.native, new_size)
     elif train and cfg.holdout_ring_prob > 0:
         maps["lidar_target"] = depth
-    keep = None if aug.holdout is None else holdout_mask(rings, aug.holdout)
+    source = own = None
+    if cfg.input_accumulate is not None:
+        uv, z, rings, source = reads.accumulated(loaded.drive, loaded.frame, cfg.input_accumulate)
+        own = source == loaded.frame
+    keep = None if aug.holdout is None else holdout_mask(rings, aug.holdout) | (False if own is None else ~own)
     if keep is not None:
         uv, z, rings = uv[keep], z[keep], rings[keep]
+        source, own = (None, None) if own is None else (source[keep], own[keep])
+    if keep is not None or own is not None:
         maps["sparse_depth"] = resize_returns(uv, z, loaded.native, new_size)
     if cfg.prior is not None:
-        maps["prior"] = prior_map(uv, z, rings, loaded.native, new_size, cfg.prior)
+        maps["prior"] = prior_map(uv, z, rings, loaded.native, new_size, cfg.prior, source, own)
     return maps
 
 

@@ -12,12 +12,13 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from geoservice.depth.accumulate import MovedReturns
 from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
 from geoservice.geometry.projection import scale_intrinsics
 from geoservice.kitti.drive import Drive
 from geoservice.types import SparseDepth
 from learn.checkpoint import ModelSpec
-from learn.data.resize import prior_map, resize_image, resize_sparse_depth, sparse_map_to_points
+from learn.data.resize import prior_map, resize_image, resize_returns, resize_sparse_depth, sparse_map_to_points
 
 Inputs = tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]
 
@@ -35,7 +36,7 @@ def lidar_channels(spec: ModelSpec, sparse_depth: torch.Tensor, prior: torch.Ten
     return torch.cat([sparse_depth, prior], dim=1)
 
 
-def image_inputs(spec: ModelSpec, image: np.ndarray, sparse: SparseDepth | np.ndarray | None = None,
+def image_inputs(spec: ModelSpec, image: np.ndarray, sparse: SparseDepth | MovedReturns | np.ndarray | None = None,
                  K: np.ndarray | None = None) -> Inputs:
     """The network's inputs for an (H, W, 3) uint8 RGB image: (1, 3, h, w) float in [0, 1],
         (1, 1, h, w) sparse depth in metres (None for a camera-only network; (1, 2, h, w) with its
@@ -48,7 +49,9 @@ def image_inputs(spec: ModelSpec, image: np.ndarray, sparse: SparseDepth | np.nd
 
         ``sparse``: the LiDAR of the image, required by LiDAR models: a :class:`SparseDepth` projected
         into it (its returns keep their sub-pixel positions, exactly as in training), or an (H, W) depth
-        map in metres, 0 = no return (a KITTI depth PNG, whose returns sit at pixel centres).
+        map in metres, 0 = no return (a KITTI depth PNG, whose returns sit at pixel centres); for a
+        network whose input holds past frames' beams (``spec.input_accumulate``), the
+        :class:`MovedReturns` of its window (:mod:`learn.evaluation.accumulated_input`).
     """
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise ValueError(f"image must be (H, W, 3) uint8 RGB, got {image.shape} {image.dtype}")
@@ -60,6 +63,8 @@ def image_inputs(spec: ModelSpec, image: np.ndarray, sparse: SparseDepth | np.nd
         return x, None, k
     if sparse is None:
         raise ValueError(f"this {spec.arch} checkpoint needs the LiDAR (a scan or a sparse depth map)")
+    if spec.input_accumulate or isinstance(sparse, MovedReturns):
+        return (x, accumulated_lidar(spec, sparse, (w0, h0)), k)
     if isinstance(sparse, np.ndarray):
         if sparse.shape != (h0, w0):
             raise ValueError(f"sparse depth is {sparse.shape[1]}x{sparse.shape[0]}, the image {w0}x{h0}")
@@ -75,6 +80,33 @@ def image_inputs(spec: ModelSpec, image: np.ndarray, sparse: SparseDepth | np.nd
                              "the ring of each return: give the scan, not a depth map")
         prior = torch.from_numpy(prior_map(sparse.uv, sparse.z, sparse.rings, (w0, h0), size, spec.prior))[None, None]
     return x, lidar_channels(spec, lidar, prior), k
+
+
+def one_frame_refusal(spec: ModelSpec) -> str | None:
+    """Why a network of ``spec`` cannot be given one frame's LiDAR (None: it can): its input holds
+    past frames' beams (``spec.input_accumulate``)."""
+    if not spec.input_accumulate:
+        return None
+    return (f"this checkpoint takes its frame's beams with those of the {spec.input_accumulate} frames before it "
+            "(data.input_accumulate): lidartouch evaluate feeds them; predict and serve give one frame")
+
+
+def accumulated_lidar(spec: ModelSpec, moved: SparseDepth | MovedReturns | np.ndarray, size: tuple[int, int]
+                      ) -> torch.Tensor:
+    """The LiDAR channels of a network whose input holds its frame's beams with those of the
+    ``spec.input_accumulate`` frames before it, from their :class:`MovedReturns` in an image of ``size``
+    (W, H). ValueError for anything else: one frame's LiDAR is not what such a network was trained on."""
+    if not spec.input_accumulate:
+        raise ValueError("this checkpoint takes one frame's LiDAR, not returns accumulated from other frames")
+    if not isinstance(moved, MovedReturns):
+        raise ValueError(one_frame_refusal(spec))
+    new_size = (spec.width, spec.height)
+    lidar = torch.from_numpy(resize_returns(moved.uv, moved.z, size, new_size))[None, None].float()
+    prior = None
+    if spec.needs_prior:
+        prior = torch.from_numpy(prior_map(moved.uv, moved.z, moved.rings, size, new_size, spec.prior, moved.source,
+                                           moved.own))[None, None]
+    return lidar_channels(spec, lidar, prior)
 
 
 def intrinsics_input(spec: ModelSpec, K: np.ndarray | None, size: tuple[int, int]) -> torch.Tensor | None:

@@ -42,7 +42,20 @@ class ClassicalPredictor:
         return complete(sparse, self.method)
 
 
-class AccumulatedClassicalPredictor:
+class DrivePoses:
+    """The poses ``poses_of(drive)`` gives (T_world_cam per frame), asked once per drive."""
+
+    def __init__(self, poses_of: Callable[[Drive], dict[int, np.ndarray]]) -> None:
+        self.poses_of = poses_of
+        self._poses: dict[str, dict[int, np.ndarray]] = {}
+
+    def poses(self, drive: Drive) -> dict[int, np.ndarray]:
+        if drive.name not in self._poses:
+            self._poses[drive.name] = self.poses_of(drive)
+        return self._poses[drive.name]
+
+
+class AccumulatedClassicalPredictor(DrivePoses):
     """The ``ground`` completion of a frame's own beams with the filtered beams of its window's other
     frames (:mod:`geoservice.depth.accumulated_depth`), moved with the poses ``poses_of(drive)`` gives
     (T_world_cam per frame): it needs the drive and the frame, not one image, so
@@ -51,10 +64,9 @@ class AccumulatedClassicalPredictor:
     needs_lidar = True
 
     def __init__(self, window: Window, poses_of: Callable[[Drive], dict[int, np.ndarray]], beams: int = 4) -> None:
+        super().__init__(poses_of)
         self.params = AccumulateParams(window)
-        self.poses_of = poses_of
         self.spec = _Spec(beams)
-        self._poses: dict[str, dict[int, np.ndarray]] = {}
 
     @property
     def label(self) -> str:
@@ -64,7 +76,5 @@ class AccumulatedClassicalPredictor:
 
     def predict_at(self, drive: Drive, frame: int) -> np.ndarray:
         """(H, W) float32 metres of ``frame`` of ``drive``."""
-        if drive.name not in self._poses:
-            self._poses[drive.name] = self.poses_of(drive)
-        acc = accumulated_returns(drive, frame, self._poses[drive.name], self.params, SparsifyParams(self.spec.beams))
+        acc = accumulated_returns(drive, frame, self.poses(drive), self.params, SparsifyParams(self.spec.beams))
         return complete_accumulated(acc.returns, drive.calibration.image_size, "ground")

@@ -22,7 +22,6 @@ from geoservice.kitti.drive import Drive
 from learn.data.ground_truth import find_ground_truth
 from learn.deploy.inference import DepthPredictor
 from learn.evaluation.cdr import CDRAccumulator
-from learn.evaluation.classical import AccumulatedClassicalPredictor
 from learn.evaluation.metrics import METRIC_NAMES, DepthMetrics, MetricsAccumulator, MetricsSummary
 
 
@@ -98,7 +97,7 @@ def evaluate_each(predictors: Sequence[DepthPredictor], items: Sequence[tuple[Dr
         else:
             image, sparse = drive.image(f), {}
             for predictor, score in zip(predictors, scores, strict=True):
-                if isinstance(predictor, AccumulatedClassicalPredictor):
+                if hasattr(predictor, "predict_at"):   # it needs the drive's other frames
                     score.add(drive, f, kind, predictor.predict_at(drive, f), gt)
                     continue
                 lidar = None

@@ -28,6 +28,7 @@ from geoservice.depth.accumulated_depth import AccumulateParams
 from geoservice.depth.sparsify import SparsifyParams
 from geoservice.fileio import atomic_write_text
 from geoservice.kitti.drive import Drive
+from geoservice.poses.drive_poses import drive_trajectory
 from learn.checkpoint import Checkpoint, ModelSpec, load_checkpoint
 from learn.config import TrainConfig
 from learn.data.augment import JitterParams
@@ -35,6 +36,7 @@ from learn.data.batch import Batch
 from learn.data.dataset import DatasetConfig, DepthDataset
 from learn.data.pose_source import PoseSource
 from learn.deploy.inference import DepthPredictor
+from learn.evaluation.accumulated_input import input_params
 from learn.networks.depth_net import network_class
 from learn.networks.pose_net import PoseNet
 from learn.precision import autocast, autocast_dtype
@@ -59,8 +61,31 @@ def dataset_config(cfg: TrainConfig, train: bool = True) -> DatasetConfig:
                          holdout_ring_prob=cfg.data.holdout_ring_prob if train else 0.0,
                          accumulate=None if cfg.data.accumulate is None or not train else
                          AccumulateParams(Window(*cfg.data.accumulate), tuple(cfg.data.accumulate_filters)),
+                         input_accumulate=input_params(ModelSpec.of(cfg)),
                          # Graphs for the batches the network is fed; evaluation predicts frame by frame.
                          graph_strides=network.graph_strides if train else (), graph_k=network.graph_k)
+
+
+def validation_poses(spec: ModelSpec, dataset: DepthDataset, validation: Sequence[tuple[Drive, int]] | None
+                     ) -> Callable[[Drive], dict[int, np.ndarray]] | None:
+    """T_world_cam per frame of each validation drive, read from the training's pose cache here (so
+    that a drive it lacks fails the run before its first step), for a network fed past frames' beams;
+    None for one fed its frame's own."""
+    if not spec.input_accumulate or not validation:
+        return None
+    path = dataset.reads.pose_cache_path
+    if path is None:
+        raise ValueError("data.input_accumulate moves past frames' beams with a pose cache file: give one")
+    trajectories = {d.name: drive_trajectory(d, "cache", path) for d, _ in validation}
+    return lambda drive: trajectories[drive.name]
+
+
+def make_validator(validation: Sequence[tuple[Drive, int]] | None, spec: ModelSpec, out: Path, writes: bool,
+                   dataset: DepthDataset) -> Validator | None:
+    """The run's validation on ``validation`` (None without frames)."""
+    if not validation:
+        return None
+    return Validator(validation, spec, out, writes, validation_poses(spec, dataset, validation))
 
 
 @dataclass
@@ -114,7 +139,7 @@ class Training:
         self.step = 0
         # With validation frames, best.pt is the checkpoint of the lowest validation AbsRel (no
         # rescaling); without, of the lowest mean training loss of a checkpoint interval.
-        self.validator = Validator(validation, self.spec, self.out, env.is_main) if validation else None
+        self.validator = make_validator(validation, self.spec, self.out, env.is_main, dataset)
         self.checkpoints = Checkpointer(self.out, cfg, self.spec, self.model, self.pose_net, self.optimizer,
                                         self.scheduler, "val_abs_rel" if validation else "train_loss", env.is_main)
         if resume is not None:

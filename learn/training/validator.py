@@ -4,8 +4,10 @@ rescaling), logged as val/..., which score the checkpoint; and the stacked previ
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+
+import numpy as np
 
 from geoservice.depth.completion import complete
 from geoservice.depth.preview import depth_preview
@@ -13,6 +15,8 @@ from geoservice.fileio import write_png
 from geoservice.kitti.drive import Drive
 from learn.checkpoint import ModelSpec
 from learn.deploy.inference import DepthPredictor
+from learn.evaluation.accumulated_input import AccumulatedInputPredictor
+from learn.evaluation.classical import DrivePoses
 from learn.evaluation.evaluate import evaluate_frames
 from learn.evaluation.metrics import METRIC_NAMES
 from learn.training.runlog import RunLogger
@@ -20,15 +24,26 @@ from learn.training.runlog import RunLogger
 
 class Validator:
     """``frames``: the (drive, frame) validated; ``out``: the run folder (previews in out/previews);
-    ``writes``: whether this process writes the previews (the main one)."""
+    ``writes``: whether this process writes the previews (the main one); ``poses_of``: T_world_cam per
+    frame of a drive, for a network whose input holds past frames' beams (``spec.input_accumulate``)."""
 
-    def __init__(self, frames: Sequence[tuple[Drive, int]], spec: ModelSpec, out: Path, writes: bool) -> None:
+    def __init__(self, frames: Sequence[tuple[Drive, int]], spec: ModelSpec, out: Path, writes: bool,
+                 poses_of: Callable[[Drive], dict[int, np.ndarray]] | None = None) -> None:
         self.frames, self.spec, self.out, self.writes = list(frames), spec, Path(out), writes
+        if spec.input_accumulate and poses_of is None:
+            raise ValueError("a network fed past frames' beams is validated with the drives' poses: give poses_of")
+        self.poses = None if poses_of is None else DrivePoses(poses_of)
+
+    def _fed(self, predictor: DepthPredictor) -> DepthPredictor | AccumulatedInputPredictor:
+        """``predictor`` as the validation frames are given to it."""
+        if not self.spec.input_accumulate:
+            return predictor
+        return AccumulatedInputPredictor(predictor, self.poses.poses)
 
     def score(self, predictor: DepthPredictor, step: int, logger: RunLogger) -> float:
         """The validation AbsRel of ``predictor`` (inf without frames that have ground truth), its
         metrics logged at ``step``; the previews written."""
-        ev = evaluate_frames(predictor, self.frames)
+        ev = evaluate_frames(self._fed(predictor), self.frames)
         self.previews(predictor, step, logger)
         m = ev.metric
         logger.scalars(step, {**{f"val/{k}": getattr(m, k) for k in METRIC_NAMES},
@@ -43,10 +58,14 @@ class Validator:
             return
         method = self.spec.prior if self.spec.needs_prior else "ground"
         picks = sorted({0, len(self.frames) // 2})
+        fed = self._fed(predictor)
         for drive, frame in (self.frames[i] for i in picks):
             image = drive.image(frame)
             sparse = predictor.drive_lidar(drive, frame, always=True)
-            depth = predictor.predict(image, sparse if self.spec.needs_lidar else None, drive.calibration.K)
+            if isinstance(fed, AccumulatedInputPredictor):
+                depth = fed.predict_at(drive, frame)
+            else:
+                depth = predictor.predict(image, sparse if self.spec.needs_lidar else None, drive.calibration.K)
             rgb = depth_preview(image, depth, sparse.depth, self.spec.max_depth, complete(sparse, method))
             name = f"{drive.name.replace('/', '_')}_{frame:06d}"
             logger.image(step, f"val/preview/{name}", rgb)
