@@ -197,6 +197,9 @@ def test_train_from_a_data_root_validates_on_its_own_drive_beside_the_classical_
     assert report["metric"]["abs_rel"] == pytest.approx(ground, rel=0.1)
     previews = sorted((out / "previews").glob("*.png"))
     assert len(previews) == 2
+    # The recipe trains on accumulated targets: made once per frame, in the run's frame cache.
+    assert recipe["loss"]["lidar_target"] == "accumulated"
+    assert len(list(out.glob("frame_cache/*/*/accumulated_*/*.npz"))) == 4   # the 4 targets of a 6-frame drive
     from geoservice.fileio import read_image
 
     assert read_image(previews[0]).shape == (5 * 64, 192, 3)
