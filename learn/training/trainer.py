@@ -76,7 +76,8 @@ def validation_poses(spec: ModelSpec, dataset: DepthDataset, validation: Sequenc
     path = dataset.reads.pose_cache_path
     if path is None:
         raise ValueError("data.input_accumulate moves past frames' beams with a pose cache file: give one")
-    trajectories = {d.name: drive_trajectory(d, "cache", path) for d, _ in validation}
+    drives = {d.name: d for d, _ in validation}
+    trajectories = {name: drive_trajectory(d, "cache", path) for name, d in drives.items()}
     return lambda drive: trajectories[drive.name]
 
 
