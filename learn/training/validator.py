@@ -16,7 +16,6 @@ from geoservice.kitti.drive import Drive
 from learn.checkpoint import ModelSpec
 from learn.deploy.inference import DepthPredictor
 from learn.evaluation.accumulated_input import AccumulatedInputPredictor
-from learn.evaluation.classical import DrivePoses
 from learn.evaluation.evaluate import evaluate_frames
 from learn.evaluation.metrics import METRIC_NAMES
 from learn.training.runlog import RunLogger
@@ -32,13 +31,13 @@ class Validator:
         self.frames, self.spec, self.out, self.writes = list(frames), spec, Path(out), writes
         if spec.input_accumulate and poses_of is None:
             raise ValueError("a network fed past frames' beams is validated with the drives' poses: give poses_of")
-        self.poses = None if poses_of is None else DrivePoses(poses_of)
+        self.poses_of = poses_of
 
     def _fed(self, predictor: DepthPredictor) -> DepthPredictor | AccumulatedInputPredictor:
         """``predictor`` as the validation frames are given to it."""
         if not self.spec.input_accumulate:
             return predictor
-        return AccumulatedInputPredictor(predictor, self.poses.poses)
+        return AccumulatedInputPredictor(predictor, self.poses_of)
 
     def score(self, predictor: DepthPredictor, step: int, logger: RunLogger) -> float:
         """The validation AbsRel of ``predictor`` (inf without frames that have ground truth), its
