@@ -99,7 +99,7 @@ def completion_rows(drive, frames, poses) -> list[list]:
             if window is None:
                 pred = complete(sd, name.split(",")[0])
             else:
-                acc = accumulated_returns(drive, t, poses, AccumulateParams(window), SPARSIFY)
+                acc = accumulated_returns(drive, t, poses, AccumulateParams.for_completion(window), SPARSIFY)
                 pred = complete_accumulated(acc.returns, size, "ground")
             scores[name].update(pred, gt)
     rows = []

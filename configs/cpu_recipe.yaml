@@ -21,6 +21,8 @@ data:
   batch_size: 4
   holdout_ring_prob: 0.5
   accumulate: [5, 5]
+  # the filters the recipe was measured with (the points' default adds edge: docs/training.md)
+  accumulate_filters: [occlusion, own_conflict, moving]
   train_drives:
     - kitti_raw/2011_09_26/2011_09_26_drive_0009_sync
     - kitti_odometry/sequences/05

@@ -13,7 +13,7 @@ from typing import Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from geoservice.depth.accumulated_depth import DEFAULT_FILTERS, FILTERS
+from geoservice.depth.accumulated_depth import FILTERS
 from geoservice.types import PoseMethod
 
 # The vocabulary of the configs, spelled once: the LiDAR loss modes and spaces of learn.losses.lidar,
@@ -23,6 +23,9 @@ LidarMode = Literal["naive", "masked", "hinted"]
 LidarSpace = Literal["depth", "inverse_depth"]
 Precision = Literal["auto", "fp32", "bf16", "fp16"]
 Prior = Literal["none", "ground", "rings", "nearest"]
+# The filters of the accumulated targets, as measured (docs/training.md#ablation): the points' default adds
+# "edge", whose dropped points delimit objects and are worth more as targets than the few wrong among them.
+TARGET_FILTERS = ("occlusion", "own_conflict", "moving")
 
 
 class _Section(BaseModel):
@@ -56,8 +59,9 @@ class DataConfig(_Section):
                                                                  "complete --accumulate P has them; None: frame "
                                                                  "t's own (what predict and serve give)")
     accumulate_filters: list[Literal[FILTERS]] = Field(
-        default_factory=lambda: list(DEFAULT_FILTERS),
-        description="the filters the accumulated targets pass (docs/geometry.md#accumulation); [] keeps every point")
+        default_factory=lambda: list(TARGET_FILTERS),
+        description="the filters the accumulated targets pass (docs/geometry.md#accumulation; default the three "
+                    "measured best as targets, docs/training.md#ablation); [] keeps every point")
     cache_images: bool = Field(False, description="keep the resized images in memory (small drives)")
     cache_dir: str | None = Field(None, description="folder where each frame, decoded at the training size, and "
                                                     "its N-beam LiDAR returns are kept for every worker and epoch "

@@ -9,10 +9,16 @@ import numpy as np
 import pytest
 
 from geoservice.depth.accumulate import Window, move_returns, relative_to
-from geoservice.depth.accumulated_depth import AccumulateParams, accumulated_returns, complete_accumulated
+from geoservice.depth.accumulated_depth import (
+    AccumulateParams,
+    accumulated_returns,
+    complete_accumulated,
+    drop_masks,
+)
 from geoservice.depth.completion import complete
 from geoservice.depth.scattered import complete_scattered
 from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.depth.visibility import VisibilityParams, near_depth_edge
 from geoservice.geometry.projection import backproject
 from geoservice.geometry.se3 import transform_points
 from geoservice.kitti.drive import open_drive
@@ -97,8 +103,39 @@ def test_the_window_holds_smeared_and_hidden_points_that_the_filters_remove(scen
     wrong = smeared | hidden
     right = other & ~wrong & (np.abs(seen - mr.z) < 0.01 * mr.z)
     assert kept_mask[wrong].mean() < 0.2
-    assert kept_mask[right].mean() > 0.8
-    assert acc.other_points == other.sum() and set(acc.dropped) == {"occlusion", "own_conflict", "moving"}
+    assert acc.other_points == other.sum() and set(acc.dropped) == {"occlusion", "own_conflict", "moving", "edge"}
+    # With exact poses nothing lands on the wrong side of a boundary: the edge filter (next test) only
+    # costs here; the others keep most of the right points.
+    three = accumulated_returns(drive, T, poses, AccumulateParams(WINDOW, ("occlusion", "own_conflict", "moving")),
+                                SPARSIFY).kept
+    assert three[wrong].mean() < 0.2
+    assert three[right].mean() > 0.8
+
+
+def test_the_edge_filter_drops_points_that_a_pose_error_puts_across_a_boundary(scene) -> None:
+    drive, poses, _ = scene
+    # The source frames' poses turned by 0.1 degree about the vertical: their points land ~1.3 px off.
+    a = np.deg2rad(0.1)
+    turn = np.eye(4)
+    turn[[0, 0, 2, 2], [0, 2, 0, 2]] = np.cos(a), np.sin(a), -np.sin(a), np.cos(a)
+    off = {f: (T_w if f == T else T_w @ turn) for f, T_w in poses.items()}
+    frames = WINDOW.frames(T, set(drive.scan_frames))
+    mr = move_returns(drive, T, relative_to(off, T, frames), SPARSIFY)
+    seen = true_depth(scene, T, backproject(drive.calibration.K, mr.uv, mr.z))
+    lead = np.zeros(len(mr.z), dtype=bool)
+    for s in frames:
+        m = mr.source == s
+        lead[m] = on_lead_vehicle(scene, s, backproject(drive.calibration.K, mr.uv_src[m], mr.z_src[m]))
+    static = ~mr.own & ~lead
+    wrong = static & (np.abs(seen - mr.z) > 0.1 * seen)
+    assert wrong.sum() > 100                                    # the error does put points across
+    masks = drop_masks(drive, T, mr, AccumulateParams(WINDOW))
+    others = ~(masks["occlusion"] | masks["own_conflict"] | masks["moving"])
+    with_edge = others & ~masks["edge"]
+    # Of the wrong points the other filters keep, the edge filter drops at least three in four, and
+    # the points it drops are near boundaries only: most of the right ones stay.
+    assert with_edge[wrong].sum() < 0.25 * others[wrong].sum()
+    assert with_edge[static & ~wrong].mean() > 0.7
 
 
 def test_scattered_completion_of_frame_t_alone_is_the_ground_completion(scene) -> None:
@@ -135,3 +172,24 @@ def test_window_frames_are_clipped_to_the_drive() -> None:
     assert Window.parse("2:1").frames(0, set(range(5))) == [0, 1]
     assert Window.parse("3").frames(4, set(range(5))) == [4, 1, 2, 3]
     assert Window.parse("3").causal and not Window.parse("3:1").causal
+
+
+def test_points_near_a_depth_edge_are_dropped_and_points_away_from_it_kept() -> None:
+    # Frame t's own completion: a pole at 10 m in columns 100-119 before a wall at 30 m.
+    dense = np.full((60, 200), 30.0, np.float32)
+    dense[:, 100:120] = 10.0
+    dense[:10] = 0.0                                      # above the top ring: no completion
+    params = VisibilityParams()
+    # Tested points on the wall well away from the pole, at its sides, in its middle, above the rings.
+    uv = np.array([[40.0, 30.0], [97.0, 30.0], [122.5, 31.0], [110.0, 30.0], [160.0, 5.0]])
+    z = np.array([30.0, 30.0, 30.0, 10.0, 30.0])
+    tested = np.ones(len(z), bool)
+    np.testing.assert_array_equal(near_depth_edge(uv, z, tested, dense, params), [False, True, True, False, False])
+    # Only tested points are judged.
+    assert not near_depth_edge(uv, z, np.zeros(len(z), bool), dense, params).any()
+    # A boundary the points show where the completion has none: two points 3 px apart, 10 and 20 m.
+    flat = np.full((60, 200), 20.0, np.float32)
+    uv2 = np.array([[50.0, 30.0], [53.0, 30.0], [150.0, 30.0], [151.0, 31.0], [80.0, 30.0], [80.0, 36.0]])
+    z2 = np.array([10.0, 20.0, 20.0, 21.0, 10.0, 20.0])
+    np.testing.assert_array_equal(near_depth_edge(uv2, z2, np.ones(6, bool), flat, params),
+                                  [True, True, False, False, False, False])

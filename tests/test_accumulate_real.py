@@ -61,7 +61,7 @@ def test_sparsify_and_complete_accumulate_write_what_the_library_computes(real_d
     done = tmp_path / "complete"
     assert main(["complete", "--drive", str(real_drive_path), "--accumulate", "5", "--pose-cache",
                  str(real_pose_cache), "--out", str(done), "-q"]) == 0
-    causal = accumulated_returns(real_drive, 25, trajectory, AccumulateParams(Window(5, 0)), SPARSIFY)
+    causal = accumulated_returns(real_drive, 25, trajectory, AccumulateParams.for_completion(Window(5, 0)), SPARSIFY)
     assert set(causal.frames) == set(range(20, 26))
     np.testing.assert_array_equal(read_depth_png(done / "0000000025.png"),
                                   png_of(complete_accumulated(causal.returns, size, "ground")))
@@ -118,7 +118,7 @@ def test_evaluate_prints_the_accumulated_classical_row_beside_the_single_frame_o
     m = MetricsAccumulator(rescale=False)
     size = real_drive.calibration.image_size
     for f in frames:
-        acc = accumulated_returns(real_drive, f, trajectory, AccumulateParams(Window(5, 0)), SPARSIFY)
+        acc = accumulated_returns(real_drive, f, trajectory, AccumulateParams.for_completion(Window(5, 0)), SPARSIFY)
         m.update(complete_accumulated(acc.returns, size, "ground"), find_ground_truth(real_drive, f, "auto")[0])
     assert rows[label]["abs_rel"] == pytest.approx(m.result().abs_rel, rel=1e-12)
 
@@ -130,7 +130,7 @@ def test_the_service_completes_a_pose_cache_frame_with_its_past_scans(data_root,
         r = c.get("/v1/depth", params={"drive": NAME, "frame": 25, "accumulate": 5, "format": "npy"})
         assert r.status_code == 200, r.text
         got = np.load(io.BytesIO(r.content))
-        acc = accumulated_returns(real_drive, 25, trajectory, AccumulateParams(Window(5, 0)), SPARSIFY)
+        acc = accumulated_returns(real_drive, 25, trajectory, AccumulateParams.for_completion(Window(5, 0)), SPARSIFY)
         np.testing.assert_array_equal(got, complete_accumulated(acc.returns, real_drive.calibration.image_size,
                                                                 "ground"))
         info = c.get("/v1/depth", params={"drive": NAME, "frame": 25, "format": "json"}).json()["model"]

@@ -12,8 +12,8 @@ import torch
 
 from api.cli.main import main
 from geoservice.depth.accumulate import Window
-from geoservice.depth.accumulated_depth import AccumulateParams
-from learn.config import ConfigError, load_config
+from geoservice.depth.accumulated_depth import DEFAULT_FILTERS, AccumulateParams
+from learn.config import TARGET_FILTERS, ConfigError, load_config
 from learn.data.dataset import DatasetConfig, DepthDataset
 from learn.losses.lidar import masked_loss
 from learn.training.runlog import read_metrics
@@ -82,7 +82,9 @@ def test_the_config_asks_for_window_and_target_together(tmp_path) -> None:
         load_config(None, ["data.accumulate=[-1, 2]", "loss.lidar_target=accumulated"])
     cfg = load_config(None, ["data.accumulate=[5, 0]", "loss.lidar_target=accumulated"])
     assert cfg.data.accumulate == [5, 0]
-    assert dataset_config(cfg).accumulate == AccumulateParams(Window(5, 0))   # the default filters
+    # The targets' default filters: the three measured best as targets, not the points' default (+ edge).
+    assert dataset_config(cfg).accumulate == AccumulateParams(Window(5, 0), TARGET_FILTERS)
+    assert set(DEFAULT_FILTERS) - set(TARGET_FILTERS) == {"edge"}
     # The ablation's knob: the filters the targets pass, by name, reaching the dataset (and its cache key).
     cfg = load_config(None, ["data.accumulate=[2, 2]", "loss.lidar_target=accumulated",
                              "data.accumulate_filters=[occlusion]"])

@@ -24,7 +24,7 @@ from learn.evaluation.accumulated_input import AccumulatedInputPredictor, input_
 from learn.training.trainer import dataset_config
 
 SIZE = (96, 320)
-CAUSAL = AccumulateParams(Window(2, 0))
+CAUSAL = AccumulateParams.for_completion(Window(2, 0))
 
 
 def _sample(drive, cache, tmp_path, frame: int, causal: bool):
@@ -59,7 +59,7 @@ def test_the_causal_input_holds_the_past_frames_returns_and_their_scattered_comp
 def test_the_config_and_the_spec_carry_the_causal_window() -> None:
     cfg = load_config("configs/cpu_recipe.yaml", ["data.input_accumulate=5"])
     spec = ModelSpec.of(cfg)
-    assert spec.input_accumulate == 5 and input_params(spec) == AccumulateParams(Window(5, 0))
+    assert spec.input_accumulate == 5 and input_params(spec) == AccumulateParams.for_completion(Window(5, 0))
     assert dataset_config(cfg).input_accumulate == dataset_config(cfg, train=False).input_accumulate
     assert ModelSpec.from_dict({k: v for k, v in spec.as_dict().items() if k != "input_accumulate"}
                                ).input_accumulate == 0          # a checkpoint of before: its frame's own beams

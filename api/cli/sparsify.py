@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     return run_job(args, "sparsify")
 
 
-def accumulation_of(args: argparse.Namespace, drive: Drive) -> Accumulation | None:
+def accumulation_of(args: argparse.Namespace, drive: Drive, completion: str | None = None) -> Accumulation | None:
     """The window, filters and poses of ``--accumulate`` (None without it). CommandError on a bad
     window, one longer than the drive, or frames without a pose; nothing is written then."""
     if args.accumulate is None:
@@ -77,7 +77,7 @@ def accumulation_of(args: argparse.Namespace, drive: Drive) -> Accumulation | No
     if missing:
         raise CommandError(f"--accumulate: {len(missing)} frames of {drive.path} have no pose (first {missing[0]}); "
                            "rebuild the pose cache over the whole drive")
-    return Accumulation(AccumulateParams(window), poses)
+    return Accumulation(AccumulateParams.for_completion(window) if completion else AccumulateParams(window), poses)
 
 
 def run_job(args: argparse.Namespace, command: str, completion: str | None = None) -> int:
@@ -90,7 +90,7 @@ def run_job(args: argparse.Namespace, command: str, completion: str | None = Non
     params = SparsifyParams(beams=None if rings else args.beams, rings=rings,
                             motion_compensation=args.motion_compensation, completion=completion)
     drive = open_drive(args.drive)
-    accumulation = accumulation_of(args, drive)
+    accumulation = accumulation_of(args, drive, completion)
     with progress_bar(len(drive.scan_frames), command, args.quiet) as advance:
         report = run_sparsify(drive, args.out, params, workers=args.workers, overwrite=args.overwrite,
                               progress=advance, accumulation=accumulation)

@@ -14,16 +14,25 @@ from geoservice.depth.completion import nearest_fill, ring_interpolation
 from geoservice.depth.photo_check import PhotoParams, grey_float, photo_consistent
 from geoservice.depth.scattered import complete_scattered
 from geoservice.depth.sparsify import SparsifyParams
-from geoservice.depth.visibility import VisibilityParams, moves_with_ego, own_conflict, sandwiched
+from geoservice.depth.visibility import (
+    VisibilityParams,
+    moves_with_ego,
+    near_depth_edge,
+    own_conflict,
+    sandwiched,
+)
 from geoservice.errors import DataError
 from geoservice.geometry.plane import fit_plane
 from geoservice.geometry.projection import backproject, pixel_indices, zbuffer
 from geoservice.kitti.drive import Drive
 
-FILTERS = ("occlusion", "own_conflict", "moving", "photometric")
+FILTERS = ("occlusion", "own_conflict", "moving", "edge", "photometric")
 # The measured choice (docs/geometry.md#accumulation): the photometric check drops three times the
 # points it should for the wrong ones it finds, so it is there to ask for, not on by default.
-DEFAULT_FILTERS = ("occlusion", "own_conflict", "moving")
+DEFAULT_FILTERS = ("occlusion", "own_conflict", "moving", "edge")
+# A completion of the points is made better without the edge filter: the points it drops are the ones
+# that delimit objects, and without them the completion interpolates across the objects' sides.
+COMPLETION_FILTERS = ("occlusion", "own_conflict", "moving")
 
 
 @dataclass(frozen=True)
@@ -39,6 +48,11 @@ class AccumulateParams:
         unknown = sorted(set(self.filters) - set(FILTERS))
         if unknown:
             raise ValueError(f"unknown filter {unknown[0]!r}: one of {', '.join(FILTERS)}")
+
+    @classmethod
+    def for_completion(cls, window: Window) -> AccumulateParams:
+        """The params of the points a completion is made of (:data:`COMPLETION_FILTERS`)."""
+        return cls(window, COMPLETION_FILTERS)
 
     def describe(self) -> dict:
         return {"window": str(self.window), "filters": list(self.filters)}
@@ -66,11 +80,14 @@ def drop_masks(drive: Drive, t: int, moved: MovedReturns, params: AccumulatePara
         masks["occlusion"] = sandwiched(moved.uv, moved.z, other, params.visibility)
     if "own_conflict" in params.filters:
         masks["own_conflict"] = own_conflict(moved.uv, moved.z, other, moved.own, params.visibility)
+    own_dense = own_completion(moved, drive.calibration.image_size) if {"moving", "edge"} & set(params.filters) \
+        else None
     if "moving" in params.filters:
-        exempt = on_road(moved, drive.calibration.K) | on_own_surface(moved, drive.calibration.image_size,
-                                                                       2 * params.visibility.ego_agree)
+        exempt = on_road(moved, drive.calibration.K) | on_own_surface(moved, own_dense, 2 * params.visibility.ego_agree)
         masks["moving"] = moves_with_ego(moved.uv, moved.z, moved.uv_src, moved.z_src, other, moved.own, exempt,
                                          params.visibility)
+    if "edge" in params.filters:
+        masks["edge"] = near_depth_edge(moved.uv, moved.z, other, own_dense, params.visibility)
     if "photometric" in params.filters:
         drop = np.zeros(len(moved.z), dtype=bool)
         grey_t = grey_float(drive.image(t))
@@ -98,13 +115,18 @@ def on_road(moved: MovedReturns, K: np.ndarray) -> np.ndarray:
     return np.abs(X @ n - offset) <= ROAD_TOLERANCE_M
 
 
-def on_own_surface(moved: MovedReturns, size: tuple[int, int], agree: float) -> np.ndarray:
-    """(M,) bool: the returns within ``agree`` (relative) of frame t's own ``ground`` completion at their
-    pixel, which is exact on any plane its rings cross (a wall along the street, the road)."""
+def own_completion(moved: MovedReturns, size: tuple[int, int]) -> np.ndarray:
+    """(H, W) float32 metres: frame t's own ``ground`` completion (its returns alone), which is exact on
+    any plane its rings cross (a wall along the street, the road)."""
     own = moved.own
-    dense = ring_interpolation(moved.uv[own], moved.z[own], moved.rings[own], size, ground=True)
+    return ring_interpolation(moved.uv[own], moved.z[own], moved.rings[own], size, ground=True)
+
+
+def on_own_surface(moved: MovedReturns, own_dense: np.ndarray, agree: float) -> np.ndarray:
+    """(M,) bool: the returns within ``agree`` (relative) of frame t's own completion ``own_dense`` at
+    their pixel (:func:`own_completion`)."""
     cols, rows = pixel_indices(moved.uv)
-    return np.abs(dense[rows, cols] - moved.z) <= agree * moved.z
+    return np.abs(own_dense[rows, cols] - moved.z) <= agree * moved.z
 
 
 def accumulated_returns(drive: Drive, t: int, poses: Mapping[int, np.ndarray], params: AccumulateParams,

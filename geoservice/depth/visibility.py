@@ -8,8 +8,10 @@
   everything), so both sides are needed.
 - ``own_conflict`` (moving objects, bad poses): frame t's own returns are what frame t sees; a moved
   point whose neighbourhood holds own returns, none of them at its depth, contradicts them.
+- ``near_depth_edge`` (object boundaries): a point moved from another viewpoint lands a pixel or two
+  off (pose, timing, the LiDAR's parallax), which at an object's boundary is the other side of it.
 
-Both take (M, 2) sub-pixel coordinates and (M,) depths in metres and answer (M,) bool.
+Each takes (M, 2) sub-pixel coordinates and (M,) depths in metres and answers (M,) bool.
 """
 
 from __future__ import annotations
@@ -17,7 +19,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
+
+from geoservice.geometry.projection import pixel_indices
 
 
 @dataclass(frozen=True)
@@ -29,7 +34,10 @@ class VisibilityParams:
     agree: the relative depth difference within which two points agree; ego_agree: the closer agreement
     of an unmoved point with frame t's own returns that :func:`moves_with_ego` asks, within
     ``conflict_cols`` x ``ego_rows`` (taller: the vehicle's pitch moves a ring's row by a few px from
-    frame to frame). All px at the image's size."""
+    frame to frame); edge_cols: half-width of the row segment of frame t's own completion in which a
+    jump by more than edge_jump (relative) makes a depth edge; edge_px: half-size of the window in which a
+    point of any frame whose depth differs by more than edge_spread (relative) makes one. All px at the
+    image's size."""
 
     sandwich_cols: float = 2.0
     sandwich_rows: float = 90.0
@@ -39,6 +47,10 @@ class VisibilityParams:
     agree: float = 0.1
     ego_agree: float = 0.03
     ego_rows: float = 12.0
+    edge_cols: int = 5
+    edge_jump: float = 0.1
+    edge_px: float = 5.0
+    edge_spread: float = 0.2
 
 
 def _band_pairs(uv: np.ndarray, tested: np.ndarray, others: np.ndarray, half_cols: float,
@@ -125,3 +137,33 @@ def moves_with_ego(uv: np.ndarray, z: np.ndarray, uv_src: np.ndarray, z_src: np.
     out = np.zeros(len(z), dtype=bool)
     out[idx] = coincide & moved_far
     return out
+
+
+def near_depth_edge(uv: np.ndarray, z: np.ndarray, tested: np.ndarray, own_dense: np.ndarray,
+                    params: VisibilityParams) -> np.ndarray:
+    """(M,) bool: the ``tested`` points near a depth edge, where a point a pixel or two off is on the
+    wrong side of an object's boundary: frame t's own completion ``own_dense`` ((H, W) metres, 0 =
+    none) jumps by more than ``params.edge_jump`` within ``params.edge_cols`` of the point's pixel in
+    its row and the rows beside it (an object's side between the rings), or a point of any frame
+    within ``params.edge_px`` differs from it by more than ``params.edge_spread`` (a boundary the
+    points themselves show)."""
+    kernel = np.ones((3, 2 * params.edge_cols + 1), np.uint8)   # its row and the rows above and below
+    valid = own_dense > 0
+    highest = cv2.dilate(np.where(valid, own_dense, 0).astype(np.float32), kernel)
+    lowest = cv2.erode(np.where(valid, own_dense, np.inf).astype(np.float32), kernel)
+    h, w = own_dense.shape
+    cols, rows = pixel_indices(uv)
+    cols, rows = np.clip(cols, 0, w - 1), np.clip(rows, 0, h - 1)
+    jump = highest[rows, cols] > (1.0 + params.edge_jump) * lowest[rows, cols]
+    idx = np.nonzero(tested)[0]
+
+    def test(i: np.ndarray, j: np.ndarray) -> np.ndarray:
+        near = (np.abs(uv[j, 0][None, :] - uv[i, 0][:, None]) <= params.edge_px) & \
+               (np.abs(uv[j, 1][None, :] - uv[i, 1][:, None]) <= params.edge_px)
+        ratio = 1.0 + params.edge_spread
+        apart = (z[j][None, :] * ratio < z[i][:, None]) | (z[j][None, :] > z[i][:, None] * ratio)
+        return (near & apart).any(axis=1)
+
+    out = np.zeros(len(z), dtype=bool)
+    out[idx] = _band_pairs(uv, idx, np.arange(len(z)), params.edge_px, test)
+    return tested & (out | jump)

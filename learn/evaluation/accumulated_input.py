@@ -19,9 +19,9 @@ from learn.evaluation.classical import DrivePoses
 
 
 def input_params(spec: ModelSpec) -> AccumulateParams | None:
-    """The window (P:0) and the filters (the default ones) of the input of a network of ``spec``; None
-    for a network fed its frame's own beams."""
-    return AccumulateParams(Window(spec.input_accumulate, 0)) if spec.input_accumulate else None
+    """The window (P:0) and the filters (a completion's: its prior is one) of the input of a network of
+    ``spec``; None for a network fed its frame's own beams."""
+    return AccumulateParams.for_completion(Window(spec.input_accumulate, 0)) if spec.input_accumulate else None
 
 
 class AccumulatedInputPredictor(DrivePoses):

@@ -65,7 +65,7 @@ class AccumulatedClassicalPredictor(DrivePoses):
 
     def __init__(self, window: Window, poses_of: Callable[[Drive], dict[int, np.ndarray]], beams: int = 4) -> None:
         super().__init__(poses_of)
-        self.params = AccumulateParams(window)
+        self.params = AccumulateParams.for_completion(window)
         self.spec = _Spec(beams)
 
     @property

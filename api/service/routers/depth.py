@@ -99,7 +99,7 @@ def _drive_depth(state: ServiceState, name: str, frame: int, accumulate: int, be
     if frame not in set(drive.scan_frames):
         raise NotFound(f"{drive.name} has no scan {frame}")
     t0 = time.perf_counter()
-    params = AccumulateParams(Window(accumulate, 0))
+    params = AccumulateParams.for_completion(Window(accumulate, 0))
     acc = accumulated_returns(drive, frame, poses, params, SparsifyParams(beams=beams))
     size = drive.calibration.image_size
     depth = complete_accumulated(acc.returns, size, CLASSICAL_INFO["method"])
