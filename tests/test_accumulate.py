@@ -18,7 +18,7 @@ from geoservice.depth.accumulated_depth import (
 from geoservice.depth.completion import complete
 from geoservice.depth.scattered import complete_scattered
 from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
-from geoservice.depth.visibility import VisibilityParams, near_depth_edge
+from geoservice.depth.visibility import VisibilityParams, above_top_ring, near_depth_edge
 from geoservice.geometry.projection import backproject
 from geoservice.geometry.se3 import transform_points
 from geoservice.kitti.drive import open_drive
@@ -193,3 +193,21 @@ def test_points_near_a_depth_edge_are_dropped_and_points_away_from_it_kept() -> 
     z2 = np.array([10.0, 20.0, 20.0, 21.0, 10.0, 20.0])
     np.testing.assert_array_equal(near_depth_edge(uv2, z2, np.ones(6, bool), flat, params),
                                   [True, True, False, False, False, False])
+
+
+def test_points_lifted_over_an_objects_top_are_dropped_above_the_top_ring_only() -> None:
+    # Frame t's top ring: row 100 (a little lower to the right), a car at 10 m in columns 80-120, a
+    # wall at 20 m elsewhere.
+    cols = np.arange(0.0, 200.0, 2.0)
+    top_uv = np.stack([cols, 100.0 + cols / 100.0], axis=1)
+    top_z = np.where((cols >= 80) & (cols <= 120), 10.0, 20.0)
+    # Above the ring: nearer than the wall below (lifted), as near, farther; nearer above the car
+    # than the car is; below the ring, nearer.
+    uv = np.array([[40.0, 90.0], [41.0, 95.0], [42.0, 80.0], [100.0, 92.0], [60.0, 110.0]])
+    z = np.array([10.0, 19.0, 30.0, 8.5, 10.0])
+    all_uv, all_z = np.concatenate([top_uv, uv]), np.concatenate([top_z, z])
+    top = np.arange(len(all_z)) < len(top_z)
+    got = above_top_ring(all_uv, all_z, ~top, top, VisibilityParams())
+    np.testing.assert_array_equal(got[~top], [True, False, False, True, False])
+    assert not got[top].any()
+    assert not above_top_ring(all_uv, all_z, np.zeros(len(all_z), bool), top, VisibilityParams()).any()

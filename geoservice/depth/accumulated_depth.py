@@ -16,6 +16,7 @@ from geoservice.depth.scattered import complete_scattered
 from geoservice.depth.sparsify import SparsifyParams
 from geoservice.depth.visibility import (
     VisibilityParams,
+    above_top_ring,
     moves_with_ego,
     near_depth_edge,
     own_conflict,
@@ -87,7 +88,9 @@ def drop_masks(drive: Drive, t: int, moved: MovedReturns, params: AccumulatePara
         masks["moving"] = moves_with_ego(moved.uv, moved.z, moved.uv_src, moved.z_src, other, moved.own, exempt,
                                          params.visibility)
     if "edge" in params.filters:
-        masks["edge"] = near_depth_edge(moved.uv, moved.z, other, own_dense, params.visibility)
+        top = moved.own & (moved.rings == moved.rings[moved.own].min()) if moved.own.any() else moved.own
+        masks["edge"] = near_depth_edge(moved.uv, moved.z, other, own_dense, params.visibility) | \
+            above_top_ring(moved.uv, moved.z, other, top, params.visibility)
     if "photometric" in params.filters:
         drop = np.zeros(len(moved.z), dtype=bool)
         grey_t = grey_float(drive.image(t))

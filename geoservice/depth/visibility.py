@@ -9,7 +9,8 @@
 - ``own_conflict`` (moving objects, bad poses): frame t's own returns are what frame t sees; a moved
   point whose neighbourhood holds own returns, none of them at its depth, contradicts them.
 - ``near_depth_edge`` (object boundaries): a point moved from another viewpoint lands a pixel or two
-  off (pose, timing, the LiDAR's parallax), which at an object's boundary is the other side of it.
+  off (pose, timing, the LiDAR's parallax), which at an object's boundary is the other side of it;
+  ``above_top_ring`` the same at the top of an object, where frame t has no return to show the edge.
 
 Each takes (M, 2) sub-pixel coordinates and (M,) depths in metres and answers (M,) bool.
 """
@@ -36,8 +37,9 @@ class VisibilityParams:
     ``conflict_cols`` x ``ego_rows`` (taller: the vehicle's pitch moves a ring's row by a few px from
     frame to frame); edge_cols: half-width of the row segment of frame t's own completion in which a
     jump by more than edge_jump (relative) makes a depth edge; edge_px: half-size of the window in which a
-    point of any frame whose depth differs by more than edge_spread (relative) makes one. All px at the
-    image's size."""
+    point of any frame whose depth differs by more than edge_spread (relative) makes one; top_nearer:
+    how much nearer than frame t's top ring a point above it must be to be an object's top lifted over
+    its edge. All px at the image's size."""
 
     sandwich_cols: float = 2.0
     sandwich_rows: float = 90.0
@@ -51,6 +53,7 @@ class VisibilityParams:
     edge_jump: float = 0.1
     edge_px: float = 5.0
     edge_spread: float = 0.2
+    top_nearer: float = 0.1
 
 
 def _band_pairs(uv: np.ndarray, tested: np.ndarray, others: np.ndarray, half_cols: float,
@@ -167,3 +170,24 @@ def near_depth_edge(uv: np.ndarray, z: np.ndarray, tested: np.ndarray, own_dense
     out = np.zeros(len(z), dtype=bool)
     out[idx] = _band_pairs(uv, idx, np.arange(len(z)), params.edge_px, test)
     return tested & (out | jump)
+
+
+def above_top_ring(uv: np.ndarray, z: np.ndarray, tested: np.ndarray, top: np.ndarray,
+                   params: VisibilityParams) -> np.ndarray:
+    """(M,) bool: the ``tested`` points above frame t's top ring (``top``: the mask of its returns)
+    and nearer by more than ``params.top_nearer`` than the top ring's return nearest their column:
+    the top of a nearer object (a car's roof) seen from another viewpoint and lifted a pixel or two
+    over its edge, where frame t sees what lies behind it. Nothing above the top ring tells frame t's
+    edge there, so :func:`near_depth_edge` cannot."""
+    out = np.zeros(len(z), dtype=bool)
+    if top.sum() < 2:
+        return out
+    order = np.argsort(uv[top, 0], kind="stable")
+    cols, rows, depth = uv[top, 0][order], uv[top, 1][order], z[top][order]
+    idx = np.nonzero(tested)[0]
+    u = uv[idx, 0]
+    right = np.clip(np.searchsorted(cols, u), 1, len(cols) - 1)
+    nearest = np.where(np.abs(cols[right - 1] - u) <= np.abs(cols[right] - u), right - 1, right)
+    above = uv[idx, 1] < np.interp(u, cols, rows)
+    out[idx] = above & (z[idx] < (1.0 - params.top_nearer) * depth[nearest])
+    return out
