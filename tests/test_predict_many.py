@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from conftest import lidartouch_command
 
 from api.cli.main import main
 from api.client.in_process import BackgroundServer
@@ -60,6 +62,25 @@ def test_predict_a_drive_in_one_process(real_drive_path, trained_checkpoint, sin
     assert (out / "0000000003.png").read_bytes() == b"kept as it is"
     for f in (0, 2):
         np.testing.assert_allclose(_written(out, f"{f:010d}"), single[f], atol=1 / 256 + 1e-6)
+
+
+def test_the_installed_command_leaves_quickly_with_its_output_whole(real_drive_path, trained_checkpoint, single,
+                                                                    tmp_path) -> None:
+    """predict leaves without the interpreter's teardown (api.cli.main.QUICK_EXIT): what it printed
+    into a pipe, its PNGs, its summary and its exit status are all there."""
+    out = tmp_path / "quick"
+    done = subprocess.run([lidartouch_command(), "predict", "--checkpoint", str(trained_checkpoint), "--drive",
+                           str(real_drive_path), "--frames", "0:3", "--out", str(out), "--quiet"],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith(f"{out}: 4 frames in") and done.stdout.endswith("\n")
+    assert json.loads((out / "predict.json").read_text())["frames"] == 4
+    for f in FRAMES:
+        np.testing.assert_allclose(_written(out, f"{f:010d}"), single[f], atol=1 / 256 + 1e-6)
+    bad = subprocess.run([lidartouch_command(), "predict", "--checkpoint", str(trained_checkpoint), "--drive",
+                          str(real_drive_path), "--frames", "9999", "--out", str(tmp_path / "none")],
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and bad.stderr.startswith("lidartouch predict: error:")
 
 
 def test_predict_a_folder_of_images_with_their_scans(real_drive, trained_checkpoint, single, tmp_path,

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import gc
+import logging
+import os
 import re
 import sys
 from collections.abc import Iterable, Sequence
@@ -36,6 +38,11 @@ COMMANDS = {
 # A comma-separated list that starts with a negative number ("-1,1"). argparse reads such a value as
 # an unknown option; no option of ours starts with a digit, so it is always a value.
 _NEGATIVE_LIST = re.compile(r"-\d[^,]*,.*")
+
+# Commands that have written and closed every output when they return, and leave no worker process,
+# event writer or open cache for an exit handler to finish: they leave without the interpreter's
+# teardown of torch's modules (0.16-0.25 s of predict's start-up on 2 cores, docs/benchmarks.md#predict).
+QUICK_EXIT = frozenset({"predict"})
 
 
 def build_parser(commands: Iterable[str] | None = None) -> argparse.ArgumentParser:
@@ -95,8 +102,14 @@ def main(argv: list[str] | None = None) -> int:
 def entry() -> None:
     """The ``lidartouch`` command: :func:`main`, then an exit that skips the interpreter's last
     collection of every object (a quarter of a second once torch is imported: the objects are frozen
-    out of the collector, not leaked; their finalisers and atexit handlers still run)."""
+    out of the collector, not leaked; their finalisers and atexit handlers still run); a command of
+    :data:`QUICK_EXIT` skips the whole teardown once its output is flushed."""
     code = main()
+    if sys.argv[1:2] and sys.argv[1] in QUICK_EXIT:
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
     gc.freeze()
     sys.exit(code)
 

@@ -35,6 +35,7 @@ from learn.deploy.onnx_network import (
     input_names,
 )
 from learn.networks.base import DepthNet
+from learn.networks.no_init import build_with_weights
 
 OPSET = 18
 # Relative depth difference to the checkpoint (99th percentile of the pixels) above which an export is refused.
@@ -104,8 +105,7 @@ def export_onnx(ckpt: Checkpoint, out: str | Path, opset: int = OPSET, tolerance
         raise ValueError(f"exporting needs {exc.name}: pip install 'lidartouch[export]'") from None
 
     spec = ckpt.spec
-    network = spec.build()
-    network.load_state_dict(ckpt.model)
+    network = build_with_weights(spec.build, ckpt.model)
     model = FirstDisparity(network).eval()
     args = example_inputs(spec)
     names = input_names(spec)

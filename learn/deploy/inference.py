@@ -29,6 +29,7 @@ from learn.deploy.inputs import Inputs, drive_inputs, drive_lidar, image_inputs
 from learn.deploy.onnx_network import OnnxNetwork, is_onnx_path
 from learn.networks.base import DepthNet, disp_to_depth
 from learn.networks.depth_net import DISPLAY_NAMES
+from learn.networks.no_init import build_with_weights
 
 if TYPE_CHECKING:   # annotations only: inference does not import the training config (pydantic)
     from learn.config import Precision
@@ -87,8 +88,7 @@ class DepthPredictor:
     @classmethod
     def from_checkpoint(cls, ckpt: Checkpoint, device: str = "cpu", source: str = "",
                         precision: Precision = "fp32", compile: bool = False) -> DepthPredictor:
-        model = ckpt.spec.build()
-        model.load_state_dict(ckpt.model)
+        model = build_with_weights(ckpt.spec.build, ckpt.model)
         return cls(model, ckpt.spec, device, 0 if ckpt.state is None else ckpt.state.step, source, precision, compile)
 
     @classmethod
