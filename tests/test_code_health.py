@@ -213,6 +213,11 @@ def test_modules_and_classes_are_small() -> None:
     assert not long, "\n".join(long)
 
 
+# Names with a leading underscore that are documented public API: os._exit is the standard library's
+# exit without interpreter teardown (https://docs.python.org/3/library/os.html#os._exit).
+PUBLIC_UNDERSCORED = frozenset({"os._exit"})
+
+
 def test_no_private_name_is_used_across_modules() -> None:
     everything = {**SOURCES, **_sources("bench", "tests")}
     bad = []
@@ -231,7 +236,8 @@ def test_no_private_name_is_used_across_modules() -> None:
             owner = node.value.id if isinstance(node.value, ast.Name) else None
             if owner in aliases:
                 bad.append(f"{path.relative_to(REPO)}:{node.lineno} uses {aliases[owner]}.{node.attr}")
-            elif owner not in ("self", "cls"):  # another object's private state (or a library's)
+            elif owner not in ("self", "cls") and ast.unparse(node) not in PUBLIC_UNDERSCORED:
+                # another object's private state (or a library's)
                 bad.append(f"{path.relative_to(REPO)}:{node.lineno} uses {ast.unparse(node)}")
     assert not bad, "\n".join(bad)
 
