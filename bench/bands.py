@@ -23,16 +23,12 @@ import numpy as np
 
 from api.cli.common import print_table
 from geoservice.depth.accumulate import Window
-from geoservice.depth.accumulated_depth import (
-    DEFAULT_FILTERS,
-    AccumulateParams,
-    accumulated_map,
-    accumulated_returns,
-)
+from geoservice.depth.accumulated_depth import AccumulateParams, accumulated_map, accumulated_returns
 from geoservice.depth.completion import METHODS, complete, nearest_fill, ring_profiles
 from geoservice.depth.sparsify import SparsifyParams
 from geoservice.kitti.drive import Drive, open_drive
 from geoservice.poses.drive_poses import drive_trajectory
+from learn.config import TARGET_FILTERS
 from learn.data.ground_truth import find_ground_truth
 from learn.deploy.inference import DepthPredictor
 from learn.evaluation.metrics import MAX_DEPTH, MIN_DEPTH, evaluation_mask
@@ -76,9 +72,9 @@ def main() -> None:
     ap.add_argument("--method", choices=METHODS, default="ground", help="classical completion (default ground)")
     ap.add_argument("--accumulate", help="P:F, the targets' window: their coverage of each band")
     ap.add_argument("--pose-cache", help="with --accumulate: the pose cache holding the drives' poses")
-    ap.add_argument("--filters", default=",".join(DEFAULT_FILTERS),
+    ap.add_argument("--filters", default=",".join(TARGET_FILTERS),
                     help="with --accumulate: the targets' filters, as the run's data.accumulate_filters "
-                         f"(default {','.join(DEFAULT_FILTERS)}; the CPU recipe: occlusion,own_conflict,moving)")
+                         f"(default theirs, {','.join(TARGET_FILTERS)})")
     args = ap.parse_args()
     predictor = DepthPredictor.load(args.checkpoint)
     params = None if args.accumulate is None else AccumulateParams(Window.parse(args.accumulate),

@@ -21,8 +21,7 @@ from geoservice.kitti.depth_png import write_depth_png
 from geoservice.kitti.drive import open_drive
 from geoservice.kitti.scan import load_scan
 from geoservice.types import Calibration, SparseDepth
-from learn.deploy.inference import DepthPredictor
-from learn.deploy.inputs import one_frame_refusal
+from learn.deploy.inference import DepthPredictor, load_one_frame
 
 # Frames per forward in predict --drive / --images / --video (docs/benchmarks.md#predict).
 BATCH = 2
@@ -110,11 +109,10 @@ def frame_lidar(predictor: DepthPredictor, image: np.ndarray, scan_path: str | P
 
 def load_one_frame_predictor(args: argparse.Namespace) -> DepthPredictor:
     """The checkpoint of ``args``; CommandError for one that cannot take a single frame's LiDAR."""
-    predictor = DepthPredictor.load(args.checkpoint, args.device, args.precision, args.compile)
-    refusal = one_frame_refusal(predictor.spec)
-    if refusal:
-        raise CommandError(refusal)
-    return predictor
+    try:
+        return load_one_frame(args.checkpoint, args.device, args.precision, args.compile)
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
 
 
 def run(args: argparse.Namespace) -> int:

@@ -23,13 +23,9 @@ from geoservice.types import SparseDepth
 
 
 def _load_predictor(checkpoint: Path, device: str, precision: str, compile: bool):
-    from learn.deploy.inference import DepthPredictor
-    from learn.deploy.inputs import one_frame_refusal
+    from learn.deploy.inference import load_one_frame
 
-    predictor = DepthPredictor.load(checkpoint, device=device, precision=precision, compile=compile)
-    refusal = one_frame_refusal(predictor.spec)
-    if refusal:
-        raise ValueError(refusal)
+    predictor = load_one_frame(checkpoint, device, precision, compile)
     if compile:
         predictor.warm_up()
     return predictor

@@ -25,7 +25,7 @@ from geoservice.types import SparseDepth
 from learn.checkpoint import Checkpoint, ModelSpec, load_checkpoint
 from learn.deploy import int8_cpu
 from learn.deploy.backends import OnnxBackend, TorchBackend
-from learn.deploy.inputs import Inputs, drive_inputs, drive_lidar, image_inputs
+from learn.deploy.inputs import Inputs, drive_inputs, drive_lidar, image_inputs, one_frame_refusal
 from learn.deploy.onnx_network import OnnxNetwork, is_onnx_path
 from learn.networks.base import DepthNet, disp_to_depth
 from learn.networks.depth_net import DISPLAY_NAMES
@@ -186,3 +186,14 @@ class DepthPredictor:
                 depth = disp_to_depth(d, self.spec.min_depth, self.spec.max_depth) * self.spec.depth_scale
                 out.append(depth[0, 0].float().cpu().numpy())
         return out
+
+
+def load_one_frame(checkpoint_path: str | Path, device: str = "cpu", precision: Precision = "fp32",
+                   compile: bool = False) -> DepthPredictor:
+    """:meth:`DepthPredictor.load` for what gives one frame at a time (predict, serve): ValueError, in one
+    line, for a checkpoint whose input holds past frames' beams."""
+    predictor = DepthPredictor.load(checkpoint_path, device, precision, compile)
+    refusal = one_frame_refusal(predictor.spec)
+    if refusal:
+        raise ValueError(refusal)
+    return predictor
