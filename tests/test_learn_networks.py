@@ -152,6 +152,10 @@ def test_monodepth2l_feeds_inverse_depth_to_lidar_branch(mono_l: Monodepth2L, mo
 # move the difference by ~1 %, measured), while fp64 rounding still costs at most ~1e-4 of the derivative.
 FD_STEP = 1e-8
 FD_REL = 1e-3
+# The depth's derivative in a LiDAR depth (metres) is ~1e-7 at initialisation, so at FD_STEP fp64
+# rounding alone moves the difference by 0.2-1 % (measured, and by the CPU's kernels); at 1e-6 by ~2e-5,
+# and no kink is crossed below ~1e-4 m along the direction (measured: 1e-4 moves it 0.4 %).
+LIDAR_FD_STEP = 1e-6
 
 
 def _directional(f, params: list[torch.Tensor], eps: float = FD_STEP) -> tuple[float, float]:
@@ -206,7 +210,7 @@ def test_monodepth2l_output_derivative_in_the_lidar_matches_finite_differences(m
         sparse = torch.zeros_like(sparse0).masked_scatter(has, values)
         return net(image, sparse)[0].mean()
 
-    analytic, numeric = _directional(depth_mean, [values])
+    analytic, numeric = _directional(depth_mean, [values], LIDAR_FD_STEP)
     assert abs(analytic) > 1e-9
     assert analytic == pytest.approx(numeric, rel=FD_REL)
 
