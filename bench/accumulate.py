@@ -27,9 +27,12 @@ from geoservice.depth.accumulated_depth import (
     accumulated_returns,
     complete_accumulated,
     drop_masks,
+    standing_fits_better,
 )
 from geoservice.depth.completion import complete
+from geoservice.depth.scattered import complete_scattered
 from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
+from geoservice.depth.standing import fit_road
 from geoservice.errors import DataError
 from geoservice.geometry.projection import pixel_indices, zbuffer
 from geoservice.kitti.drive import open_drive
@@ -86,26 +89,37 @@ def point_rows(drive, frames, poses, window: Window) -> list[list]:
 
 
 def completion_rows(drive, frames, poses) -> list[list]:
-    """AbsRel / RMSE / d1 / scale of the single-frame and the accumulated completions."""
-    size = drive.calibration.image_size
-    kinds = {"ground, frame t alone": None, "rings, frame t alone": None}
+    """AbsRel / RMSE / d1 / scale of the single-frame and the accumulated completions; beside each
+    ``ground`` the same knots linear between them (``linear``) or standing on the road (``standing``)."""
+    size, K = drive.calibration.image_size, drive.calibration.K
+    names = ["ground, frame t alone", "rings, frame t alone", "ground standing, frame t alone"]
     for window in ("5:0", "5:5"):
-        kinds[f"ground, accumulated {window}"] = Window.parse(window)
-    scores = {k: MetricsAccumulator(rescale=False) for k in kinds}
+        names += [f"ground, accumulated {window}", f"ground linear, accumulated {window}"]
+    scores = {k: MetricsAccumulator(rescale=False) for k in names}
+    chosen = {"5:0": 0, "5:5": 0}
     for t in frames:
         gt, _ = find_ground_truth(drive, t, "velodyne")
         sd, _ = frame_sparse_depth(drive, t, SPARSIFY)
-        for name, window in kinds.items():
-            if window is None:
-                pred = complete(sd, name.split(",")[0])
-            else:
-                acc = accumulated_returns(drive, t, poses, AccumulateParams.for_completion(window), SPARSIFY)
-                pred = complete_accumulated(acc.returns, size, "ground")
-            scores[name].update(pred, gt)
-    rows = []
+        scores["ground, frame t alone"].update(complete(sd, "ground"), gt)
+        scores["rings, frame t alone"].update(complete(sd, "rings"), gt)
+        scores["ground standing, frame t alone"].update(
+            complete_scattered(sd.uv, sd.z, sd.rings, np.full(len(sd.z), t), np.ones(len(sd.z), bool), size,
+                               road=fit_road(K, sd.uv, sd.z)), gt)
+        for window in chosen:
+            r = accumulated_returns(drive, t, poses, AccumulateParams.for_completion(Window.parse(window)),
+                                    SPARSIFY).returns
+            scores[f"ground, accumulated {window}"].update(complete_accumulated(r, size, "ground", K), gt)
+            scores[f"ground linear, accumulated {window}"].update(
+                complete_scattered(r.uv, r.z, r.rings, r.source, r.own, size), gt)
+            own = r.own
+            chosen[window] += standing_fits_better(r, size, fit_road(K, r.uv[own], r.z[own]))
+    rows, alone = [], scores["ground, frame t alone"].result().abs_rel
     for name, s in scores.items():
         m = s.result()
-        rows.append([name, m.count, f"{m.abs_rel:.3f}", f"{m.rmse:.2f}", f"{m.a1:.3f}", f"{m.scale_ratio_median:.3f}"])
+        window = name.split()[-1]
+        stood = f"{chosen[window]} / {len(frames)}" if name.startswith("ground, accumulated") else ""
+        rows.append([name, m.count, f"{m.abs_rel:.4f}", f"{m.abs_rel / alone:.3f}x", f"{m.rmse:.2f}", f"{m.a1:.3f}",
+                     f"{m.scale_ratio_median:.3f}", stood])
     return rows
 
 
@@ -130,8 +144,8 @@ def main() -> None:
             print_table(rows, ["window", "filters", "64-beam px hit", "median %", "p95 %", "> 10 % off",
                                "precision / recall"])
             print(f"\n{drive.name}, {label} poses: completion")
-            print_table(completion_rows(drive, frames, poses), ["completion", "frames", "AbsRel", "RMSE m", "d1",
-                                                                "scale"])
+            print_table(completion_rows(drive, frames, poses), ["completion", "frames", "AbsRel", "vs alone",
+                                                                "RMSE m", "d1", "scale", "frames standing"])
 
 
 if __name__ == "__main__":

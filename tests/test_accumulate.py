@@ -159,7 +159,8 @@ def test_accumulated_completion_is_closer_to_the_truth_than_frame_t_alone(scene)
     def abs_rel(pred: np.ndarray) -> float:
         return float(np.mean(np.abs(pred[valid] - gt[valid]) / gt[valid]))
 
-    assert abs_rel(complete_accumulated(acc.returns, size, "ground")) < 0.95 * abs_rel(complete(sd, "ground"))
+    accumulated = complete_accumulated(acc.returns, size, "ground", drive.calibration.K)
+    assert abs_rel(accumulated) < 0.95 * abs_rel(complete(sd, "ground"))
 
 
 @pytest.mark.parametrize(("text", "message"), [("-1:2", "negative"), ("2:x", "whole numbers"), ("1:2:3", "P:F or P")])

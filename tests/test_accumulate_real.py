@@ -63,8 +63,8 @@ def test_sparsify_and_complete_accumulate_write_what_the_library_computes(real_d
                  str(real_pose_cache), "--out", str(done), "-q"]) == 0
     causal = accumulated_returns(real_drive, 25, trajectory, AccumulateParams.for_completion(Window(5, 0)), SPARSIFY)
     assert set(causal.frames) == set(range(20, 26))
-    np.testing.assert_array_equal(read_depth_png(done / "0000000025.png"),
-                                  png_of(complete_accumulated(causal.returns, size, "ground")))
+    want = complete_accumulated(causal.returns, size, "ground", real_drive.calibration.K)
+    np.testing.assert_array_equal(read_depth_png(done / "0000000025.png"), png_of(want))
 
 
 def test_a_pose_cache_is_built_when_none_is_given(real_excerpt, tmp_path) -> None:
@@ -119,7 +119,8 @@ def test_evaluate_prints_the_accumulated_classical_row_beside_the_single_frame_o
     size = real_drive.calibration.image_size
     for f in frames:
         acc = accumulated_returns(real_drive, f, trajectory, AccumulateParams.for_completion(Window(5, 0)), SPARSIFY)
-        m.update(complete_accumulated(acc.returns, size, "ground"), find_ground_truth(real_drive, f, "auto")[0])
+        m.update(complete_accumulated(acc.returns, size, "ground", real_drive.calibration.K),
+                 find_ground_truth(real_drive, f, "auto")[0])
     assert rows[label]["abs_rel"] == pytest.approx(m.result().abs_rel, rel=1e-12)
 
 
@@ -132,7 +133,7 @@ def test_the_service_completes_a_pose_cache_frame_with_its_past_scans(data_root,
         got = np.load(io.BytesIO(r.content))
         acc = accumulated_returns(real_drive, 25, trajectory, AccumulateParams.for_completion(Window(5, 0)), SPARSIFY)
         np.testing.assert_array_equal(got, complete_accumulated(acc.returns, real_drive.calibration.image_size,
-                                                                "ground"))
+                                                                "ground", real_drive.calibration.K))
         info = c.get("/v1/depth", params={"drive": NAME, "frame": 25, "format": "json"}).json()["model"]
         assert info["accumulate"] == "5:0" and info["window_frames"] == [25, 20, 21, 22, 23, 24]
         for params, status, text in [({"drive": NAME, "frame": 99}, 404, "has no scan 99"),

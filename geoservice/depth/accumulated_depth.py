@@ -14,6 +14,7 @@ from geoservice.depth.completion import nearest_fill, ring_interpolation
 from geoservice.depth.photo_check import PhotoParams, grey_float, photo_consistent
 from geoservice.depth.scattered import complete_scattered
 from geoservice.depth.sparsify import SparsifyParams
+from geoservice.depth.standing import ROAD_TOLERANCE_M, Road, fit_road
 from geoservice.depth.visibility import (
     VisibilityParams,
     above_top_ring,
@@ -23,7 +24,6 @@ from geoservice.depth.visibility import (
     sandwiched,
 )
 from geoservice.errors import DataError
-from geoservice.geometry.plane import fit_plane
 from geoservice.geometry.projection import backproject, pixel_indices, zbuffer
 from geoservice.kitti.drive import Drive
 
@@ -102,20 +102,13 @@ def drop_masks(drive: Drive, t: int, moved: MovedReturns, params: AccumulatePara
     return masks
 
 
-# Returns within this of frame t's road plane are on the road, metres (KITTI's HDL-64 ranges to ~2 cm;
-# a road is flat to a few cm over the 20 m its nearest rings span).
-ROAD_TOLERANCE_M = 0.1
-
-
 def on_road(moved: MovedReturns, K: np.ndarray) -> np.ndarray:
-    """(M,) bool: the returns within :data:`ROAD_TOLERANCE_M` of the plane that most of frame t's own
-    returns lie on, its road (all False when it has too few)."""
-    X = backproject(K, moved.uv, moved.z)
-    plane = fit_plane(X[moved.own], ROAD_TOLERANCE_M / 2)
-    if plane is None:
+    """(M,) bool: the returns within :data:`geoservice.depth.standing.ROAD_TOLERANCE_M` of the plane that
+    most of frame t's own returns lie on, its road (all False when it has too few)."""
+    road = fit_road(K, moved.uv[moved.own], moved.z[moved.own])
+    if road is None:
         return np.zeros(len(moved.z), dtype=bool)
-    n, offset = plane
-    return np.abs(X @ n - offset) <= ROAD_TOLERANCE_M
+    return np.abs(backproject(K, moved.uv, moved.z) @ road.normal - road.offset) <= ROAD_TOLERANCE_M
 
 
 def own_completion(moved: MovedReturns, size: tuple[int, int]) -> np.ndarray:
@@ -153,10 +146,45 @@ def accumulated_map(returns: MovedReturns, size: tuple[int, int]) -> np.ndarray:
     return zbuffer(returns.uv, returns.z.astype(np.float32), size).depth
 
 
-def complete_accumulated(returns: MovedReturns, size: tuple[int, int], method: str) -> np.ndarray:
+# Fewer of the other frames' points than this in the image cannot choose how a column goes between its
+# knots; standing surfaces must fit them this much better (relative, median error) to be chosen. Both
+# measured on the shared drives (docs/geometry.md#standing): without the margin two frames of 09 stand.
+MIN_CHOICE_POINTS = 20
+CHOICE_MARGIN = 0.05
+
+
+def standing_fits_better(returns: MovedReturns, size: tuple[int, int], road: Road | None) -> bool:
+    """Whether frame t's own completion fits the other frames' points better (median relative error at
+    their pixels, by :data:`CHOICE_MARGIN`) with surfaces standing on ``road`` between its knots than
+    linear there (:mod:`geoservice.depth.standing`): the choice a single frame cannot make."""
+    own, other = returns.own, ~returns.own
+    if road is None or not own.any():
+        return False
+    cols, rows = pixel_indices(returns.uv[other])
+    w, h = size
+    inside = (cols >= 0) & (cols < w) & (rows >= 0) & (rows < h)
+    if inside.sum() < MIN_CHOICE_POINTS:
+        return False
+    cols, rows, z = cols[inside], rows[inside], returns.z[other][inside]
+
+    def error(with_road: Road | None) -> float:
+        dense = complete_scattered(returns.uv[own], returns.z[own], returns.rings[own], returns.source[own],
+                                   own[own], size, road=with_road)
+        return float(np.median(np.abs(dense[rows, cols] - z) / z))
+
+    return error(road) < (1 - CHOICE_MARGIN) * error(None)
+
+
+def complete_accumulated(returns: MovedReturns, size: tuple[int, int], method: str, K: np.ndarray) -> np.ndarray:
     """(H, W) float32 metres: the completion ``method`` ("ground", "rings" or "nearest") of the
-    returns, by :func:`geoservice.depth.scattered.complete_scattered` for the first two."""
+    returns, by :func:`geoservice.depth.scattered.complete_scattered` for the first two; ``ground``
+    stands surfaces on frame t's road (intrinsics ``K``) between the knots where the other frames'
+    points say it fits better (:func:`standing_fits_better`)."""
     if method == "nearest":
         return nearest_fill(accumulated_map(returns, size))
+    road = None
+    if method == "ground":
+        road = fit_road(K, returns.uv[returns.own], returns.z[returns.own]) if returns.own.any() else None
+        road = road if standing_fits_better(returns, size, road) else None
     return complete_scattered(returns.uv, returns.z, returns.rings, returns.source, returns.own, size,
-                              ground=method == "ground")
+                              ground=method == "ground", road=road)

@@ -7,7 +7,8 @@ every column has its knots, while another frame's ring only counts where it has 
 ``max_gap`` px of one), since holding it past its end would invent depth. In each column, inverse
 depth is linear in the row between consecutive knots (exact for a flat road), constant above the top
 knot, and below the lowest it goes on along the road's slope of frame t's two lowest own rings. With
-no other frame's points this is exactly ``ground``.
+no other frame's points this is exactly ``ground``. Given frame t's road, a segment between knots can
+instead be a surface standing on it (:mod:`geoservice.depth.standing`).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from geoservice.depth.completion import column_interp, ring_profiles
+from geoservice.depth.standing import Road, stand_on_road
 
 # Another frame's ring is not interpolated across a gap wider than this between its points, px at the
 # KITTI image's width (a 4-beam ring's points lie ~3 px apart; gaps are where something hid it).
@@ -58,11 +60,13 @@ def _compact(rows: np.ndarray, invs: np.ndarray) -> tuple[np.ndarray, np.ndarray
 
 
 def complete_scattered(uv: np.ndarray, z: np.ndarray, rings: np.ndarray, source: np.ndarray, own: np.ndarray,
-                       size: tuple[int, int], ground: bool = True, max_gap: float = MAX_GAP_PX) -> np.ndarray:
+                       size: tuple[int, int], ground: bool = True, max_gap: float = MAX_GAP_PX,
+                       road: Road | None = None) -> np.ndarray:
     """Dense (H, W) float32 metres from scattered returns: (M, 2) sub-pixel coordinates in an image of
     ``size`` = (W, H), (M,) camera depths (metres), ring ids and source frames, and the (M,) mask of
     frame t's own returns. ``ground``: the road's slope below the lowest knot (else held there, as
-    ``rings``). All zeros without own returns."""
+    ``rings``); ``road``: surfaces standing on it between the knots (:mod:`geoservice.depth.standing`),
+    else linear there. All zeros without own returns."""
     w, h = size
     uv, z = np.asarray(uv, dtype=np.float64), np.asarray(z, dtype=np.float64)
     ok = np.isfinite(z) & (z > 0)
@@ -78,6 +82,8 @@ def complete_scattered(uv: np.ndarray, z: np.ndarray, rings: np.ndarray, source:
         rows, invs = _compact(np.concatenate([own_rows, r_o]), np.concatenate([own_invs, i_o]))
     y = np.arange(h, dtype=np.float64)
     inv = column_interp(y, rows, invs)
+    if road is not None:
+        inv = stand_on_road(inv, y, rows, invs, road)
     if ground and len(own_rows) > 1:
         # Below the lowest knot: the road's slope in inverse depth of the two lowest own rings.
         dv = own_rows[-1] - own_rows[-2]

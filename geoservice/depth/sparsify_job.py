@@ -81,7 +81,8 @@ def _frame_depth(drive: Drive, frame: int, params: SparsifyParams, imu: dict | N
     acc = accumulated_returns(drive, frame, accumulation.poses, accumulation.params, params, imu)
     size = drive.calibration.image_size
     sparse = accumulated_map(acc.returns, size)
-    depth = sparse if params.completion is None else complete_accumulated(acc.returns, size, params.completion)
+    depth = sparse if params.completion is None else complete_accumulated(acc.returns, size, params.completion,
+                                                                                   drive.calibration.K)
     entry.update(window_frames=acc.frames, other_points=acc.other_points, dropped=acc.dropped,
                  accumulated_pixels=int((sparse > 0).sum()))
     return depth, entry

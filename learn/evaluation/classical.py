@@ -77,4 +77,4 @@ class AccumulatedClassicalPredictor(DrivePoses):
     def predict_at(self, drive: Drive, frame: int) -> np.ndarray:
         """(H, W) float32 metres of ``frame`` of ``drive``."""
         acc = accumulated_returns(drive, frame, self.poses(drive), self.params, SparsifyParams(self.spec.beams))
-        return complete_accumulated(acc.returns, drive.calibration.image_size, "ground")
+        return complete_accumulated(acc.returns, drive.calibration.image_size, "ground", drive.calibration.K)

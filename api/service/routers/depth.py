@@ -102,7 +102,7 @@ def _drive_depth(state: ServiceState, name: str, frame: int, accumulate: int, be
     params = AccumulateParams.for_completion(Window(accumulate, 0))
     acc = accumulated_returns(drive, frame, poses, params, SparsifyParams(beams=beams))
     size = drive.calibration.image_size
-    depth = complete_accumulated(acc.returns, size, CLASSICAL_INFO["method"])
+    depth = complete_accumulated(acc.returns, size, CLASSICAL_INFO["method"], drive.calibration.K)
     info = {"name": CLASSICAL, **CLASSICAL_INFO, "accumulate": str(params.window), "drive": drive.name,
             "frame": frame, "window_frames": acc.frames}
     return _answer(depth, accumulated_map(acc.returns, size), fmt, preview, info, None, time.perf_counter() - t0, 0.0)
