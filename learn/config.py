@@ -22,7 +22,7 @@ from geoservice.types import PoseMethod
 LidarMode = Literal["naive", "masked", "hinted"]
 LidarSpace = Literal["depth", "inverse_depth"]
 Precision = Literal["auto", "fp32", "bf16", "fp16"]
-Prior = Literal["none", "ground", "rings", "nearest"]
+Prior = Literal["none", "ground", "rings", "nearest", "standing"]
 # The filters of the accumulated targets, as measured (docs/training.md#ablation): the points' default adds
 # "edge", whose dropped points delimit objects and are worth more as targets than the few wrong among them.
 TARGET_FILTERS = ("occlusion", "own_conflict", "moving")
@@ -97,7 +97,9 @@ class ModelConfig(_Section):
     min_depth: float = Field(0.1, gt=0)
     max_depth: float = Field(100.0, gt=0)
     prior: Prior = Field("none", description="classical completion of the LiDAR input given to the network as a "
-                                             "second LiDAR channel (learn.networks.prior; monodepth2l, s2d)")
+                                             "second LiDAR channel (learn.networks.prior; monodepth2l, s2d); "
+                                             "standing: ground with surfaces standing on the road in every "
+                                             "frame (docs/training.md#a-standing-prior)")
     prior_bound: float = Field(0.5, ge=0, description="with a prior, the network corrects it by at most this in "
                                                       "log depth (0.5: x/ 1.65); 0 = not bounded, the network "
                                                       "predicts the depth itself")

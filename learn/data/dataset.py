@@ -21,7 +21,6 @@ from pathlib import Path
 from torch.utils.data import Dataset
 
 from geoservice.depth.accumulated_depth import AccumulateParams
-from geoservice.depth.completion import METHODS
 from geoservice.depth.sparsify import SparsifyParams
 from geoservice.errors import DataError
 from geoservice.kitti.drive import Drive, open_drive
@@ -32,6 +31,7 @@ from learn.data.batch import Batch
 from learn.data.drive_reads import DriveReads
 from learn.data.ground_truth import GT_SOURCES
 from learn.data.pose_source import PoseSource
+from learn.data.resize import PRIOR_METHODS
 from learn.data.sample_steps import augment_sample, load_sample, to_batch
 
 
@@ -42,7 +42,7 @@ class DatasetConfig:
     evaluation ("auto", "improved", "velodyne"; None for none). ``cache_images``: keep the resized
     images in this process's memory; ``cache_dir``: keep them and the LiDAR returns on disk, for every
     worker and epoch (:class:`learn.data.frame_cache.FrameCache`). ``prior``: the classical completion
-    (:data:`geoservice.depth.completion.METHODS`) of the LiDAR input given with each sample (None: none);
+    (:data:`learn.data.resize.PRIOR_METHODS`) of the LiDAR input given with each sample (None: none);
     ``holdout_ring_prob``: in training, the chance that one ring of the input is held out of it (and
     of the prior) and only supervises, so a network learns how depth goes on between and beyond rings.
     ``accumulate``: in training, the LiDAR supervision is the frame's own returns with the filtered
@@ -81,8 +81,8 @@ class DatasetConfig:
             raise ValueError(f"pose_method must be one of {POSE_METHODS}")
         if self.gt_source is not None and self.gt_source not in GT_SOURCES:
             raise ValueError(f"gt_source must be one of {GT_SOURCES} or None")
-        if self.prior is not None and self.prior not in METHODS:
-            raise ValueError(f"prior must be one of {METHODS} or None")
+        if self.prior is not None and self.prior not in PRIOR_METHODS:
+            raise ValueError(f"prior must be one of {PRIOR_METHODS} or None")
         if not 0.0 <= self.holdout_ring_prob <= 1.0:
             raise ValueError("holdout_ring_prob must lie in [0, 1]")
         if self.input_accumulate is not None and not self.input_accumulate.window.causal:

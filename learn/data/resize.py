@@ -10,8 +10,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from geoservice.depth.completion import complete_points
+from geoservice.depth.completion import METHODS, complete_points
 from geoservice.depth.scattered import complete_scattered
+from geoservice.depth.standing import fit_road
 from geoservice.geometry.projection import resize_pixels, zbuffer
 from geoservice.types import SparseDepth
 
@@ -42,17 +43,32 @@ def resize_returns(uv: np.ndarray, z: np.ndarray, size: tuple[int, int], new_siz
     return zbuffer(resize_pixels(uv, size, new_size), z, new_size).depth
 
 
+# The priors a network can be given: the classical completions, and "standing": ``ground`` with the
+# surfaces that stand on frame t's road (geoservice.depth.standing) in every frame, which the classical
+# completion cannot choose alone (docs/geometry.md#standing) and a network may learn to correct.
+PRIOR_METHODS: tuple[str, ...] = (*METHODS, "standing")
+
+
 def prior_map(uv: np.ndarray, z: np.ndarray, rings: np.ndarray | None, size: tuple[int, int], new_size: tuple[int, int],
-              method: str, source: np.ndarray | None = None, own: np.ndarray | None = None) -> np.ndarray:
+              method: str, source: np.ndarray | None = None, own: np.ndarray | None = None,
+              K: np.ndarray | None = None) -> np.ndarray:
     """(H', W') float32 metres: the classical completion ``method`` (:mod:`geoservice.depth.completion`) of the
     returns of an image of ``size`` moved to ``new_size``, holding each return's own depth at the pixel
     the returns give the network (so the prior is exact where the LiDAR is, and the LiDAR loss there
     asks no correction of it). ``source`` and ``own``: (M,) the frame each return was measured at and
     whether it is frame t's own, for returns accumulated from other frames too, completed as scattered
     rings (:func:`geoservice.depth.scattered.complete_scattered`; ``rings`` then names a ring within its
-    source frame)."""
+    source frame). ``K``: (3, 3) intrinsics at ``new_size``, which the ``standing`` prior needs."""
     uv = resize_pixels(uv, size, new_size)
-    if own is None or method == "nearest":
+    if method == "standing":
+        if K is None:
+            raise ValueError("the standing prior stands surfaces on the road: it needs the camera intrinsics")
+        n = len(z)
+        source = np.zeros(n, np.int64) if source is None else source
+        own = np.ones(n, bool) if own is None else own
+        road = fit_road(K, uv[own], np.asarray(z, np.float64)[own]) if own.any() else None
+        dense = complete_scattered(uv, z, rings, source, own, new_size, road=road)
+    elif own is None or method == "nearest":
         dense = complete_points(uv, z, rings, new_size, method)
     else:
         dense = complete_scattered(uv, z, rings, source, own, new_size, ground=method == "ground")

@@ -113,7 +113,7 @@ def lidar_maps(loaded: LoadedSample, aug: Augmentation, reads: DriveReads, train
     if keep is not None or own is not None:
         maps["sparse_depth"] = resize_returns(uv, z, loaded.native, new_size)
     if cfg.prior is not None:
-        maps["prior"] = prior_map(uv, z, rings, loaded.native, new_size, cfg.prior, source, own)
+        maps["prior"] = prior_map(uv, z, rings, loaded.native, new_size, cfg.prior, source, own, loaded.K)
     return maps
 
 

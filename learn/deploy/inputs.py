@@ -64,7 +64,7 @@ def image_inputs(spec: ModelSpec, image: np.ndarray, sparse: SparseDepth | Moved
     if sparse is None:
         raise ValueError(f"this {spec.arch} checkpoint needs the LiDAR (a scan or a sparse depth map)")
     if spec.input_accumulate or isinstance(sparse, MovedReturns):
-        return (x, accumulated_lidar(spec, sparse, (w0, h0)), k)
+        return (x, accumulated_lidar(spec, sparse, (w0, h0), K), k)
     if isinstance(sparse, np.ndarray):
         if sparse.shape != (h0, w0):
             raise ValueError(f"sparse depth is {sparse.shape[1]}x{sparse.shape[0]}, the image {w0}x{h0}")
@@ -78,7 +78,8 @@ def image_inputs(spec: ModelSpec, image: np.ndarray, sparse: SparseDepth | Moved
         if sparse.rings is None and spec.prior != "nearest":
             raise ValueError(f"this checkpoint completes its LiDAR by {spec.prior} interpolation, which needs "
                              "the ring of each return: give the scan, not a depth map")
-        prior = torch.from_numpy(prior_map(sparse.uv, sparse.z, sparse.rings, (w0, h0), size, spec.prior))[None, None]
+        prior = torch.from_numpy(prior_map(sparse.uv, sparse.z, sparse.rings, (w0, h0), size, spec.prior,
+                                           K=prior_intrinsics(spec, K, (w0, h0))))[None, None]
     return x, lidar_channels(spec, lidar, prior), k
 
 
@@ -91,8 +92,8 @@ def one_frame_refusal(spec: ModelSpec) -> str | None:
             "(data.input_accumulate): lidartouch evaluate feeds them; predict and serve give one frame")
 
 
-def accumulated_lidar(spec: ModelSpec, moved: SparseDepth | MovedReturns | np.ndarray, size: tuple[int, int]
-                      ) -> torch.Tensor:
+def accumulated_lidar(spec: ModelSpec, moved: SparseDepth | MovedReturns | np.ndarray, size: tuple[int, int],
+                      K: np.ndarray | None = None) -> torch.Tensor:
     """The LiDAR channels of a network whose input holds its frame's beams with those of the
     ``spec.input_accumulate`` frames before it, from their :class:`MovedReturns` in an image of ``size``
     (W, H). ValueError for anything else: one frame's LiDAR is not what such a network was trained on."""
@@ -105,8 +106,19 @@ def accumulated_lidar(spec: ModelSpec, moved: SparseDepth | MovedReturns | np.nd
     prior = None
     if spec.needs_prior:
         prior = torch.from_numpy(prior_map(moved.uv, moved.z, moved.rings, size, new_size, spec.prior, moved.source,
-                                           moved.own))[None, None]
+                                           moved.own, prior_intrinsics(spec, K, size)))[None, None]
     return lidar_channels(spec, lidar, prior)
+
+
+def prior_intrinsics(spec: ModelSpec, K: np.ndarray | None, size: tuple[int, int]) -> np.ndarray | None:
+    """The (3, 3) ``K`` of an image of ``size`` (W, H) at the training size, for a prior that needs it
+    (``standing``; else None); ValueError when it needs one and has none."""
+    if spec.prior != "standing":
+        return None
+    if K is None or np.shape(K) != (3, 3):
+        raise ValueError("this checkpoint's prior stands surfaces on the road: give the camera intrinsics "
+                         "(the calibration, or fx, fy, cx, cy)")
+    return scale_intrinsics(np.asarray(K, np.float64), size, (spec.width, spec.height))
 
 
 def intrinsics_input(spec: ModelSpec, K: np.ndarray | None, size: tuple[int, int]) -> torch.Tensor | None:

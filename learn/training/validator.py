@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geoservice.depth.completion import complete
+from geoservice.depth.completion import METHODS, complete
 from geoservice.depth.preview import depth_preview
 from geoservice.fileio import write_png
 from geoservice.kitti.drive import Drive
@@ -55,7 +55,9 @@ class Validator:
         RUN/previews/<drive>_<frame>.png, replaced at every checkpoint."""
         if not self.writes:
             return
-        method = self.spec.prior if self.spec.needs_prior else "ground"
+        # The classical completion beside the prediction: the network's prior where that is one of them
+        # (the standing prior is not: a single frame cannot choose it, docs/geometry.md#standing).
+        method = self.spec.prior if self.spec.needs_prior and self.spec.prior in METHODS else "ground"
         picks = sorted({0, len(self.frames) // 2})
         fed = self._fed(predictor)
         for drive, frame in (self.frames[i] for i in picks):
