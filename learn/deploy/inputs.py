@@ -110,26 +110,26 @@ def accumulated_lidar(spec: ModelSpec, moved: SparseDepth | MovedReturns | np.nd
     return lidar_channels(spec, lidar, prior)
 
 
-def prior_intrinsics(spec: ModelSpec, K: np.ndarray | None, size: tuple[int, int]) -> np.ndarray | None:
-    """The (3, 3) ``K`` of an image of ``size`` (W, H) at the training size, for a prior that needs it
-    (``standing``; else None); ValueError when it needs one and has none."""
-    if spec.prior != "standing":
-        return None
+def training_intrinsics(spec: ModelSpec, K: np.ndarray | None, size: tuple[int, int], needs: str) -> np.ndarray:
+    """(3, 3) float64: the (3, 3) ``K`` of an image of ``size`` (W, H) at the training size; ValueError
+    saying what ``needs`` it (what the checkpoint does with it) when there is none."""
     if K is None or np.shape(K) != (3, 3):
-        raise ValueError("this checkpoint's prior stands surfaces on the road: give the camera intrinsics "
-                         "(the calibration, or fx, fy, cx, cy)")
+        raise ValueError(f"this checkpoint {needs}: give the camera intrinsics (the calibration, or fx, fy, cx, cy)")
     return scale_intrinsics(np.asarray(K, np.float64), size, (spec.width, spec.height))
 
 
+def prior_intrinsics(spec: ModelSpec, K: np.ndarray | None, size: tuple[int, int]) -> np.ndarray | None:
+    """:func:`training_intrinsics` for a prior that needs them (``standing``; else None)."""
+    if spec.prior != "standing":
+        return None
+    return training_intrinsics(spec, K, size, "stands the surfaces of its prior on the road")
+
+
 def intrinsics_input(spec: ModelSpec, K: np.ndarray | None, size: tuple[int, int]) -> torch.Tensor | None:
-    """(1, 3, 3) the (3, 3) ``K`` of an image of ``size`` (W, H) at the training size, for a network
-    that reads it (else None); ValueError when it needs one and has none."""
+    """(1, 3, 3) :func:`training_intrinsics` for a network that reads them (else None)."""
     if not spec.needs_intrinsics:
         return None
-    if K is None or np.shape(K) != (3, 3):
-        raise ValueError(f"this {spec.arch} checkpoint back-projects its LiDAR: give the camera intrinsics "
-                         "(the calibration, or fx, fy, cx, cy)")
-    scaled = scale_intrinsics(np.asarray(K, np.float64), size, (spec.width, spec.height))
+    scaled = training_intrinsics(spec, K, size, f"({spec.arch}) back-projects its LiDAR")
     return torch.from_numpy(scaled.astype(np.float32))[None]
 
 
