@@ -25,9 +25,8 @@ from geoservice.depth.accumulated_depth import (
     FILTERS,
     AccumulateParams,
     accumulated_returns,
-    complete_accumulated,
+    chosen_road,
     drop_masks,
-    standing_fits_better,
 )
 from geoservice.depth.completion import complete
 from geoservice.depth.scattered import complete_scattered
@@ -108,11 +107,10 @@ def completion_rows(drive, frames, poses) -> list[list]:
         for window in chosen:
             r = accumulated_returns(drive, t, poses, AccumulateParams.for_completion(Window.parse(window)),
                                     SPARSIFY).returns
-            scores[f"ground, accumulated {window}"].update(complete_accumulated(r, size, "ground", K), gt)
-            scores[f"ground linear, accumulated {window}"].update(
-                complete_scattered(r.uv, r.z, r.rings, r.source, r.own, size), gt)
-            own = r.own
-            chosen[window] += standing_fits_better(r, size, fit_road(K, r.uv[own], r.z[own]))
+            road = chosen_road(r, size, K)      # what complete_accumulated(r, size, "ground", K) stands on
+            for name, on in ((f"ground, accumulated {window}", road), (f"ground linear, accumulated {window}", None)):
+                scores[name].update(complete_scattered(r.uv, r.z, r.rings, r.source, r.own, size, road=on), gt)
+            chosen[window] += road is not None
     rows, alone = [], scores["ground, frame t alone"].result().abs_rel
     for name, s in scores.items():
         m = s.result()

@@ -158,14 +158,10 @@ def standing_fits_better(returns: MovedReturns, size: tuple[int, int], road: Roa
     their pixels, by :data:`CHOICE_MARGIN`) with surfaces standing on ``road`` between its knots than
     linear there (:mod:`geoservice.depth.standing`): the choice a single frame cannot make."""
     own, other = returns.own, ~returns.own
-    if road is None or not own.any():
+    if road is None or not own.any() or other.sum() < MIN_CHOICE_POINTS:
         return False
-    cols, rows = pixel_indices(returns.uv[other])
-    w, h = size
-    inside = (cols >= 0) & (cols < w) & (rows >= 0) & (rows < h)
-    if inside.sum() < MIN_CHOICE_POINTS:
-        return False
-    cols, rows, z = cols[inside], rows[inside], returns.z[other][inside]
+    cols, rows = pixel_indices(returns.uv[other])         # moved returns lie in frame t's image
+    z = returns.z[other]
 
     def error(with_road: Road | None) -> float:
         dense = complete_scattered(returns.uv[own], returns.z[own], returns.rings[own], returns.source[own],
@@ -175,16 +171,20 @@ def standing_fits_better(returns: MovedReturns, size: tuple[int, int], road: Roa
     return error(road) < (1 - CHOICE_MARGIN) * error(None)
 
 
+def chosen_road(returns: MovedReturns, size: tuple[int, int], K: np.ndarray) -> Road | None:
+    """Frame t's road (intrinsics ``K``) where surfaces standing on it fit the other frames' points
+    better (:func:`standing_fits_better`), else None: what ``ground`` between the knots stands on."""
+    road = fit_road(K, returns.uv[returns.own], returns.z[returns.own])
+    return road if standing_fits_better(returns, size, road) else None
+
+
 def complete_accumulated(returns: MovedReturns, size: tuple[int, int], method: str, K: np.ndarray) -> np.ndarray:
     """(H, W) float32 metres: the completion ``method`` ("ground", "rings" or "nearest") of the
     returns, by :func:`geoservice.depth.scattered.complete_scattered` for the first two; ``ground``
     stands surfaces on frame t's road (intrinsics ``K``) between the knots where the other frames'
-    points say it fits better (:func:`standing_fits_better`)."""
+    points say it fits better (:func:`chosen_road`)."""
     if method == "nearest":
         return nearest_fill(accumulated_map(returns, size))
-    road = None
-    if method == "ground":
-        road = fit_road(K, returns.uv[returns.own], returns.z[returns.own]) if returns.own.any() else None
-        road = road if standing_fits_better(returns, size, road) else None
+    road = chosen_road(returns, size, K) if method == "ground" else None
     return complete_scattered(returns.uv, returns.z, returns.rings, returns.source, returns.own, size,
                               ground=method == "ground", road=road)

@@ -66,7 +66,7 @@ def prior_map(uv: np.ndarray, z: np.ndarray, rings: np.ndarray | None, size: tup
         n = len(z)
         source = np.zeros(n, np.int64) if source is None else source
         own = np.ones(n, bool) if own is None else own
-        road = fit_road(K, uv[own], np.asarray(z, np.float64)[own]) if own.any() else None
+        road = fit_road(K, uv[own], np.asarray(z, np.float64)[own])
         dense = complete_scattered(uv, z, rings, source, own, new_size, road=road)
     elif own is None or method == "nearest":
         dense = complete_points(uv, z, rings, new_size, method)
