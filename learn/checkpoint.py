@@ -142,7 +142,9 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     if not path.is_file():
         raise DataError(path, "checkpoint file not found")
     try:
-        payload = torch.load(path, map_location=map_location, weights_only=False)
+        # Mapped, not read: the tensors are the file's pages, which the network's weights then become
+        # (build_with_weights assigns them), so 110 MB are neither copied on load nor again into the model.
+        payload = torch.load(path, map_location=map_location, weights_only=False, mmap=True)
     except Exception as exc:  # torch raises many types for a damaged file; all mean the same to a user
         raise DataError(path, f"not a readable checkpoint ({exc.__class__.__name__})") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
