@@ -142,9 +142,9 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     if not path.is_file():
         raise DataError(path, "checkpoint file not found")
     try:
-        # Mapped, not read: the tensors are the file's pages, which the network's weights then become
-        # (build_with_weights assigns them), so 110 MB are neither copied on load nor again into the model.
-        payload = torch.load(path, map_location=map_location, weights_only=False, mmap=True)
+        # Read, not mapped (mmap=True, 0.04 s sooner for 110 MB): mapped weights are the file's pages, and a
+        # file overwritten in place (cp over it) would end the process running them in SIGBUS.
+        payload = torch.load(path, map_location=map_location, weights_only=False)
     except Exception as exc:  # torch raises many types for a damaged file; all mean the same to a user
         raise DataError(path, f"not a readable checkpoint ({exc.__class__.__name__})") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:

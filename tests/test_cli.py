@@ -37,6 +37,25 @@ def test_console_script_help_lists_every_command(capsys):
         assert text.count("--") >= 2, path
 
 
+# What the command runs with once entry() has imported it: the collector back on, and the imports' objects
+# (torch's) frozen out of its passes.
+ENTRY_PROBE = """
+import gc, sys
+import api.cli.main as cli
+cli.run_command = lambda args: print(gc.isenabled(), "torch" in sys.modules, gc.get_freeze_count()) or 0
+sys.argv = ["lidartouch", "predict", "--checkpoint", "m.pt", "--image", "i.png", "--out", "o.png"]
+cli.entry()
+"""
+
+
+def test_the_command_runs_with_the_collector_on_and_its_imports_frozen():
+    r = subprocess.run([sys.executable, "-c", ENTRY_PROBE], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    enabled, torch_imported, frozen = r.stdout.split()
+    assert enabled == "True" and torch_imported == "True"
+    assert int(frozen) > 100_000    # torch's objects, not only the interpreter's own
+
+
 def test_info_json_on_the_real_drive(real_drive_path, capsys):
     assert main(["info", "--drive", str(real_drive_path), "--json", "-q"]) == 0
     info = json.loads(capsys.readouterr().out)

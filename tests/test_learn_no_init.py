@@ -1,13 +1,18 @@
 """Building a network from its weights without the random initialisation: the same network, refused
-weights that do not cover it."""
+weights that do not cover it; what a loaded network runs with (its own copy of the weights, channels-last
+on the CPU)."""
 
 from __future__ import annotations
+
+import subprocess
+import sys
 
 import pytest
 import torch
 
-from learn.checkpoint import ModelSpec
+from learn.checkpoint import Checkpoint, ModelSpec
 from learn.deploy.export import example_inputs
+from learn.deploy.inference import DepthPredictor
 from learn.networks.no_init import build_with_weights
 
 SPECS = [ModelSpec(arch="monodepth2l", num_layers=18, min_depth=0.1, max_depth=100.0, height=64, width=192, beams=4,
@@ -39,3 +44,42 @@ def test_weights_that_leave_a_tensor_out_are_refused() -> None:
     weights.pop(next(iter(weights)))
     with pytest.raises(RuntimeError, match="Missing key"):
         build_with_weights(spec.build, weights)
+
+
+# Loads a checkpoint, overwrites its file in place (as `cp` over it does: truncated first), then runs the
+# network: weights mapped from the file instead of read would end the process in SIGBUS here.
+OVERWRITTEN = """
+import sys, torch
+from learn.checkpoint import Checkpoint, ModelSpec, save_checkpoint
+from learn.deploy.inference import DepthPredictor
+spec = ModelSpec(arch="monodepth2l", num_layers=18, min_depth=0.1, max_depth=100.0, height=64, width=192, beams=4,
+                 prior="ground", prior_bound=0.3)
+save_checkpoint(sys.argv[1], Checkpoint(spec, {}, spec.build().state_dict()))
+predictor = DepthPredictor.load(sys.argv[1])
+open(sys.argv[1], "wb").close()
+predictor.warm_up()
+print("ran")
+"""
+
+
+def test_a_loaded_network_runs_after_its_checkpoint_file_is_overwritten(tmp_path) -> None:
+    r = subprocess.run([sys.executable, "-c", OVERWRITTEN, str(tmp_path / "model.pt")], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "ran", (r.returncode, r.stderr[-2000:])
+
+
+@pytest.mark.parametrize("trained_as", [torch.contiguous_format, torch.channels_last],
+                         ids=["contiguous", "channels_last"])
+def test_a_loaded_network_runs_channels_last_on_the_cpu_whatever_its_checkpoint(trained_as) -> None:
+    spec = SPECS[0]
+    torch.manual_seed(3)
+    source = spec.build().eval()
+    weights = source.to(memory_format=trained_as).state_dict()
+    predictor = DepthPredictor.from_checkpoint(Checkpoint(spec, {}, weights), "cpu", precision="fp32")
+    convs = [p for p in predictor.network.parameters() if p.dim() == 4]
+    assert all(p.is_contiguous(memory_format=torch.channels_last) for p in convs)
+    assert sum(not p.is_contiguous() for p in convs) > len(convs) // 2   # (1x1 kernels are both at once)
+    inputs = example_inputs(spec, batch=1)
+    with torch.no_grad():
+        expected = source.to(memory_format=torch.contiguous_format)(*inputs)[0]
+        torch.testing.assert_close(predictor.network(*inputs)[0], expected, rtol=1e-4, atol=1e-6)

@@ -88,7 +88,11 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parse_args(sys.argv[1:] if argv is None else argv)
+    return run_command(parse_args(sys.argv[1:] if argv is None else argv))
+
+
+def run_command(args: argparse.Namespace) -> int:
+    """Run a parsed command line: its exit code, 2 with a one-line error for bad input."""
     try:
         return int(args.func(args) or 0)
     except (DataError, CommandError) as exc:
@@ -100,11 +104,20 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def entry() -> None:
-    """The ``lidartouch`` command: :func:`main`, then an exit that skips the interpreter's last
-    collection of every object (a quarter of a second once torch is imported: the objects are frozen
-    out of the collector, not leaked; their finalisers and atexit handlers still run); a command of
-    :data:`QUICK_EXIT` skips the whole teardown once its output is flushed."""
-    code = main()
+    """The ``lidartouch`` command: :func:`main`, with the command's imports made without the cyclic
+    collector (its full passes over the objects torch's import makes free nothing: 0.17 of predict's
+    0.85 s of imports on 2 cores, docs/benchmarks.md#predict), which are then frozen out of its way (not
+    collected: the few thousand cycles of the imports stay for the process's life); then an exit that
+    skips the interpreter's last collection of every object (a quarter of a second once torch is
+    imported; finalisers and atexit handlers still run); a command of :data:`QUICK_EXIT` skips the whole
+    teardown once its output is flushed."""
+    gc.disable()
+    try:
+        args = parse_args(sys.argv[1:])
+    finally:
+        gc.freeze()
+        gc.enable()
+    code = run_command(args)
     if sys.argv[1:2] and sys.argv[1] in QUICK_EXIT:
         logging.shutdown()
         sys.stdout.flush()

@@ -33,7 +33,7 @@ def build_with_weights(build: Callable[[], nn.Module], weights: dict[str, torch.
     loading is what makes the skip safe: every tensor the fills would have touched is then loaded."""
     with torch.no_grad(), _SkipRandomFills():
         model = build()
-    # assign: the module takes the loaded tensors themselves (a checkpoint's mapped pages) instead of copying
-    # them into the parameters it allocated.
+    # assign: the module takes the loaded tensors themselves instead of a copy into the parameters it
+    # allocated (0.04 s of predict's start-up for the recipe's 110 MB; the loaded ones are used by nothing else).
     model.load_state_dict(weights, strict=True, assign=True)
     return model
