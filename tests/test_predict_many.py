@@ -11,6 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 from conftest import lidartouch_command
 
 from api.cli.main import main
@@ -49,7 +50,7 @@ def test_predict_a_drive_in_one_process(real_drive_path, trained_checkpoint, sin
         np.testing.assert_allclose(_written(out, f"{f:010d}"), single[f], atol=1 / 256 + 1e-6)
     summary = json.loads((out / "predict.json").read_text())
     assert summary["frames"] == 4 and summary["skipped"] == 0 and summary["network_frames_per_s"] > 0
-    assert summary["model"]["arch"] == "monodepth2l"
+    assert summary["model"]["arch"] == "monodepth2l" and summary["lanes"] == (2 if torch.get_num_threads() >= 2 else 1)
     assert "4 frames in" in capsys.readouterr().out
     # Again with --skip-existing: only the removed frames are made again, each as it was.
     for f in (0, 2):
@@ -62,6 +63,35 @@ def test_predict_a_drive_in_one_process(real_drive_path, trained_checkpoint, sin
     assert (out / "0000000003.png").read_bytes() == b"kept as it is"
     for f in (0, 2):
         np.testing.assert_allclose(_written(out, f"{f:010d}"), single[f], atol=1 / 256 + 1e-6)
+
+
+def test_frames_in_lanes_are_the_frames_of_one_forward(real_drive, trained_checkpoint, exported) -> None:
+    """in_lanes: each frame of a batch on a thread of its own, torch's threads divided among them for the
+    block and put back; the same depth as the batch's one forward. ONNX Runtime stays one forward."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        predictor = DepthPredictor.load(trained_checkpoint, "cpu", "fp32")
+        torch.set_num_threads(2)   # (load sets the process's CPUs)
+        batch = []
+        for f in (0, 1):
+            sparse = frame_sparse_depth(real_drive, f, SparsifyParams(beams=predictor.spec.beams))[0]
+            batch.append(predictor.inputs(real_drive.image(f), sparse, real_drive.calibration.K))
+        sizes = [real_drive.image(0).shape[:2]] * 2
+        together = predictor.predict_batch(batch, sizes)
+        with predictor.in_lanes(2) as lanes:
+            assert lanes == predictor.lanes == 2 and torch.get_num_threads() == 1
+            apart = predictor.predict_batch(batch, sizes)
+        assert predictor.lanes == 1 and torch.get_num_threads() == 2
+        for a, b in zip(apart, together, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-5)
+        assert not np.allclose(apart[0], apart[1], rtol=1e-2)   # each lane its own frame
+        onnx = DepthPredictor.load(exported("monodepth2l").path)
+        before = torch.get_num_threads()
+        with onnx.in_lanes(2) as lanes:
+            assert lanes == onnx.lanes == 1 and torch.get_num_threads() == before
+    finally:
+        torch.set_num_threads(threads)
 
 
 def test_the_installed_command_leaves_quickly_with_its_output_whole(real_drive_path, trained_checkpoint, single,

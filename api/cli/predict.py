@@ -23,7 +23,8 @@ from geoservice.kitti.scan import load_scan
 from geoservice.types import Calibration, SparseDepth
 from learn.deploy.inference import DepthPredictor, load_one_frame
 
-# Frames per forward in predict --drive / --images / --video (docs/benchmarks.md#predict).
+# Frames per network call in predict --drive / --images / --video, each on a lane of its own where
+# the network runs on torch's CPU threads (DepthPredictor.in_lanes; docs/benchmarks.md#predict).
 BATCH = 2
 
 
@@ -154,10 +155,6 @@ def run_many(args: argparse.Namespace) -> int:
     # beside the network's threads at the same priority, slowing it by a tenth on 2 cores: the loader
     # and the writer decode and encode in their own (lower-priority) threads alone.
     cv2.setNumThreads(1)
-    predictor.warm_up()
-    # The imported libraries' and the model's objects out of the collector's way: its full passes over
-    # them, triggered by the frames' allocations, would run on the network's cores.
-    gc.freeze()
 
     def prepare(frame: Frame) -> tuple[tuple, tuple[int, int], np.ndarray | None]:
         # In the loader thread: the scan projected, the network's inputs made (resize, prior).
@@ -174,8 +171,13 @@ def run_many(args: argparse.Namespace) -> int:
         each_s = predictor.last_network_s / len(batch)
         return [Inferred(depth, each_s, lidar) for depth, (_, _, lidar) in zip(depths, batch, strict=True)]
 
-    summary = run_frames(source, prepare, infer, args.out, predictor.spec.max_depth if args.preview else None,
-                         args.skip_existing, progress=not args.quiet, info={"model": predictor.info},
-                         batch=BATCH)
+    with predictor.in_lanes(BATCH) as lanes:
+        predictor.warm_up()
+        # The imported libraries' and the model's objects out of the collector's way: its full passes over
+        # them, triggered by the frames' allocations, would run on the network's cores.
+        gc.freeze()
+        summary = run_frames(source, prepare, infer, args.out, predictor.spec.max_depth if args.preview else None,
+                             args.skip_existing, progress=not args.quiet,
+                             info={"model": predictor.info, "lanes": lanes}, batch=BATCH)
     print(f"{args.out}: {summary.line()}")
     return 0

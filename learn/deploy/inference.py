@@ -12,6 +12,10 @@ from __future__ import annotations
 import os
 import threading
 import time
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
+from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -25,7 +29,8 @@ from geoservice.types import SparseDepth
 from learn.checkpoint import Checkpoint, ModelSpec, load_checkpoint
 from learn.deploy import int8_cpu
 from learn.deploy.backends import OnnxBackend, TorchBackend
-from learn.deploy.inputs import Inputs, drive_inputs, drive_lidar, image_inputs, one_frame_refusal
+from learn.deploy.inputs import Inputs, blank_inputs, drive_inputs, drive_lidar, image_inputs, one_frame_refusal
+from learn.deploy.lanes import lane_pool
 from learn.deploy.onnx_network import OnnxNetwork, is_onnx_path
 from learn.networks.base import DepthNet, disp_to_depth
 from learn.networks.depth_net import DISPLAY_NAMES
@@ -69,6 +74,9 @@ class DepthPredictor:
         # resized), for the frame rates of lidartouch predict.
         self.last_network_s = 0.0
         self._lock = threading.Lock()
+        # Frames of a batch run at once, each on its own thread (in_lanes); 1: one forward of them all.
+        self.lanes = 1
+        self._lanes: ThreadPoolExecutor | None = None
         self.runtime = (OnnxBackend(model, precision, compile) if isinstance(model, OnnxNetwork)
                         else TorchBackend(model, device, precision, compile))
         # What the benches and int8 calibration reach for: the network, where it runs, its autocast dtype.
@@ -152,12 +160,9 @@ class DepthPredictor:
         return image_inputs(self.spec, image, sparse, K)
 
     def warm_up(self) -> None:
-        """One forward on a blank input of the training size (a compiled network compiles now)."""
-        h, w = self.spec.height, self.spec.width
-        no_returns = SparseDepth(depth=np.zeros((h, w), np.float32), uv=np.zeros((0, 2)), z=np.zeros(0, np.float32),
-                                 index=np.zeros(0, np.int64), rings=np.zeros(0, np.int64))
-        K = np.array([[w, 0, w / 2], [0, w, h / 2], [0, 0, 1]], np.float64)   # any camera: no returns to place
-        self.predict(np.zeros((h, w, 3), np.uint8), no_returns if self.needs_lidar else None, K)
+        """One forward on a blank input of the training size in every lane (a compiled network compiles now)."""
+        size = (self.spec.height, self.spec.width)
+        self.predict_batch([blank_inputs(self.spec)] * self.lanes, [size] * self.lanes)
 
     def predict(self, image: np.ndarray, sparse: SparseDepth | np.ndarray | None = None,
                 K: np.ndarray | None = None) -> np.ndarray:
@@ -172,20 +177,49 @@ class DepthPredictor:
 
     def predict_batch(self, batch: list[tuple[torch.Tensor | None, ...]], sizes: list[tuple[int, int]]
                       ) -> list[np.ndarray]:
-        """One (H, W) = ``sizes[i]`` float32 metres map per element of ``batch`` (each what :meth:`inputs`
-        made of an image of that size), from one forward of them all: on a CPU a batch of two frames
-        keeps both cores busier than one frame at a time (docs/benchmarks.md#predict)."""
+        """One (H, W) = ``sizes[i]`` float32 metres map per element of ``batch`` (each what :meth:`inputs` made
+        of an image of that size): one forward of them all, or within :meth:`in_lanes` each frame on a lane of
+        its own, at once; either keeps 2 CPU cores busier than a frame at a time (docs/benchmarks.md#predict)."""
         with self._lock, torch.inference_mode():
+            if self._lanes is not None and len(batch) > 1:
+                each = list(self._lanes.map(partial(frame_depth, self.runtime, self.spec), batch, sizes))
+                self.last_network_s = max(seconds for _, seconds in each)
+                return [depth for depth, _ in each]
             t0 = time.perf_counter()
             stacked = [torch.cat(ts) for ts in zip(*batch, strict=True) if ts[0] is not None]
             disp = self.runtime.disparity(stacked)
             self.last_network_s = time.perf_counter() - t0
-            out = []
-            for i, size in enumerate(sizes):
-                d = F.interpolate(disp[i:i + 1].float(), size=tuple(size), mode="bilinear", align_corners=False)
-                depth = disp_to_depth(d, self.spec.min_depth, self.spec.max_depth) * self.spec.depth_scale
-                out.append(depth[0, 0].float().cpu().numpy())
-        return out
+            return [depth_map(disp[i:i + 1], size, self.spec) for i, size in enumerate(sizes)]
+
+    @contextmanager
+    def in_lanes(self, lanes: int) -> Iterator[int]:
+        """Within it, :meth:`predict_batch` runs each frame of a batch on a thread of its own, at once,
+        with torch's threads divided among them (:mod:`learn.deploy.lanes`: predict --drive 1.14-1.23x faster
+        on 2 cores); yields the lanes used (1 where they do not fit: batches stay one forward)."""
+        with lane_pool(self.backend, self.device, lanes) as pool:
+            self._lanes, self.lanes = pool, 1 if pool is None else lanes
+            try:
+                yield self.lanes
+            finally:
+                self._lanes, self.lanes = None, 1
+
+
+def frame_depth(runtime: TorchBackend | OnnxBackend, spec: ModelSpec, inputs: tuple[torch.Tensor | None, ...],
+                size: tuple[int, int]) -> tuple[np.ndarray, float]:
+    """One frame's (H, W) = ``size`` float32 metres from its inputs, and the seconds of its forward alone
+    (in the calling thread, in inference mode: a mode is its thread's)."""
+    with torch.inference_mode():
+        t0 = time.perf_counter()
+        disp = runtime.disparity([t for t in inputs if t is not None])
+        seconds = time.perf_counter() - t0
+        return depth_map(disp, size, spec), seconds
+
+
+def depth_map(disp: torch.Tensor, size: tuple[int, int], spec: ModelSpec) -> np.ndarray:
+    """(1, 1, h, w) disparity -> (H, W) = ``size`` float32 metres (upsampled bilinearly in disparity)."""
+    d = F.interpolate(disp.float(), size=tuple(size), mode="bilinear", align_corners=False)
+    depth = disp_to_depth(d, spec.min_depth, spec.max_depth) * spec.depth_scale
+    return depth[0, 0].float().cpu().numpy()
 
 
 def load_one_frame(checkpoint_path: str | Path, device: str = "cpu", precision: Precision = "fp32",

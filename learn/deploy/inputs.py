@@ -147,3 +147,13 @@ def drive_inputs(spec: ModelSpec, drive: Drive, frame: int) -> list[torch.Tensor
     not None, in the network's order): for timing the network alone and calibrating int8."""
     image, sparse = drive.image(frame), drive_lidar(spec, drive, frame)
     return [t for t in image_inputs(spec, image, sparse, drive.calibration.K) if t is not None]
+
+
+def blank_inputs(spec: ModelSpec) -> Inputs:
+    """The network's inputs for a black frame of its training size with no returns (and any camera:
+    there is nothing to place), for a forward that warms it up."""
+    h, w = spec.height, spec.width
+    no_returns = SparseDepth(depth=np.zeros((h, w), np.float32), uv=np.zeros((0, 2)), z=np.zeros(0, np.float32),
+                             index=np.zeros(0, np.int64), rings=np.zeros(0, np.int64))
+    K = np.array([[w, 0, w / 2], [0, w, h / 2], [0, 0, 1]], np.float64)
+    return image_inputs(spec, np.zeros((h, w, 3), np.uint8), no_returns if spec.needs_lidar else None, K)
