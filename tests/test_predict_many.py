@@ -67,7 +67,8 @@ def test_predict_a_drive_in_one_process(real_drive_path, trained_checkpoint, sin
 
 def test_frames_in_lanes_are_the_frames_of_one_forward(real_drive, trained_checkpoint, exported) -> None:
     """in_lanes: each frame of a batch on a thread of its own, torch's threads divided among them for the
-    block and put back; the same depth as the batch's one forward. ONNX Runtime stays one forward."""
+    block and put back; the same depth as the batch's one forward. ONNX Runtime and a compiled network
+    stay one forward."""
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
@@ -86,10 +87,11 @@ def test_frames_in_lanes_are_the_frames_of_one_forward(real_drive, trained_check
         for a, b in zip(apart, together, strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-5)
         assert not np.allclose(apart[0], apart[1], rtol=1e-2)   # each lane its own frame
-        onnx = DepthPredictor.load(exported("monodepth2l").path)
-        before = torch.get_num_threads()
-        with onnx.in_lanes(2) as lanes:
-            assert lanes == onnx.lanes == 1 and torch.get_num_threads() == before
+        for other in (DepthPredictor.load(exported("monodepth2l").path),
+                      DepthPredictor.load(trained_checkpoint, "cpu", "fp32", compile=True)):
+            before = torch.get_num_threads()
+            with other.in_lanes(2) as lanes:
+                assert lanes == other.lanes == 1 and torch.get_num_threads() == before
     finally:
         torch.set_num_threads(threads)
 

@@ -196,7 +196,7 @@ class DepthPredictor:
         """Within it, :meth:`predict_batch` runs each frame of a batch on a thread of its own, at once,
         with torch's threads divided among them (:mod:`learn.deploy.lanes`: predict --drive 1.14-1.23x faster
         on 2 cores); yields the lanes used (1 where they do not fit: batches stay one forward)."""
-        with lane_pool(self.backend, self.device, lanes) as pool:
+        with lane_pool(self.backend, self.device, self.network is not self.model, lanes) as pool:
             self._lanes, self.lanes = pool, 1 if pool is None else lanes
             try:
                 yield self.lanes

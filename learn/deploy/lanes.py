@@ -16,19 +16,22 @@ from contextlib import contextmanager
 import torch
 
 
-def lanes_fit(backend: str, device: torch.device, lanes: int) -> bool:
+def lanes_fit(backend: str, device: torch.device, compiled: bool, lanes: int) -> bool:
     """Whether a network of ``backend`` ("pytorch" / "onnxruntime") on ``device`` runs in ``lanes``
-    lanes: PyTorch on the CPU, with a thread of torch's for each lane (ONNX Runtime's sessions have
-    their threads fixed when they are made; a GPU runs a batch at once)."""
-    return lanes >= 2 and backend == "pytorch" and device.type == "cpu" and torch.get_num_threads() >= lanes
+    lanes: PyTorch on the CPU, not through torch.compile (whose compiling is not to be entered from two
+    threads at once), with a thread of torch's for each lane (ONNX Runtime's sessions have their threads
+    fixed when they are made; a GPU runs a batch at once)."""
+    return (lanes >= 2 and backend == "pytorch" and device.type == "cpu" and not compiled
+            and torch.get_num_threads() >= lanes)
 
 
 @contextmanager
-def lane_pool(backend: str, device: torch.device, lanes: int) -> Iterator[ThreadPoolExecutor | None]:
+def lane_pool(backend: str, device: torch.device, compiled: bool, lanes: int
+              ) -> Iterator[ThreadPoolExecutor | None]:
     """``lanes`` threads to run forwards on, with torch's threads divided among them for the block, then
     put back (torch's count is the process's: every other forward of the process meanwhile has that
     share too); None where a network of ``backend`` on ``device`` does not run in lanes (:func:`lanes_fit`)."""
-    if not lanes_fit(backend, device, lanes):
+    if not lanes_fit(backend, device, compiled, lanes):
         yield None
         return
     threads = torch.get_num_threads()
