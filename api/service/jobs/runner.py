@@ -21,6 +21,8 @@ from api.service.jobs.store import Job, JobState, JobStore
 
 # The CPU priority (nice) of a job worker and its pool, below the server's.
 JOB_NICENESS = 10
+# How often a running job's runner looks for a shutdown (seconds).
+STOP_POLL_S = 0.1
 log = logging.getLogger("lidartouch.service.jobs")
 
 
@@ -104,18 +106,19 @@ class JobRunner:
         with contextlib.suppress(OSError):
             os.setpriority(os.PRIO_PROCESS, proc.pid, JOB_NICENESS)
         try:
-            while True:
-                try:
-                    rc = proc.wait(timeout=self.config.heartbeat_s)
-                    break
-                except subprocess.TimeoutExpired:
-                    self.store.heartbeat(job.id, self.owner)
-                if self._stop.is_set():
+            beat = time.monotonic()
+            while (rc := proc.poll()) is None:
+                # A shutdown stops the worker within STOP_POLL_S, not a heartbeat later (which let a fast
+                # job run to its end after the server had been asked to stop).
+                if self._stop.wait(STOP_POLL_S):
                     _stop_group(proc)
                     self.store.requeue(job.id, self.owner, "interrupted by a server shutdown; resumes when a "
                                                            "server runs again")
                     log.warning("pose job %s: stopped by the shutdown, back in the queue", job.id)
                     return
+                if time.monotonic() - beat >= self.config.heartbeat_s:
+                    self.store.heartbeat(job.id, self.owner)
+                    beat = time.monotonic()
         finally:
             self.current = None
         if rc != 0:  # pool workers of a worker that died would go on computing for nobody
