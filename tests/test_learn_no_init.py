@@ -83,3 +83,13 @@ def test_a_loaded_network_runs_channels_last_on_the_cpu_whatever_its_checkpoint(
     with torch.no_grad():
         expected = source.to(memory_format=torch.contiguous_format)(*inputs)[0]
         torch.testing.assert_close(predictor.network(*inputs)[0], expected, rtol=1e-4, atol=1e-6)
+
+
+def test_a_training_network_validated_through_a_predictor_keeps_its_layout() -> None:
+    spec = SPECS[0]
+    model = spec.build().to(memory_format=torch.contiguous_format)
+    predictor = DepthPredictor(model, spec, "cpu")
+    with torch.no_grad():
+        predictor.network(*example_inputs(spec, batch=1))
+    assert predictor.network is model
+    assert all(p.is_contiguous() for p in model.parameters())

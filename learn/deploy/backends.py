@@ -18,9 +18,9 @@ if TYPE_CHECKING:   # annotations only: inference does not import the training c
 
 
 class TorchBackend:
-    """``model`` on ``device`` in eval mode, channels-last on the CPU. ``precision``: "fp32", or "auto" /
-    "bf16" / "fp16": channels-last and autocast to that dtype where the device computes it (the network
-    and its decoder converted in place). ``compile``: the forward through ``torch.compile``."""
+    """``model`` on ``device`` in eval mode. ``precision``: "fp32", or "auto" / "bf16" / "fp16":
+    channels-last and autocast to that dtype where the device computes it (the network and its
+    decoder converted in place). ``compile``: the forward through ``torch.compile``."""
 
     name = "pytorch"
     quantization = None
@@ -30,13 +30,8 @@ class TorchBackend:
         self.asked = precision
         self.dtype = autocast_dtype(precision, self.device)
         self.model = model.to(self.device).eval()
-        # Channels-last on the CPU at every precision: every network's fp32 forward is 0.83-0.98x the
-        # time of the contiguous one, AVX2 or AVX-512 (docs/benchmarks.md#predict); on CUDA with autocast.
-        # Explicit both ways: a checkpoint's weights keep the memory format they were trained in.
-        cpu = self.device.type == "cpu"
-        fmt = torch.channels_last if cpu or self.dtype is not None else torch.contiguous_format
-        self.model = self.model.to(memory_format=fmt)
         if self.dtype is not None:
+            self.model = self.model.to(memory_format=torch.channels_last)
             for m in self.model.modules():
                 if isinstance(m, DepthDecoder):
                     m.fp32_under_autocast = False
@@ -60,8 +55,7 @@ class TorchBackend:
         if self.dtype is None:
             why = ("no native bf16 on this CPU (an exported .onnx is the faster path here)"
                    if self.device.type == "cpu" and self.asked == "auto" else f"--precision {self.asked}")
-            layout = " channels-last" if self.device.type == "cpu" else ""
-            return f"PyTorch {self.device}, fp32{layout}: {why}"
+            return f"PyTorch {self.device}, fp32: {why}"
         why = "this CPU computes bf16 natively" if self.asked == "auto" else f"--precision {self.asked}"
         return f"PyTorch {self.device}, {self.precision} autocast + channels-last: {why}"
 

@@ -96,7 +96,7 @@ class DepthPredictor:
     @classmethod
     def from_checkpoint(cls, ckpt: Checkpoint, device: str = "cpu", source: str = "",
                         precision: Precision = "fp32", compile: bool = False) -> DepthPredictor:
-        model = build_with_weights(ckpt.spec.build, ckpt.model)
+        model = network_of(ckpt, device)
         return cls(model, ckpt.spec, device, 0 if ckpt.state is None else ckpt.state.step, source, precision, compile)
 
     @classmethod
@@ -202,6 +202,15 @@ class DepthPredictor:
                 yield self.lanes
             finally:
                 self._lanes, self.lanes = None, 1
+
+
+def network_of(ckpt: Checkpoint, device: str | torch.device) -> DepthNet:
+    """The checkpoint's network built with its weights, channels-last for a CPU whatever layout it was
+    trained in: every network's forward is then 0.83-0.98x the contiguous one's time (AVX2 or AVX-512,
+    docs/benchmarks.md#predict). A network given to DepthPredictor itself (a training run validating its
+    own) keeps its layout."""
+    model = build_with_weights(ckpt.spec.build, ckpt.model)
+    return model.to(memory_format=torch.channels_last) if torch.device(device).type == "cpu" else model
 
 
 def frame_depth(runtime: TorchBackend | OnnxBackend, spec: ModelSpec, inputs: tuple[torch.Tensor | None, ...],
