@@ -29,9 +29,8 @@ from geoservice.depth.accumulated_depth import (
     drop_masks,
 )
 from geoservice.depth.completion import complete
-from geoservice.depth.scattered import complete_scattered
+from geoservice.depth.scattered import complete_scattered, complete_standing
 from geoservice.depth.sparsify import SparsifyParams, frame_sparse_depth
-from geoservice.depth.standing import fit_road
 from geoservice.errors import DataError
 from geoservice.geometry.projection import pixel_indices, zbuffer
 from geoservice.kitti.drive import open_drive
@@ -101,9 +100,7 @@ def completion_rows(drive, frames, poses) -> list[list]:
         sd, _ = frame_sparse_depth(drive, t, SPARSIFY)
         scores["ground, frame t alone"].update(complete(sd, "ground"), gt)
         scores["rings, frame t alone"].update(complete(sd, "rings"), gt)
-        scores["ground standing, frame t alone"].update(
-            complete_scattered(sd.uv, sd.z, sd.rings, np.full(len(sd.z), t), np.ones(len(sd.z), bool), size,
-                               road=fit_road(K, sd.uv, sd.z)), gt)
+        scores["ground standing, frame t alone"].update(complete_standing(sd.uv, sd.z, sd.rings, size, K), gt)
         for window in chosen:
             r = accumulated_returns(drive, t, poses, AccumulateParams.for_completion(Window.parse(window)),
                                     SPARSIFY).returns

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from geoservice.depth.completion import column_interp, ring_profiles
-from geoservice.depth.standing import Road, stand_on_road
+from geoservice.depth.standing import Road, fit_road, stand_on_road
 
 # Another frame's ring is not interpolated across a gap wider than this between its points, px at the
 # KITTI image's width (a 4-beam ring's points lie ~3 px apart; gaps are where something hid it).
@@ -93,3 +93,16 @@ def complete_scattered(uv: np.ndarray, z: np.ndarray, rings: np.ndarray, source:
         inv = np.where(below, invs[-1] + slope * (y[:, None] - rows[-1]), inv)
     out[:] = 1.0 / inv
     return out
+
+
+def complete_standing(uv: np.ndarray, z: np.ndarray, rings: np.ndarray, size: tuple[int, int], K: np.ndarray,
+                      source: np.ndarray | None = None, own: np.ndarray | None = None) -> np.ndarray:
+    """:func:`complete_scattered` (``ground``) with surfaces standing, in every column, on the road that
+    frame t's own returns lie on (intrinsics ``K`` of an image of ``size``): not chosen by other frames'
+    points (:func:`geoservice.depth.accumulated_depth.chosen_road`), so for a network's prior or a
+    comparison, not a method. ``source`` / ``own`` default to one frame, all its own returns."""
+    n = len(z)
+    source = np.zeros(n, np.int64) if source is None else source
+    own = np.ones(n, bool) if own is None else own
+    road = fit_road(K, np.asarray(uv)[own], np.asarray(z, np.float64)[own])
+    return complete_scattered(uv, z, rings, source, own, size, road=road)

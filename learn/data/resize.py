@@ -11,8 +11,7 @@ import cv2
 import numpy as np
 
 from geoservice.depth.completion import METHODS, complete_points
-from geoservice.depth.scattered import complete_scattered
-from geoservice.depth.standing import fit_road
+from geoservice.depth.scattered import complete_scattered, complete_standing
 from geoservice.geometry.projection import resize_pixels, zbuffer
 from geoservice.types import SparseDepth
 
@@ -63,11 +62,7 @@ def prior_map(uv: np.ndarray, z: np.ndarray, rings: np.ndarray | None, size: tup
     if method == "standing":
         if K is None:
             raise ValueError("the standing prior stands surfaces on the road: it needs the camera intrinsics")
-        n = len(z)
-        source = np.zeros(n, np.int64) if source is None else source
-        own = np.ones(n, bool) if own is None else own
-        road = fit_road(K, uv[own], np.asarray(z, np.float64)[own])
-        dense = complete_scattered(uv, z, rings, source, own, new_size, road=road)
+        dense = complete_standing(uv, z, rings, new_size, K, source, own)
     elif own is None or method == "nearest":
         dense = complete_points(uv, z, rings, new_size, method)
     else:

@@ -34,6 +34,6 @@ def build_with_weights(build: Callable[[], nn.Module], weights: dict[str, torch.
     with torch.no_grad(), _SkipRandomFills():
         model = build()
     # assign: the module takes the loaded tensors themselves instead of a copy into the parameters it
-    # allocated (0.04 s of predict's start-up for the recipe's 110 MB; the loaded ones are used by nothing else).
+    # allocated (0.04 s of predict's start-up for the recipe's 110 MB); they are only read, never written.
     model.load_state_dict(weights, strict=True, assign=True)
     return model
